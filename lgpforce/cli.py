@@ -1,0 +1,111 @@
+"""Command line: ``lgpforce check FILE`` (and, as they land, solve / skeletons / view / bench).
+
+Exit codes: 0 success, 1 no plan within the limits, 2 bad input (file, field, expectation;
+never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from lgpforce import __version__
+from lgpforce.problem import Problem, ProblemError, load_problem, shape_height, world_pose
+
+EXIT_OK, EXIT_NO_PLAN, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _shape_text(obj) -> str:
+    s = obj.shape
+    if s.type == "cylinder":
+        return f"cylinder r={s.radius * 100:.1f} h={s.height * 100:.1f} cm"
+    return "box " + "x".join(f"{v * 100:.1f}" for v in s.size) + " cm"
+
+
+def summarize(problem: Problem) -> str:
+    """A one-screen text summary of a problem's scene and task."""
+    lines = [f"{problem.name}  (domain {problem.domain}, format {problem.format})"]
+    if problem.description:
+        lines.append(f"  {problem.description}")
+    lines.append(f"robots ({len(problem.robots)}):")
+    for r in problem.robots:
+        contacts = ", ".join(f"{k} r={c.radius * 100:.1f} cm mu={c.mu}"
+                             for k, c in r.contacts.items()) or "none"
+        lines.append(f"  {r.name:<8} {r.model} at {_xyz(r.base.xyz)}  grasp "
+                     f"N={r.grasp.normal_force} N/pad mu={r.grasp.mu}  contacts: {contacts}")
+    lines.append(f"surfaces ({len(problem.surfaces)}):")
+    for s in problem.surfaces:
+        lines.append(f"  {s.name:<8} {s.kind:<5} top z={s.centre[2]:.3f} m  "
+                     f"{s.size[0]:.2f}x{s.size[1]:.2f} m  mu={s.mu}")
+    for v in problem.vises:
+        lines.append(f"vise {v.name}: at {_xyz(v.centre)}  jaw N={v.jaw.normal_force} N "
+                     f"mu={v.jaw.mu}  opening <= {v.max_opening * 100:.0f} cm")
+    lines.append(f"objects ({len(problem.objects)}):")
+    for o in problem.objects:
+        where = (f"on {o.on}" if o.on else f"attached to {o.attached.to}")
+        T = world_pose(problem, o.name)
+        grasps = "/".join(o.grasps) or "-"
+        lines.append(f"  {o.name:<10} {o.kind:<9} {o.mass:6.3f} kg  {_shape_text(o):<28} "
+                     f"{where:<18} at {_xyz(T[:3, 3])} top {T[2, 3] + shape_height(o.shape):.3f}"
+                     f"  grasps {grasps}")
+    lines.append("task:")
+    lines.append("  goal: " + "; ".join(problem.task.goal))
+    for name, op in problem.task.operations.items():
+        lines.append(f"  {name}: wrench {op.wrench} on {op.object}")
+    if problem.task.forbid:
+        lines.append("  forbidden actions: " + ", ".join(problem.task.forbid))
+    u = problem.uncertainty
+    lines.append(f"uncertainty: mu +-{u.friction}, wrench x{u.wrench_scale}, frame +-"
+                 f"{u.frame_offset_grasp * 1000:.0f} mm (grasps) / "
+                 f"{u.frame_offset_other * 1000:.0f} mm (other), {u.samples} samples")
+    return "\n".join(lines)
+
+
+def _xyz(v) -> str:
+    return "(" + ", ".join(f"{x:.3f}" for x in v) + ")"
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    status = EXIT_OK
+    for path in args.files:
+        try:
+            problem = load_problem(path)
+        except ProblemError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = EXIT_BAD_INPUT
+            continue
+        if args.quiet:
+            print(f"{path}: ok")
+        else:
+            print(summarize(problem))
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for documentation and tests)."""
+    parser = argparse.ArgumentParser(
+        prog="lgpforce",
+        description="Plan multi-stage forceful manipulation (bottle opening, nut twisting, "
+                    "cutting) by Logic-Geometric Programming.",
+        epilog="Exit codes: 0 ok, 1 no plan within the limits, 2 bad input.",
+    )
+    parser.add_argument("--version", action="version", version=f"lgpforce {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    check = sub.add_parser("check", help="validate problem files and summarise their scenes")
+    check.add_argument("files", nargs="+", metavar="FILE", help="problem file(s), YAML")
+    check.add_argument("-q", "--quiet", action="store_true", help="print only 'ok' per file")
+    check.set_defaults(func=_cmd_check)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``lgpforce`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+# Nut twisting (paper Sec. 3.2, Table "nut"): twist a nut on a bolt that stands in a beam.
+# One arm, a 3.5 kg weight and a spanner. Expected outcome (from the physics): the twist
+# (12.5 N*m about the vertical) exceeds what a finger grasp can exert, because with the hand
+# over the nut the whole twist loads the wrist joint 7 (limit 12 N*m); through a spanner the
+# hand pushes sideways on a lever instead. The beam alone slips on the bench, so the weight
+# is carried onto the beam first to fixture it.
+format: 1
+name: nut-weight-spanner
+domain: nut
+description: Twist the nut with a spanner after weighing the beam down with a 3.5 kg mass.
+
+robots:
+  - name: left
+    model: panda
+    base: {xyz: [0.0, 0.0, 0.0]}
+    finger_opening: 0.04
+    grasp: {normal_force: 45, pad_radius: 0.01, mu: 0.6}   # 2 pads x 0.6 x 45 N carry 54 N
+
+surfaces:
+  - name: table
+    kind: table
+    centre: [0.5, 0.0, 0.0]
+    size: [1.4, 1.4]
+    thickness: 0.05
+    mu: 0.6          # rubber-topped workbench: with the weight on it the beam resists 12.5 N*m
+
+objects:
+  - name: beam
+    kind: beam
+    shape: {type: box, size: [1.0, 0.08, 0.04]}
+    mass: 1.5                            # kg: an aluminium profile; alone it resists ~4.4 N*m
+    pose: {xyz: [0.55, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
+    on: table
+    movable: false
+    grasps: [top]
+  - name: bolt
+    kind: bolt
+    shape: {type: cylinder, radius: 0.008, height: 0.05}
+    mass: 0.05
+    attached: {to: beam, pose: {xyz: [0.0, 0.0, 0.04]}}
+  - name: nut
+    kind: nut
+    shape: {type: cylinder, radius: 0.012, height: 0.013}   # M16 nut, 24 mm across flats
+    mass: 0.03
+    attached: {to: bolt, pose: {xyz: [0.0, 0.0, 0.01]}}
+    grasps: [top]
+  - name: weight
+    kind: weight
+    shape: {type: cylinder, radius: 0.035, height: 0.116}  # steel: 3.5 kg at 7850 kg/m^3
+    mass: 3.5
+    pose: {xyz: [0.35, 0.35, 0.0]}
+    on: table
+    grasps: [side]
+  - name: spanner
+    kind: spanner
+    shape: {type: box, size: [0.25, 0.03, 0.01]}
+    mass: 0.3
+    pose: {xyz: [0.40, -0.30, 0.0]}
+    on: table
+    grasps: [top, side]
+    handle: {axis: x, start: -0.065, end: 0.125, width: 0.03}
+    tip: {point: [-0.11, 0.0, 0.005], radius: 0.012, mu: 0.5}  # ring head; lever up to 0.23 m
+
+task:
+  goal: ["Twisted nut"]
+  operations:
+    twist:                               # paper Fig. 2b: (0, 0, 0, 0, 0, t_z) in the nut frame
+      object: nut
+      wrench: [0, 0, 0, 0, 0, 12.5]
