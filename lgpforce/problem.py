@@ -320,6 +320,7 @@ def _describe(err: dict) -> str:
         bounds = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=",
                   "less_than": "<"}[kind]
         limit = next(iter(ctx.values())) if ctx else "?"
+        limit = f"{limit:g}" if isinstance(limit, float | int) else limit
         return f"expected a number {bounds} {limit}{shown}"
     if kind in ("float_type", "float_parsing", "int_type", "int_parsing"):
         return f"expected a number{shown}"
