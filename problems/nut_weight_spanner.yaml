@@ -55,7 +55,7 @@ objects:
     kind: spanner
     shape: {type: box, size: [0.25, 0.03, 0.01]}
     mass: 0.3
-    pose: {xyz: [0.40, -0.30, 0.0]}
+    pose: {xyz: [0.30, -0.30, 0.0]}
     on: table
     grasps: [top, side]
     handle: {axis: x, start: -0.065, end: 0.125, width: 0.03}

@@ -1,0 +1,884 @@
+"""Compile one skeleton into one CasADi NLP over its keyframes, and solve it with Ipopt.
+
+Declare, then transcribe: operator builders (``lgpforce.operators``) declare variables,
+named constraint groups and the joints of forceful kinematic chains through a
+:class:`Compiler`; the compiler tracks the geometric state (what rests where, who holds
+what) and the keyframes, and finally hands the whole program to Ipopt. Every constraint
+belongs to a named group with a report value, so a failed solve says which physics stopped
+it ("bottle-table limit surface at keyframe 3: value 2.7 > 1").
+
+Keyframe ``0`` is the initial scene; action ``k`` of the skeleton produces keyframe ``k``,
+the moment it grasps, places or exerts its wrench, recorded with the state after it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lgpforce import mechanics as mech
+from lgpforce.grasps import GraspFamily, grasp_family
+from lgpforce.scene import GRASP_FRAME, Scene, box_corners, footprint_discs, height
+from lgpforce.skeleton import Action, Skeleton
+from lgpforce.spatial import orientation_residual, rot_z, rotation_angle
+
+Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
+
+#: Penalty weight of the stability-margin term in the objective.
+MARGIN_WEIGHT = 1e-2
+#: Keyframe objects must stay this far apart (m) beyond their footprint discs.
+CLEARANCE = 0.005
+#: A load-dependent normal force must stay above this (N) so ratios stay finite.
+MIN_NORMAL = 0.2
+
+
+class CompileError(ValueError):
+    """A skeleton that cannot be turned into an NLP (symbolic precondition broken)."""
+
+
+# --- geometric state --------------------------------------------------------------------
+
+
+@dataclass
+class Resting:
+    support: str
+    pose: Pose
+
+
+@dataclass
+class Held:
+    robot: str
+    grasp: GraspFamily
+    params: Any  # SX grasp parameters
+
+
+@dataclass
+class Attached:
+    parent: str
+    rel: np.ndarray  # 4x4 in the parent's frame
+
+
+@dataclass
+class RobotState:
+    q: Any  # SX or numpy
+    q_guess: np.ndarray
+    holding: str | None = None
+    pressing: list[tuple[str, str, Any]] = field(default_factory=list)  # (object, contact, force)
+    press_points: dict[tuple[str, str], Any] = field(default_factory=dict)
+
+
+@dataclass
+class Group:
+    """A named constraint group (one physical condition at one keyframe)."""
+
+    label: str
+    keyframe: int
+    action: str
+    expr: Any
+    lb: np.ndarray
+    ub: np.ndarray
+    value: Any  # scalar report expression
+    limit: float  # the condition holds iff value <= limit (+ tolerance)
+    kind: str  # "geometry", "kinematics", "stability", "limits"
+
+
+@dataclass
+class Load:
+    """A world wrench (about the origin) as a signed sum of named terms.
+
+    Terms are ``(label, sign, wrench, meta)``; ``meta`` says how an independent checker
+    recomputes the wrench (``{"kind": "gravity", "object": ...}``, ``{"kind": "exerted",
+    "operation": i}``, ``{"kind": "press", ...}``).
+    """
+
+    terms: list[tuple[str, float, Any, dict]] = field(default_factory=list)
+
+    def expr(self) -> Any:
+        total = ca.SX.zeros(6)
+        for _label, sign, w, _meta in self.terms:
+            total = total + sign * w
+        return total
+
+    def __add__(self, other: Load) -> Load:
+        return Load(self.terms + other.terms)
+
+    def __neg__(self) -> Load:
+        return Load([(lbl, -sign, w, meta) for lbl, sign, w, meta in self.terms])
+
+    def __sub__(self, other: Load) -> Load:
+        return self + (-other)
+
+
+@dataclass
+class ChainJoint:
+    """One joint of a forceful kinematic chain, as symbolic expressions (filled after solve)."""
+
+    name: str
+    kind: str  # mechanics.JointKind value
+    frame: Pose
+    transmitted: Load  # world wrench (about the world origin) through the joint to the body
+    params: dict[str, Any]
+    value: Any
+    wrench_local: Any
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ForcefulOperation:
+    """A wrench exerted at a keyframe and every chain joint it loads."""
+
+    keyframe: int
+    action: str
+    name: str
+    task_wrench: list[float]
+    task_frame: Pose
+    exerted: Any  # world wrench about the origin, exerted on the acted object (SX)
+    exerted_local: Any  # the same in the task frame
+    decision: dict[str, Any]
+    joints: list[ChainJoint] = field(default_factory=list)
+
+
+@dataclass
+class Keyframe:
+    index: int
+    action: str
+    q: dict[str, Any]
+    poses: dict[str, Pose]
+    attachments: dict[str, dict[str, Any]]
+    vise_closed: dict[str, str | None]
+
+
+@dataclass
+class SolveOptions:
+    """Numerical options of one skeleton solve."""
+
+    seeds: int = 2
+    seed: int = 0
+    max_iter: int = 500
+    tol: float = 1e-6
+    verbose: bool = False
+    margin_weight: float = MARGIN_WEIGHT
+    hessian: str = "exact"  # or "limited-memory": cheaper to build, more iterations
+    warm_iter: int = 150
+
+
+class Compiler:
+    """Builds the NLP of one skeleton; operator builders call its methods."""
+
+    def __init__(self, scene: Scene, skeleton: Skeleton):
+        self.scene = scene
+        self.problem = scene.problem
+        self.skeleton = skeleton
+        self._x: list[Any] = []
+        self._lbx: list[np.ndarray] = []
+        self._ubx: list[np.ndarray] = []
+        self._x0: list[np.ndarray] = []
+        self._xnames: list[str] = []
+        self._xk: list[int] = []
+        self.groups: list[Group] = []
+        self.cost: Any = ca.SX(0)
+        self.margin_terms: list[Any] = []
+        self.operations: list[ForcefulOperation] = []
+        self.keyframes: list[Keyframe] = []
+        self.k = 0
+        self.action: Action | None = None
+        self.state: dict[str, Resting | Held | Attached] = {}
+        self.robots: dict[str, RobotState] = {}
+        self.vise_closed: dict[str, str | None] = {v.name: None for v in self.problem.vises}
+        self.twisted: set[str] = set()
+        self.removed: set[str] = set()
+        self.loaded_robots: set[str] = set()
+        self._init_state()
+
+    # --- variables and constraints ------------------------------------------------------
+
+    def var(self, name: str, n: int, lb: Any, ub: Any, init: Any) -> Any:
+        """A decision-variable block of size ``n`` with bounds and an initial guess."""
+        x = ca.SX.sym(f"k{self.k}_{name}", n)
+        self._x.append(x)
+        self._lbx.append(np.broadcast_to(np.asarray(lb, float), (n,)).copy())
+        self._ubx.append(np.broadcast_to(np.asarray(ub, float), (n,)).copy())
+        self._x0.append(np.broadcast_to(np.asarray(init, float), (n,)).copy())
+        self._xnames.append(name)
+        self._xk.append(self.k)
+        return x
+
+    def add(self, label: str, expr: Any, lb: Any, ub: Any, kind: str,
+            value: Any = None, limit: float = 0.0) -> None:
+        """Constraint ``lb <= expr <= ub``; ``value <= limit`` is what a report shows."""
+        expr = ca.vec(ca.SX(expr))
+        n = expr.shape[0]
+        lb = np.broadcast_to(np.asarray(lb, float).reshape(-1), (n,)).copy()
+        ub = np.broadcast_to(np.asarray(ub, float).reshape(-1), (n,)).copy()
+        if value is None:  # default report: the worst violation
+            viol = []
+            for i in range(n):
+                if np.isfinite(ub[i]):
+                    viol.append(expr[i] - ub[i])
+                if np.isfinite(lb[i]):
+                    viol.append(lb[i] - expr[i])
+            value = ca.mmax(ca.vertcat(*viol)) if viol else ca.SX(0)
+            limit = 0.0
+        self.groups.append(Group(label, self.k, str(self.action) if self.action else "initial",
+                                 expr, lb, ub, value, limit, kind))
+
+    def guess(self, expr: Any) -> np.ndarray:
+        """Value of ``expr`` at the current initial guess (for choosing good guesses)."""
+        if isinstance(expr, np.ndarray):
+            return expr
+        x = ca.vertcat(*self._x) if self._x else ca.SX(0, 1)
+        x0 = np.concatenate(self._x0) if self._x0 else np.zeros(0)
+        f = ca.Function("guess", [x], [ca.SX(expr)], {"allow_free": True})
+        return np.array(f(x0))
+
+    def set_guess(self, x: Any, value: Any) -> None:
+        """Replace the initial guess of variable block ``x``."""
+        for i, block in enumerate(self._x):
+            if block is x:
+                self._x0[i] = np.broadcast_to(np.asarray(value, float), block.shape[0]).copy()
+                return
+        raise KeyError("unknown variable block")
+
+    def hand_guess(self, robot: str) -> np.ndarray:
+        """Rotation of the robot's grasp frame at its configuration guess."""
+        kin = self.scene.robots[robot].kin
+        R, _ = kin.frame_pose(ca.DM(self.robots[robot].q_guess), GRASP_FRAME)
+        return np.array(R)
+
+    def hand_turn(self, robot: str, R_target: np.ndarray, at: np.ndarray) -> float:
+        """How unnatural a hand orientation is for ``robot`` reaching point ``at``: the
+        angle from its home hand orientation turned to face the point, plus a penalty for
+        approaching towards the robot instead of away from it."""
+        info = self.scene.robots[robot]
+        base = info.base[:3, 3]
+        radial = np.asarray(at, float).reshape(3)[:2] - base[:2]
+        az = float(np.arctan2(radial[1], radial[0]))
+        R_home = np.array(info.kin.frame_pose(ca.DM(info.home), GRASP_FRAME)[0])
+        az_home = float(np.arctan2(*(np.array(info.kin.frame_pose(ca.DM(info.home),
+                                     GRASP_FRAME)[1]).reshape(3)[:2] - base[:2])[::-1]))
+        R_ref = rot_z(az - az_home) @ R_home
+        out = np.array([np.cos(az), np.sin(az), 0.0])
+        return rotation_angle(R_target, R_ref) + 0.5 * (1.0 - float(R_target[:, 2] @ out))
+
+    def equal(self, label: str, expr: Any, kind: str = "kinematics") -> None:
+        """Equality constraint ``expr == 0``."""
+        self.add(label, expr, 0.0, 0.0, kind)
+
+    def minimize(self, expr: Any) -> None:
+        self.cost = self.cost + expr
+
+    # --- state --------------------------------------------------------------------------
+
+    def _init_state(self) -> None:
+        for obj in self.problem.objects:
+            if obj.attached is not None:
+                self.state[obj.name] = Attached(obj.attached.to, obj.attached.pose.matrix())
+            else:
+                T = self.scene.initial_poses[obj.name]
+                self.state[obj.name] = Resting(obj.on or "", (T[:3, :3], T[:3, 3]))
+        for v in self.problem.vises:
+            if v.closed:
+                inside = [o for o, s in self.state.items()
+                          if isinstance(s, Resting) and s.support == v.name]
+                self.vise_closed[v.name] = inside[0] if inside else None
+        for name, info in self.scene.robots.items():
+            self.robots[name] = RobotState(q=info.home.copy(), q_guess=info.home.copy())
+        self._record_keyframe("initial")
+
+    def pose(self, name: str) -> Pose:
+        """Current world pose of an object (follows holding and attachments)."""
+        st = self.state[name]
+        if isinstance(st, Resting):
+            return st.pose
+        if isinstance(st, Attached):
+            Rp, pp = self.pose(st.parent)
+            return Rp @ st.rel[:3, :3], Rp @ st.rel[:3, 3] + pp
+        R_t, p_t = self.tcp(st.robot)
+        R_g, p_g = st.grasp.pose(st.params)
+        R_o = R_t @ R_g.T
+        return R_o, p_t - R_o @ p_g
+
+    def tcp(self, robot: str) -> Pose:
+        """World pose of a robot's grasp frame at its current configuration."""
+        return self.scene.robots[robot].kin.frame_pose(self._q_sx(robot), GRASP_FRAME)
+
+    def _q_sx(self, robot: str) -> Any:
+        q = self.robots[robot].q
+        return ca.DM(q) if isinstance(q, np.ndarray) else q
+
+    def frame_of(self, robot: str, frame: str, offset: Any) -> Pose:
+        """World pose of a point ``offset`` in a robot frame (orientation of that frame)."""
+        R, p = self.scene.robots[robot].kin.frame_pose(self._q_sx(robot), frame)
+        return R, p + R @ ca.DM(offset)
+
+    def supported_by(self, name: str) -> list[str]:
+        """Objects resting (transitively) on ``name``."""
+        out = []
+        for o, st in self.state.items():
+            if isinstance(st, Resting) and st.support == name:
+                out += [o, *self.supported_by(o)]
+        return out
+
+    def assembly(self, name: str) -> list[str]:
+        """``name`` with everything attached to it."""
+        return [name, *self.scene.attached_children(name)]
+
+    # --- actions and keyframes ----------------------------------------------------------
+
+    def begin(self, action: Action) -> None:
+        self.k += 1
+        self.action = action
+        self.loaded_robots = set()
+
+    def move(self, robot: str, guess: np.ndarray | None = None) -> Any:
+        """Give ``robot`` a new configuration variable at this keyframe."""
+        info = self.scene.robots[robot]
+        rs = self.robots[robot]
+        margin = 1e-3
+        init = rs.q_guess if guess is None else guess
+        q = self.var(f"q_{robot}", info.kin.nq, info.kin.lower + margin,
+                     info.kin.upper - margin, init)
+        prev = rs.q if not isinstance(rs.q, np.ndarray) else ca.DM(rs.q)
+        self.minimize(ca.sumsqr(q - prev))
+        rs.q = q
+        return q
+
+    def end(self) -> None:
+        assert self.action is not None
+        for robot, rs in self.robots.items():
+            if rs.holding is not None and robot not in self.loaded_robots:
+                self.carry_chain(robot, rs.holding)
+        self._record_keyframe(str(self.action))
+
+    def _record_keyframe(self, label: str) -> None:
+        attachments: dict[str, dict[str, Any]] = {}
+        for name, st in self.state.items():
+            if isinstance(st, Resting):
+                attachments[name] = {"kind": "resting", "on": st.support}
+            elif isinstance(st, Held):
+                attachments[name] = {"kind": "held", "robot": st.robot, "frame": GRASP_FRAME,
+                                     "grasp": st.grasp.family, "params": st.params}
+            else:
+                attachments[name] = {"kind": "attached", "to": st.parent, "rel": st.rel}
+            for v, held in self.vise_closed.items():
+                if held == name:
+                    attachments[name] = {"kind": "vise", "vise": v, "on": v}
+        self.keyframes.append(Keyframe(
+            index=self.k, action=label,
+            q={r: rs.q for r, rs in self.robots.items()},
+            poses={o: self.pose(o) for o in self.state},
+            attachments=attachments, vise_closed=dict(self.vise_closed)))
+
+    # --- geometry helpers ---------------------------------------------------------------
+
+    def reach(self, robot: str, target: Pose, label: str) -> None:
+        """The robot's grasp frame must coincide with ``target`` (position + orientation)."""
+        R, p = self.tcp(robot)
+        R_t, p_t = target
+        self.equal(f"{label} position", p - p_t)
+        self.equal(f"{label} orientation", orientation_residual(R, R_t))
+
+    def new_grasp(self, robot: str, obj: str, family: str) -> tuple[GraspFamily, Any]:
+        """Grasp parameters on ``obj`` and the constraint that the hand is there now."""
+        info = self.scene.robots[robot]
+        try:
+            fam = grasp_family(self.scene.object(obj), family, info.max_opening)
+        except ValueError as exc:
+            raise CompileError(f"action {self.k} ({self.action}): {exc}") from None
+        init = fam.initial()
+        R_o, p_o = self.pose(obj)
+        if fam.names[0] == "yaw":
+            R_obj = self.guess(R_o)
+            yaws = np.linspace(-np.pi, np.pi, 16, endpoint=False)
+            init[0] = min(yaws, key=lambda y: self.hand_turn(
+                robot, R_obj @ fam.pose(np.array([y, init[1]]))[0], self.guess(p_o)))
+        params = self.var(f"grasp_{obj}", len(fam.names), fam.lower, fam.upper, init)
+        R_g, p_g = fam.pose(params)
+        self.reach(robot, (R_o @ R_g, R_o @ p_g + p_o), f"{robot} hand at {family} grasp on {obj}")
+        return fam, params
+
+    def hand_clear_of(self, robot: str, ignore: set[str], label: str) -> None:
+        """The hand (spheres) stays off every object not in ``ignore`` and above surfaces."""
+        kin = self.scene.robots[robot].kin
+        R, p = kin.frame_pose(self._q_sx(robot), "panda_hand")
+        centres = [(0.0, 0.0, 0.03, 0.05), (0.0, 0.06, 0.03, 0.04), (0.0, -0.06, 0.03, 0.04)]
+        opening = self.scene.robots[robot].finger_opening
+        centres += [(0.0, s * (opening + 0.01), 0.085, 0.012) for s in (1, -1)]
+        table_top = min(s.centre[2] for s in self.problem.surfaces)
+        for i, (x, y, z, r) in enumerate(centres):
+            c = R @ ca.DM([x, y, z]) + p
+            self.add(f"{label}: hand above the table ({i})", c[2] - table_top, r, np.inf,
+                     "geometry")
+            for obj in self.state:
+                if obj in ignore or obj in self.removed:
+                    continue
+                self._sphere_off_object(c, r, obj, f"{label}: hand clear of {obj} ({i})")
+
+    def _sphere_off_object(self, c: Any, r: float, obj: str, label: str) -> None:
+        R_o, p_o = self.pose(obj)
+        centres, rad = footprint_discs(self.scene.object(obj))
+        h = height(self.scene.object(obj))
+        for j, (dx, dy) in enumerate(centres):
+            base = R_o @ ca.DM([dx, dy, 0.0]) + p_o
+            top = R_o @ ca.DM([dx, dy, h]) + p_o
+            # distance from the sphere centre to the object's axis segment
+            d = top - base
+            t = ca.fmin(1, ca.fmax(0, ca.dot(c - base, d) / ca.dot(d, d)))
+            closest = base + t * d
+            gap = ca.sumsqr(c - closest) - (r + rad) ** 2
+            self.add(f"{label}{'' if len(centres) == 1 else f'.{j}'}", gap, 0.0, np.inf,
+                     "geometry")
+
+    def apart(self, obj: str, pose: Pose, ignore: set[str], label: str) -> None:
+        """Footprint discs of ``obj`` at ``pose`` stay off every other object they overlap
+        in height with (keyframe non-overlap)."""
+        mine = self.scene.object(obj)
+        c1, r1 = footprint_discs(mine)
+        z1 = self._numeric_z(pose)
+        h1 = height(mine)
+        for other in self.state:
+            if other == obj or other in ignore or other in self.removed:
+                continue
+            o2 = self.scene.object(other)
+            pose2 = self.pose(other)
+            z2 = self._numeric_z(pose2)
+            if z1 is not None and z2 is not None and (z1 + h1 <= z2 + 1e-6
+                                                      or z2 + height(o2) <= z1 + 1e-6):
+                continue
+            c2, r2 = footprint_discs(o2)
+            for i, a in enumerate(c1):
+                pa = pose[0] @ ca.DM([a[0], a[1], 0.0]) + pose[1]
+                for j, b in enumerate(c2):
+                    pb = pose2[0] @ ca.DM([b[0], b[1], 0.0]) + pose2[1]
+                    gap = ca.sumsqr(pa[:2] - pb[:2]) - (r1 + r2 + CLEARANCE) ** 2
+                    self.add(f"{label}: {obj} clear of {other} ({i},{j})", gap, 0.0, np.inf,
+                             "geometry")
+
+    @staticmethod
+    def _numeric_z(pose: Pose) -> float | None:
+        p = pose[1]
+        try:
+            return float(ca.DM(p)[2]) if not isinstance(p, np.ndarray) else float(p[2])
+        except (RuntimeError, NotImplementedError):
+            return None
+
+    # --- chains -------------------------------------------------------------------------
+
+    def gravity(self, names: list[str]) -> Load:
+        """The weight of ``names`` as a world wrench about the origin."""
+        g = self.problem.gravity
+        terms = []
+        for name in names:
+            obj = self.scene.object(name)
+            R, p = self.pose(name)
+            com = R @ ca.DM(obj.centre_of_mass()) + p
+            terms.append((f"weight of {name}", 1.0, mech.gravity_wrench_ca(obj.mass, com, g),
+                          {"kind": "gravity", "object": name, "mass": obj.mass}))
+        return Load(terms)
+
+    def exerted_load(self, op: ForcefulOperation) -> Load:
+        """The wrench exerted by operation ``op`` on its object, as a load term."""
+        index = self.operations.index(op)
+        return Load([(f"exerted {op.name}", 1.0, op.exerted,
+                      {"kind": "exerted", "operation": index})])
+
+    def circular_joint(self, op: ForcefulOperation | None, name: str, kind: mech.JointKind,
+                       frame: Pose, transmitted: Load, mu: float, radius: float,
+                       normal: float | None = None) -> ChainJoint:
+        """Limit-surface joint: ``transmitted`` (world) must lie in the ellipsoid at ``frame``."""
+        w_local = mech.inverse_transform_wrench_ca(frame[0], frame[1], transmitted.expr())
+        pads = mech.PADS[kind]
+        N = w_local[1] if normal is None else normal
+        if normal is None:
+            self.add(f"{name} normal force", N, MIN_NORMAL, np.inf, "stability")
+        residual = mech.limit_surface_residual_ca(w_local, mu, N, radius, pads)
+        value = mech.limit_surface_value_ca(w_local, mu, N, radius, pads)
+        # normalised form: the residual divided by the squared capacity (N >= MIN_NORMAL
+        # keeps it smooth) is ``value - 1``, so every stability group reads on one scale.
+        smooth = residual / (pads * mu * N) ** 2 + 1.0
+        self.add(f"{name} limit surface", smooth, -np.inf, 1.0, "stability", value, 1.0)
+        self.margin_terms.append(smooth)
+        joint = ChainJoint(name, kind.value, frame, transmitted,
+                           {"mu": mu, "r": radius, "pads": pads, "N": N}, value, w_local)
+        if op is not None:
+            op.joints.append(joint)
+        return joint
+
+    def patch_joint(self, op: ForcefulOperation | None, name: str, body: str,
+                    transmitted: Load, mu: float) -> ChainJoint:
+        """Corner-contact patch under a box: equilibrium with polyhedral friction cones."""
+        R, p = self.pose(body)
+        corners = box_corners(self.scene.object(body))
+        pts = [R @ ca.DM(c) + p for c in corners]
+        points = ca.horzcat(*pts).T
+        normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+        lam = self.var(f"lambda_{body}", 16, 0.0, np.inf, 1.0)
+        w_ext = -transmitted.expr()
+        residual = mech.patch_equilibrium_residual_ca(points, normals, mu, lam, w_ext)
+        scale = 1.0 + ca.norm_2(w_ext[:3])
+        value = ca.norm_2(residual) / scale
+        self.add(f"{name} patch equilibrium", residual / scale, 0.0, 0.0, "stability", value,
+                 1e-6)
+        joint = ChainJoint(name, mech.JointKind.PATCH.value, (R, p), transmitted,
+                           {"mu": mu, "corners": points, "normals": normals}, value,
+                           mech.inverse_transform_wrench_ca(R, p, -w_ext),
+                           extra={"lambda": lam})
+        if op is not None:
+            op.joints.append(joint)
+        return joint
+
+    def robot_joints(self, op: ForcefulOperation | None, robot: str, exerted: Load,
+                     label: str) -> ChainJoint:
+        """Torque limits of ``robot`` exerting ``exerted`` (world wrench about the origin)."""
+        info = self.scene.robots[robot]
+        q = self._q_sx(robot)
+        R_t, p_t = self.tcp(robot)
+        w_tcp = mech.inverse_transform_wrench_ca(ca.DM.eye(3), p_t, exerted.expr())
+        J = info.kin.frame_jacobian(q, GRASP_FRAME)
+        g = info.kin.gravity_torque(q)
+        tau = mech.joint_torques_ca(J, w_tcp, g)
+        lim = ca.DM(info.torque_limit)
+        self.add(f"{label} joint torques", tau / lim, -1.0, 1.0, "stability",
+                 ca.mmax(ca.fabs(tau) / lim), 1.0)
+        self.margin_terms.append(ca.sumsqr(tau / lim))
+        self.loaded_robots.add(robot)
+        joint = ChainJoint(f"{robot} joints", mech.JointKind.ROBOT_JOINTS.value, (R_t, p_t),
+                           exerted, {"tau_limit": info.torque_limit.tolist(), "robot": robot},
+                           ca.mmax(ca.fabs(tau) / lim), w_tcp, extra={"tau": tau})
+        if op is not None:
+            op.joints.append(joint)
+        return joint
+
+    def grasp_joint(self, op: ForcefulOperation | None, robot: str, transmitted: Load,
+                    body: str) -> ChainJoint:
+        """The limit surface of ``robot``'s two-pad grasp (frame = its grasp frame)."""
+        grasp = next(r.grasp for r in self.problem.robots if r.name == robot)
+        return self.circular_joint(op, f"{robot} grasp on {body}", mech.JointKind.GRASP,
+                                   self.tcp(robot), transmitted, grasp.mu, grasp.pad_radius,
+                                   grasp.normal_force)
+
+    def carry_chain(self, robot: str, obj: str) -> None:
+        """A held object must stay in the hand under its weight, and the arm hold it."""
+        names = self.assembly(obj)
+        support = -self.gravity(names)  # the hand holds the weight up
+        self.grasp_joint(None, robot, support, obj)
+        self.robot_joints(None, robot, support, f"{robot} carrying {obj}:")
+
+    def fixture(self, op: ForcefulOperation, acted: str) -> str:
+        """Add the chain that keeps the root of ``acted`` still under the operation's exerted
+        wrench; returns the fixturing method used."""
+        root = self.scene.root(acted)
+        load = self.exerted_load(op) + self.gravity(self.assembly(root))
+        st = self.state[root]
+        closed_in = [v for v, held in self.vise_closed.items() if held == root]
+        if isinstance(st, Held):
+            transmitted = -load
+            self.grasp_joint(op, st.robot, transmitted, root)
+            self.robot_joints(op, st.robot, transmitted, f"{st.robot} holding {root}:")
+            return f"held by {st.robot}"
+        if closed_in:
+            vise = next(v for v in self.problem.vises if v.name == closed_in[0])
+            R_v = rot_z(vise.yaw)
+            frame = (ca.DM(R_v), ca.DM(vise.centre))
+            self.circular_joint(op, f"{root}-{vise.name} vise grasp", mech.JointKind.VISE, frame,
+                                -load, vise.jaw.mu, vise.jaw.pad_radius, vise.jaw.normal_force)
+            return f"vise {vise.name}"
+        if not isinstance(st, Resting):
+            raise CompileError(f"action {self.k} ({self.action}): {root} is not fixtured")
+        on_top = self.supported_by(root)
+        load = load + self.gravity([n for o in on_top for n in self.assembly(o)])
+        pushes = [(r, c, f) for r, rs in self.robots.items() for (o, c, f) in rs.pressing
+                  if self.scene.root(o) == root]
+        for robot, _contact, _force in pushes:
+            load = load + self._press_wrench(robot, root)
+        mu = self._support_mu(st.support)
+        shape = self.scene.object(root).shape
+        if shape.type == "cylinder":
+            R, p = self.pose(root)
+            frame = (R @ ca.DM([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), p)
+            self.circular_joint(op, f"{root}-{st.support} limit surface"
+                                .replace(" limit surface", ""), mech.JointKind.SURFACE_ROUND,
+                                frame, -load, mu, shape.radius)
+        else:
+            self.patch_joint(op, f"{root}-{st.support}", root, -load, mu)
+        method = "weight" if on_top else ("pressed" if pushes else "surface")
+        return f"{method} on {st.support}"
+
+    def _press_wrench(self, robot: str, obj: str) -> Load:
+        terms = []
+        for o, contact, force in self.robots[robot].pressing:
+            if o == obj:
+                point = self.robots[robot].press_points[(o, contact)]
+                w = mech.point_force_wrench_ca(point, ca.vertcat(0, 0, -force))
+                terms.append((f"press by {robot} {contact}", 1.0, w,
+                              {"kind": "press", "robot": robot, "contact": contact,
+                               "force": force, "point": point}))
+        return Load(terms)
+
+    def contact_frame(self, robot: str, contact: str) -> Pose:
+        rc = next(r for r in self.problem.robots if r.name == robot).contacts[contact]
+        return self.frame_of(robot, rc.frame, rc.offset)
+
+    def _support_mu(self, support: str) -> float:
+        for s in self.problem.surfaces:
+            if s.name == support:
+                return s.mu
+        for v in self.problem.vises:
+            if v.name == support:
+                return v.jaw.mu
+        return 0.5  # object on object: a generic dry contact
+
+    def operation(self, name: str, acted: str, extra: dict[str, Any] | None = None
+                  ) -> tuple[ForcefulOperation, Pose, np.ndarray]:
+        """Start a forceful operation from the task's ``name`` wrench on ``acted``."""
+        spec = self.problem.task.operations[name]
+        if spec.object != acted:
+            raise CompileError(f"action {self.k} ({self.action}): the task's {name} acts on "
+                               f"{spec.object}, not {acted}")
+        R_o, p_o = self.pose(acted)
+        frame = (R_o, R_o @ ca.DM(spec.point) + p_o)
+        op = ForcefulOperation(self.k, str(self.action), name, list(spec.wrench), frame,
+                               None, None, dict(extra or {}))
+        self.operations.append(op)
+        return op, frame, np.array(spec.wrench, dtype=float)
+
+    # --- transcription ------------------------------------------------------------------
+
+    def transcribe(self, margin_weight: float) -> tuple[dict, dict]:
+        x = ca.vertcat(*self._x)
+        g = ca.vertcat(*[grp.expr for grp in self.groups]) if self.groups else ca.SX(0, 1)
+        f = self.cost + margin_weight * sum(self.margin_terms, ca.SX(0))
+        nlp = {"x": x, "f": f, "g": g}
+        bounds = {
+            "lbx": np.concatenate(self._lbx) if self._lbx else np.zeros(0),
+            "ubx": np.concatenate(self._ubx) if self._ubx else np.zeros(0),
+            "x0": np.concatenate(self._x0) if self._x0 else np.zeros(0),
+            "lbg": np.concatenate([grp.lb for grp in self.groups]) if self.groups else [],
+            "ubg": np.concatenate([grp.ub for grp in self.groups]) if self.groups else [],
+        }
+        return nlp, bounds
+
+    @property
+    def x(self) -> Any:
+        return ca.vertcat(*self._x)
+
+
+# --- solving ------------------------------------------------------------------------------
+
+
+@dataclass
+class Violation:
+    label: str
+    keyframe: int
+    action: str
+    value: float
+    limit: float
+    kind: str
+
+    def __str__(self) -> str:
+        return (f"{self.label} at keyframe {self.keyframe} ({self.action}): value "
+                f"{self.value:.3g} > {self.limit:.3g}")
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one skeleton solve: the compiled program, the optimum or the violations."""
+
+    success: bool
+    compiler: Compiler
+    x: np.ndarray | None
+    violations: list[Violation]
+    seconds: float
+    iterations: int
+    attempts: int
+    n_variables: int
+    n_constraints: int
+    status: str
+
+    def evaluate(self, expr: Any) -> Any:
+        """Numeric value of a compiled expression at the solution."""
+        f = ca.Function("ev", [self.compiler.x], [ca.SX(expr) if not isinstance(expr, ca.SX)
+                                                  else expr])
+        return np.array(f(self.x)).squeeze()
+
+
+Builder = Callable[[Compiler, Action], None]
+
+
+def compile_skeleton(scene: Scene, skeleton: Skeleton,
+                     builder_of: Callable[[str], Builder]) -> Compiler:
+    """Run every action's builder in order; raises :class:`CompileError` on a broken
+    symbolic precondition."""
+    c = Compiler(scene, skeleton)
+    for action in skeleton.actions:
+        c.begin(action)
+        builder_of(action.name)(c, action)
+        c.end()
+    return c
+
+
+def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveResult:
+    """Solve the compiled NLP.
+
+    First a sequential warm start: keyframe by keyframe, only that keyframe's variables are
+    free and only its constraints active (the same Ipopt instance, staged through bounds),
+    so every keyframe starts kinematically consistent. Then the joint program, from that
+    point and from seeded perturbations of it. If no attempt is feasible, an elastic
+    program (every group relaxed by a weighted slack) names the groups that must give.
+    """
+    options = options or SolveOptions()
+    start = time.perf_counter()
+    nlp, bounds = c.transcribe(options.margin_weight)
+    solver = _ipopt(nlp, options)
+    warm = _ipopt(nlp, options, max_iter=options.warm_iter)
+    report = ca.Function("report", [nlp["x"]], [ca.vertcat(*[g.value for g in c.groups])
+                                               if c.groups else ca.SX(0, 1)])
+    lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]
+    x_guess = np.clip(bounds["x0"], lbx, ubx)
+    iterations, attempts = 0, 0
+    rng = np.random.default_rng(options.seed)
+    block_k = np.concatenate([np.full(b.shape[0], k) for b, k in zip(c._x, c._xk, strict=True)])
+    group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
+               if c.groups else np.zeros(0))
+    for k in range(1, c.k + 1):
+        free = block_k == k
+        if not free.any():
+            continue
+        active = group_k == k
+        for retry in range(WARM_RETRIES):
+            x0 = x_guess.copy()
+            if retry:
+                span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
+                kick = rng.normal(0.0, 0.2, x0.shape) * np.minimum(span, 2.0)
+                x0 = np.where(free, np.clip(x0 + kick, lbx, ubx), x0)
+            sol = warm(x0=x0, lbx=np.where(free, lbx, x_guess), ubx=np.where(free, ubx, x_guess),
+                       lbg=np.where(active, lbg, -np.inf), ubg=np.where(active, ubg, np.inf))
+            stats = warm.stats()
+            iterations += int(stats.get("iter_count", 0))
+            if options.verbose:
+                print(f"warm start keyframe {k} try {retry}: {stats.get('iter_count')} "
+                      f"iterations, {stats.get('return_status')}")
+            x_try = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+            if retry == 0 or stats.get("success", False):
+                x_best = x_try
+            if stats.get("success", False):
+                break
+        x_guess = x_best
+    best_x, best_viol, status = None, None, "not run"
+    for attempt in range(max(1, options.seeds)):
+        attempts += 1
+        x0 = x_guess.copy()
+        if attempt > 0:
+            span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
+            x0 = np.clip(x0 + rng.normal(0.0, 0.15, x0.shape) * np.minimum(span, 2.0), lbx, ubx)
+        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        stats = solver.stats()
+        iterations += int(stats.get("iter_count", 0))
+        status = str(stats.get("return_status", ""))
+        x = np.array(sol["x"]).reshape(-1)
+        viol = _violations(c, report(x))
+        if options.verbose:
+            print(f"attempt {attempt}: {stats.get('iter_count')} iterations, {status}, "
+                  f"{len(viol)} groups violated")
+        if best_viol is None or _badness(viol) < _badness(best_viol):
+            best_x, best_viol = x, viol
+        if not viol:
+            break
+    if best_viol:
+        best_viol = _elastic_diagnosis(c, nlp, bounds, x_guess, options, report) or best_viol
+    ng = int(nlp["g"].shape[0])
+    return SolveResult(success=not best_viol, compiler=c, x=best_x, violations=best_viol or [],
+                       seconds=time.perf_counter() - start, iterations=iterations,
+                       attempts=attempts, n_variables=int(nlp["x"].shape[0]),
+                       n_constraints=ng, status=status)
+
+
+def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any:
+    ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
+             "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
+             "sb": "yes", "hessian_approximation": options.hessian}
+    return ca.nlpsol("lgp", "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
+                                           "error_on_fail": False})
+
+
+#: Tries of each keyframe's warm-start solve (from perturbed starts) before moving on.
+WARM_RETRIES = 3
+#: Slack weights of the elastic diagnosis: give way on physics before geometry.
+ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0, "kinematics": 1000.0}
+
+
+def _elastic_diagnosis(c: Compiler, nlp: dict, bounds: dict, x0: np.ndarray,
+                       options: SolveOptions, report: Any) -> list[Violation]:
+    """Relax every group by a weighted slack; the groups whose slack stays positive are the
+    reason the skeleton is infeasible (reported with their values at that point)."""
+    slacks, g_rows, lb_rows, ub_rows, weights = [], [], [], [], []
+    hard = [g for g in c.groups if g.kind == "kinematics"]
+    soft = [g for g in c.groups if g.kind != "kinematics"]
+    for grp in hard:
+        for j in range(grp.expr.shape[0]):
+            g_rows.append(grp.expr[j])
+            lb_rows.append(grp.lb[j])
+            ub_rows.append(grp.ub[j])
+    for i, grp in enumerate(soft):
+        s = ca.SX.sym(f"s{i}")
+        slacks.append(s)
+        weights.append(ELASTIC_WEIGHT[grp.kind])
+        for j in range(grp.expr.shape[0]):
+            lo, hi = grp.lb[j], grp.ub[j]
+            if np.isfinite(hi):
+                g_rows.append(grp.expr[j] - s)
+                lb_rows.append(-np.inf)
+                ub_rows.append(hi)
+            if np.isfinite(lo):
+                g_rows.append(grp.expr[j] + s)
+                lb_rows.append(lo)
+                ub_rows.append(np.inf)
+    if not slacks:
+        return []
+    svec = ca.vertcat(*slacks)
+    f = ca.dot(ca.DM(weights), svec) + 1e-4 * nlp["f"]
+    elastic = {"x": ca.vertcat(nlp["x"], svec), "f": f, "g": ca.vertcat(*g_rows)}
+    solver = _ipopt(elastic, options)
+    n = len(slacks)
+    sol = solver(x0=np.concatenate([x0, np.ones(n)]),
+                 lbx=np.concatenate([bounds["lbx"], np.zeros(n)]),
+                 ubx=np.concatenate([bounds["ubx"], np.full(n, np.inf)]),
+                 lbg=np.array(lb_rows), ubg=np.array(ub_rows))
+    xs = np.array(sol["x"]).reshape(-1)
+    s_opt = xs[-n:]
+    values = np.array(report(xs[:-n])).reshape(-1)
+    out = []
+    slack_of = {id(g): v for g, v in zip(soft, s_opt, strict=True)}
+    for grp, v in zip(c.groups, values, strict=True):
+        tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
+        if v > grp.limit + tol and (slack_of.get(id(grp), 0.0) > 1e-5
+                                    or grp.kind == "kinematics"):
+            out.append(Violation(grp.label, grp.keyframe, grp.action, float(v), grp.limit,
+                                 grp.kind))
+    out.sort(key=lambda vi: -(vi.value - vi.limit))
+    return out
+
+
+#: Tolerances when judging a constraint group at a returned point.
+TOLERANCE = {"geometry": 1e-5, "kinematics": 1e-5, "stability": 1e-5, "limits": 1e-6}
+
+
+def _violations(c: Compiler, values: Any) -> list[Violation]:
+    values = np.array(values).reshape(-1)
+    out = []
+    for grp, v in zip(c.groups, values, strict=True):
+        tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
+        if not np.isfinite(v) or v > grp.limit + tol:
+            out.append(Violation(grp.label, grp.keyframe, grp.action, float(v), grp.limit,
+                                 grp.kind))
+    out.sort(key=lambda vi: -(vi.value - vi.limit))
+    return out
+
+
+def _badness(viol: list[Violation]) -> float:
+    return sum(min(v.value - v.limit, 1e6) if np.isfinite(v.value) else 1e6 for v in viol)

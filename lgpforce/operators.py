@@ -1,0 +1,533 @@
+"""Operators: the constraint builder of every symbolic action, registered by name.
+
+A builder receives the :class:`~lgpforce.nlp.Compiler` and the action; it checks the
+action's symbolic preconditions against the compiler's geometric state (raising
+:class:`~lgpforce.nlp.CompileError`), declares the keyframe's variables, its kinematic and
+geometric constraints and the joints of every forceful kinematic chain, and applies the
+action's effects. Pieces are shared across domains the way the reference paper's
+"modeling effort" section describes: a grasp, a push contact, a wrench exerted through a
+tool, and fixturing of the acted-on object by whatever the scene provides.
+
+Register your own with :func:`register_operator`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from lgpforce import mechanics as mech
+from lgpforce.nlp import CompileError, Compiler, ForcefulOperation, Held, Load, Resting
+from lgpforce.scene import Cylinder, footprint_discs, height
+from lgpforce.skeleton import Action, Signature
+from lgpforce.spatial import rot_z
+
+ALL_DOMAINS = ("bottle", "nut", "cutting")
+MAX_EXTRA_FORCE = 300.0  # N: upper bound of an extra downward push (the chain binds first)
+MAX_LATERAL_FORCE = 100.0  # N: lateral force a bolt may take while its nut is twisted
+
+Builder = Callable[[Compiler, Action], None]
+
+
+@dataclass(frozen=True)
+class Operator:
+    """A symbolic action with its signature and constraint builder."""
+
+    name: str
+    signature: Signature
+    builder: Builder
+    domains: frozenset[str]
+    doc: str = ""
+
+
+_REGISTRY: dict[str, dict[str, Operator]] = {d: {} for d in ALL_DOMAINS}
+
+
+def register_operator(name: str, params: Iterable[str], builder: Builder,
+                      domains: Iterable[str] = ALL_DOMAINS, optional: Iterable[str] = (),
+                      doc: str = "", replace: bool = False) -> Operator:
+    """Register an operator ``name(params...)`` built by ``builder`` in ``domains``."""
+    op = Operator(name, Signature(tuple(params), tuple(optional)), builder,
+                  frozenset(domains), doc or (builder.__doc__ or "").strip().split("\n")[0])
+    for d in op.domains:
+        if d not in _REGISTRY:
+            _REGISTRY[d] = {}
+        if name in _REGISTRY[d] and not replace:
+            raise ValueError(f"operator {name!r} already registered for domain {d}")
+        _REGISTRY[d][name] = op
+    return op
+
+
+def operators(domain: str) -> dict[str, Operator]:
+    """Every operator available in ``domain``."""
+    return dict(_REGISTRY.get(domain, {}))
+
+
+def operator(domain: str, name: str) -> Operator | None:
+    return _REGISTRY.get(domain, {}).get(name)
+
+
+# --- shared helpers -------------------------------------------------------------------------
+
+
+def _fail(c: Compiler, message: str) -> CompileError:
+    return CompileError(f"action {c.k} ({c.action}): {message}")
+
+
+def _need_kind(c: Compiler, name: str, *kinds: str) -> None:
+    kind = c.scene.object(name).kind
+    if kind not in kinds:
+        raise _fail(c, f"{name} is a {kind}, expected a {' or '.join(kinds)}")
+
+
+def _hand_empty(c: Compiler, robot: str) -> None:
+    rs = c.robots[robot]
+    if rs.holding is not None:
+        raise _fail(c, f"{robot} is holding {rs.holding}")
+    if rs.pressing:
+        raise _fail(c, f"{robot} is pressing {rs.pressing[0][0]}")
+
+
+def _holding(c: Compiler, robot: str, obj: str) -> Held:
+    st = c.state[obj]
+    if not isinstance(st, Held) or st.robot != robot:
+        raise _fail(c, f"{robot} is not holding {obj}")
+    return st
+
+
+def _family(c: Compiler, obj: str, given: str | None) -> str:
+    allowed = c.scene.object(obj).grasps
+    if given is not None:
+        return given
+    if len(allowed) == 1:
+        return allowed[0]
+    if not allowed:
+        raise _fail(c, f"{obj} has no grasps")
+    raise _fail(c, f"{obj} can be grasped {' or '.join(allowed)}: name one as the last "
+                   "argument")
+
+
+def _axis_down(c: Compiler, R: ca.SX, label: str, sign: float = -1.0) -> None:
+    """Frame z axis along ``sign`` * world z (yaw free)."""
+    c.equal(f"{label} axis vertical", ca.vertcat(R[0, 2], R[1, 2]))
+    c.add(f"{label} axis sign", sign * R[2, 2], 0.9, np.inf, "kinematics")
+
+
+#: Contact frame with y pointing down (into an object pressed from above), x = world x.
+PRESS_FRAME = ca.DM([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def _exerted(c: Compiler, op: ForcefulOperation, frame: tuple, wrench: np.ndarray,
+             extra_down: ca.SX | None = None, lateral: ca.SX | None = None) -> Load:
+    """World wrench exerted on the acted object: task wrench + optional extra push/lateral."""
+    local = ca.DM(wrench)
+    if extra_down is not None:
+        local = local + ca.vertcat(0, 0, -extra_down, 0, 0, 0)
+        op.decision["extra_down_force"] = extra_down
+    if lateral is not None:
+        local = local + ca.vertcat(lateral[0], lateral[1], 0, 0, 0, 0)
+        op.decision["lateral_force"] = lateral
+    op.exerted_local = local
+    op.exerted = mech.transform_wrench_ca(frame[0], frame[1], local)
+    return c.exerted_load(op)
+
+
+def _top_point(c: Compiler, obj: str) -> ca.SX:
+    R, p = c.pose(obj)
+    return R @ ca.DM([0.0, 0.0, height(c.scene.object(obj))]) + p
+
+
+# --- kinematic operators --------------------------------------------------------------------
+
+
+def pick(c: Compiler, a: Action) -> None:
+    """Grasp an object resting somewhere; it then follows the hand rigidly."""
+    robot, obj = a.args[0], a.args[1]
+    _hand_empty(c, robot)
+    o = c.scene.object(obj)
+    st = c.state[obj]
+    if not o.movable:
+        raise _fail(c, f"{obj} is not movable")
+    if not isinstance(st, Resting):
+        raise _fail(c, f"{obj} is not resting anywhere ({type(st).__name__.lower()})")
+    if obj in c.vise_closed.values():
+        raise _fail(c, f"{obj} is clamped in a closed vise")
+    family = _family(c, obj, a.args[2] if len(a.args) > 2 else None)
+    c.move(robot)
+    fam, params = c.new_grasp(robot, obj, family)
+    c.hand_clear_of(robot, set(c.assembly(obj)), f"{robot} picking {obj}")
+    c.state[obj] = Held(robot, fam, params)
+    c.robots[robot].holding = obj
+
+
+def _support_frame(c: Compiler, obj: str, support: str) -> tuple:
+    """Placement frame on ``support`` and bounds of (x, y, yaw) in it."""
+    o = c.scene.object(obj)
+    centres, rad = footprint_discs(o)
+    reach = float(np.max(np.abs(centres))) + rad if len(centres) else rad
+    for s in c.problem.surfaces:
+        if s.name == support:
+            hx, hy = s.size[0] / 2 - reach, s.size[1] / 2 - reach
+            if hx < 0 or hy < 0:
+                raise _fail(c, f"{obj} does not fit on {support}")
+            R = ca.DM(rot_z(s.yaw))
+            return R, ca.DM(s.centre), (-hx, -hy, -np.pi), (hx, hy, np.pi)
+    for v in c.problem.vises:
+        if v.name == support:
+            if c.vise_closed[v.name] is not None:
+                raise _fail(c, f"vise {v.name} is closed")
+            width = 2 * o.shape.radius if isinstance(o.shape, Cylinder) else o.shape.size[1]
+            if width > v.max_opening:
+                raise _fail(c, f"{obj} is {width * 100:.1f} cm wide; vise {v.name} opens "
+                               f"{v.max_opening * 100:.1f} cm")
+            floor = ca.DM([v.centre[0], v.centre[1], v.centre[2] - v.jaw_height / 2])
+            yaw = np.pi if isinstance(o.shape, Cylinder) else 0.0
+            return ca.DM(rot_z(v.yaw)), floor, (0.0, 0.0, -yaw), (0.0, 0.0, yaw)
+    if support == obj:
+        raise _fail(c, f"{obj} cannot be placed on itself")
+    base = c.scene.object(support)
+    if not isinstance(c.state[support], Resting):
+        raise _fail(c, f"{support} is not resting anywhere, nothing can be placed on it")
+    R, p = c.pose(support)
+    top = R @ ca.DM([0.0, 0.0, height(base)]) + p
+    if isinstance(base.shape, Cylinder):
+        hx = hy = base.shape.radius / np.sqrt(2)
+    else:
+        hx, hy = base.shape.size[0] / 2, base.shape.size[1] / 2
+    return R, top, (-hx, -hy, -np.pi), (hx, hy, np.pi)
+
+
+def place(c: Compiler, a: Action) -> None:
+    """Put a held object down upright on a surface, into a vise or on another object."""
+    robot, obj, support = a.args
+    st = _holding(c, robot, obj)
+    R_s, p_s, lo, hi = _support_frame(c, obj, support)
+    rng = np.random.default_rng(c.k * 7919 + len(obj))
+    init = [rng.uniform(lo[i], hi[i]) * 0.5 if hi[i] > lo[i] else lo[i] for i in range(2)]
+    # start from the yaw that turns the hand the least
+    R_grasp = c.guess(st.grasp.pose(st.params)[0])
+    R_sup, at = np.array(R_s), np.array(p_s).reshape(3)
+    yaws = np.linspace(lo[2], hi[2], 16) if hi[2] > lo[2] else np.array([lo[2]])
+    init.append(min(yaws, key=lambda y: c.hand_turn(robot, R_sup @ rot_z(y) @ R_grasp, at)))
+    xyyaw = c.var(f"place_{obj}", 3, lo, hi, init)
+    R_o = R_s @ rot_z(xyyaw[2])
+    p_o = R_s @ ca.vertcat(xyyaw[0], xyyaw[1], 0) + p_s
+    c.move(robot)
+    R_g, p_g = st.grasp.pose(st.params)
+    c.reach(robot, (R_o @ R_g, R_o @ p_g + p_o), f"{robot} placing {obj} on {support}")
+    ignore = set(c.assembly(obj)) | {support}
+    c.apart(obj, (R_o, p_o), ignore, f"{obj} placed on {support}")
+    c.hand_clear_of(robot, ignore, f"{robot} placing {obj}")
+    c.state[obj] = Resting(support, (R_o, p_o))
+    c.robots[robot].holding = None
+
+
+def close_vise(c: Compiler, a: Action) -> None:
+    """Clamp the object resting in the vise between its jaws."""
+    vise, obj = a.args
+    st = c.state[obj]
+    if not isinstance(st, Resting) or st.support != vise:
+        raise _fail(c, f"{obj} is not in vise {vise}")
+    if c.vise_closed[vise] is not None:
+        raise _fail(c, f"vise {vise} is already closed")
+    v = next(x for x in c.problem.vises if x.name == vise)
+    floor = v.centre[2] - v.jaw_height / 2
+    if height(c.scene.object(obj)) < v.jaw_height / 2:
+        raise _fail(c, f"{obj} is too low for the jaws of {vise}")
+    del floor
+    c.vise_closed[vise] = obj
+
+
+def open_vise(c: Compiler, a: Action) -> None:
+    """Release the object clamped in the vise (it stays resting there)."""
+    vise, obj = a.args
+    if c.vise_closed[vise] != obj:
+        raise _fail(c, f"vise {vise} is not clamping {obj}")
+    c.vise_closed[vise] = None
+
+
+# --- making and breaking contact with a downward force ----------------------------------------
+
+
+def _press(c: Compiler, a: Action, robot: str, point_frame: tuple, label: str, obj: str,
+           contact: str) -> None:
+    R, p = point_frame
+    _axis_down(c, R, label)
+    st = c.state[obj]
+    if not isinstance(st, Resting):
+        raise _fail(c, f"{obj} is not resting on anything to be pressed against")
+    o = c.scene.object(obj)
+    centres, rad = footprint_discs(o)
+    span = float(np.max(np.abs(centres[:, 0]))) if len(centres) else 0.0
+    xy = c.var(f"press_at_{obj}", 2, [-span, -0.005], [span, 0.005], 0.0)
+    R_o, p_o = c.pose(obj)
+    target = R_o @ ca.vertcat(xy[0], xy[1], height(o)) + p_o
+    c.equal(f"{label} on top of {obj}", p - target)
+    force = c.var(f"press_force_{obj}", 1, 1.0, MAX_EXTRA_FORCE, 20.0)
+    c.robots[robot].pressing.append((obj, contact, force))
+    c.robots[robot].press_points[(obj, contact)] = p
+    press = c._press_wrench(robot, obj)
+    if contact in c.state:  # a tool: the hand also holds the tool up
+        press = press - c.gravity([contact])
+    c.robot_joints(None, robot, press, f"{robot} pressing {obj}:")
+
+
+def pushin_rcontact(c: Compiler, a: Action) -> None:
+    """Press a robot contact (fingertips, palm) down on an object with a chosen force."""
+    robot, contact, obj = a.args
+    _hand_empty(c, robot)
+    rc = next(r for r in c.problem.robots if r.name == robot).contacts.get(contact)
+    if rc is None:
+        raise _fail(c, f"{robot} has no {contact} contact in this problem")
+    c.move(robot)
+    frame = c.contact_frame(robot, contact)
+    _press(c, a, robot, frame, f"{robot} {contact}", obj, contact)
+    c.hand_clear_of(robot, set(c.assembly(obj)), f"{robot} pressing {obj}")
+
+
+def pushin_tool(c: Compiler, a: Action) -> None:
+    """Press a held tool's tip down on an object with a chosen force."""
+    robot, tool, obj = a.args
+    _holding(c, robot, tool)
+    t = c.scene.object(tool)
+    if t.tip is None:
+        raise _fail(c, f"{tool} has no tip to press with")
+    c.move(robot)
+    R_t, p_t = c.pose(tool)
+    tip = R_t @ ca.DM(t.tip.point) + p_t
+    _press(c, a, robot, (R_t @ ca.DM(np.diag([1.0, -1.0, -1.0])), tip), f"{tool} tip", obj,
+           tool)
+
+
+def _pushout(c: Compiler, robot: str, obj: str, contact: str) -> None:
+    rs = c.robots[robot]
+    match = [x for x in rs.pressing if x[0] == obj and x[1] == contact]
+    if not match:
+        raise _fail(c, f"{robot} is not pressing {obj} with {contact}")
+    rs.pressing.remove(match[0])
+    c.move(robot)
+    c.hand_clear_of(robot, {obj} | ({contact} if contact in c.state else set()),
+                    f"{robot} leaving {obj}")
+
+
+def pushout_rcontact(c: Compiler, a: Action) -> None:
+    """Lift a robot contact off an object."""
+    robot, contact, obj = a.args
+    _pushout(c, robot, obj, contact)
+
+
+def pushout_tool(c: Compiler, a: Action) -> None:
+    """Lift a held tool's tip off an object."""
+    robot, tool, obj = a.args
+    _pushout(c, robot, obj, tool)
+
+
+# --- bottle domain -----------------------------------------------------------------------------
+
+
+def _cap_and_bottle(c: Compiler, cap: str, bottle: str) -> None:
+    _need_kind(c, cap, "cap")
+    _need_kind(c, bottle, "bottle")
+    if c.scene.root(cap) != c.scene.root(bottle) or cap in c.twisted:
+        raise _fail(c, f"{cap} is not a closed cap on {bottle}")
+
+
+def grasp_twist(c: Compiler, a: Action) -> None:
+    """Grasp the cap and push-twist it (extra downward push allowed)."""
+    robot, cap, bottle = a.args[:3]
+    _hand_empty(c, robot)
+    _cap_and_bottle(c, cap, bottle)
+    family = _family(c, cap, a.args[3] if len(a.args) > 3 else None)
+    c.move(robot)
+    c.new_grasp(robot, cap, family)
+    op, frame, w = c.operation("push_twist", cap)
+    extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 5.0)
+    exerted = _exerted(c, op, frame, w, extra_down=extra)
+    c.grasp_joint(op, robot, exerted, cap)
+    c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
+    op.decision["fixturing"] = c.fixture(op, cap)
+    c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
+    c.twisted.add(cap)
+
+
+def contact_twist(c: Compiler, a: Action) -> None:
+    """Push-twist the cap through a robot contact (palm or fingertips) pressing on it."""
+    robot, contact, cap, bottle = a.args
+    _hand_empty(c, robot)
+    _cap_and_bottle(c, cap, bottle)
+    rc = next(r for r in c.problem.robots if r.name == robot).contacts.get(contact)
+    if rc is None:
+        raise _fail(c, f"{robot} has no {contact} contact in this problem")
+    c.move(robot)
+    R_c, p_c = c.contact_frame(robot, contact)
+    op, frame, w = c.operation("push_twist", cap)
+    _axis_down(c, R_c, f"{robot} {contact}")
+    c.equal(f"{robot} {contact} on {cap}", p_c - frame[1])
+    extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
+    exerted = _exerted(c, op, frame, w, extra_down=extra)
+    c.circular_joint(op, f"{robot} {contact}-{cap}", mech.JointKind.ROBOT_CONTACT,
+                     (PRESS_FRAME, frame[1]), exerted, rc.mu, rc.radius)
+    c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
+    op.decision["fixturing"] = c.fixture(op, cap)
+    c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
+    c.twisted.add(cap)
+
+
+def tool_twist_bottle(c: Compiler, a: Action) -> None:
+    """Push-twist the cap through the tip of a held pusher tool."""
+    robot, tool, cap, bottle = a.args
+    _need_kind(c, tool, "pusher")
+    _holding(c, robot, tool)
+    _cap_and_bottle(c, cap, bottle)
+    t = c.scene.object(tool)
+    c.move(robot)
+    R_t, p_t = c.pose(tool)
+    tip = R_t @ ca.DM(t.tip.point) + p_t
+    op, frame, w = c.operation("push_twist", cap)
+    _axis_down(c, R_t, f"{tool}", sign=1.0)
+    c.equal(f"{tool} tip on {cap}", tip - frame[1])
+    extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
+    exerted = _exerted(c, op, frame, w, extra_down=extra)
+    c.circular_joint(op, f"{tool}-{cap}", mech.JointKind.ROBOT_CONTACT,
+                     (PRESS_FRAME, frame[1]), exerted, t.tip.mu, t.tip.radius)
+    through_hand = exerted - c.gravity([tool])
+    c.grasp_joint(op, robot, through_hand, tool)
+    c.robot_joints(op, robot, through_hand, f"{robot} push-twisting {cap}:")
+    op.decision["fixturing"] = c.fixture(op, cap)
+    c.hand_clear_of(robot, {tool, *c.assembly(c.scene.root(cap))}, f"{robot} twisting {cap}")
+    c.twisted.add(cap)
+
+
+def remove_cap(c: Compiler, a: Action) -> None:
+    """Grasp the twisted cap and lift it off the bottle."""
+    robot, cap, bottle = a.args[:3]
+    _hand_empty(c, robot)
+    _need_kind(c, cap, "cap")
+    if cap not in c.twisted:
+        raise _fail(c, f"{cap} has not been push-twisted yet")
+    family = _family(c, cap, a.args[3] if len(a.args) > 3 else None)
+    c.move(robot)
+    fam, params = c.new_grasp(robot, cap, family)
+    c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} uncapping")
+    c.state[cap] = Held(robot, fam, params)
+    c.robots[robot].holding = cap
+
+
+# --- nut domain --------------------------------------------------------------------------------
+
+
+def _nut_and_bolt(c: Compiler, nut: str, bolt: str) -> None:
+    _need_kind(c, nut, "nut")
+    _need_kind(c, bolt, "bolt")
+    if c.scene.root(nut) != c.scene.root(bolt):
+        raise _fail(c, f"{nut} is not on {bolt}")
+
+
+def hand_twist(c: Compiler, a: Action) -> None:
+    """Grasp the nut and twist it (the bolt takes any lateral force)."""
+    robot, nut, bolt = a.args[:3]
+    _hand_empty(c, robot)
+    _nut_and_bolt(c, nut, bolt)
+    family = _family(c, nut, a.args[3] if len(a.args) > 3 else None)
+    c.move(robot)
+    c.new_grasp(robot, nut, family)
+    op, frame, w = c.operation("twist", nut)
+    lateral = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0)
+    exerted = _exerted(c, op, frame, w, lateral=lateral)
+    c.grasp_joint(op, robot, exerted, nut)
+    c.robot_joints(op, robot, exerted, f"{robot} twisting {nut}:")
+    op.decision["fixturing"] = c.fixture(op, nut)
+    c.hand_clear_of(robot, set(c.assembly(c.scene.root(nut))) - {c.scene.root(nut)},
+                    f"{robot} twisting {nut}")
+    c.twisted.add(nut)
+
+
+def tool_twist_nut(c: Compiler, a: Action) -> None:
+    """Twist the nut through a held spanner whose ring head sits on it."""
+    robot, tool, nut, bolt = a.args
+    _need_kind(c, tool, "spanner")
+    _holding(c, robot, tool)
+    _nut_and_bolt(c, nut, bolt)
+    t = c.scene.object(tool)
+    c.move(robot)
+    R_t, p_t = c.pose(tool)
+    tip = R_t @ ca.DM(t.tip.point) + p_t
+    R_n, p_n = c.pose(nut)
+    mid = R_n @ ca.DM([0.0, 0.0, height(c.scene.object(nut)) / 2]) + p_n
+    _axis_down(c, R_t, f"{tool}", sign=1.0)
+    c.equal(f"{tool} head on {nut}", tip - mid)
+    op, frame, w = c.operation("twist", nut)
+    lateral = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0)
+    exerted = _exerted(c, op, frame, w, lateral=lateral)
+    through_hand = exerted - c.gravity([tool])
+    c.grasp_joint(op, robot, through_hand, tool)
+    c.robot_joints(op, robot, through_hand, f"{robot} twisting {nut}:")
+    op.decision["fixturing"] = c.fixture(op, nut)
+    root = c.scene.root(nut)
+    c.apart(tool, (R_t, p_t), set(c.assembly(root)) | {root}, f"{tool} on {nut}")
+    c.hand_clear_of(robot, {tool, *c.assembly(root)} - {root}, f"{robot} twisting {nut}")
+    c.twisted.add(nut)
+
+
+# --- cutting domain ----------------------------------------------------------------------------
+
+
+def slice_cut(c: Compiler, a: Action) -> None:
+    """Press the held knife down into the vegetable, then slice along the blade."""
+    robot, knife, veg = a.args
+    _need_kind(c, knife, "knife")
+    _need_kind(c, veg, "vegetable")
+    _holding(c, robot, knife)
+    k = c.scene.object(knife)
+    v = c.scene.object(veg)
+    c.move(robot)
+    R_k, p_k = c.pose(knife)
+    blade = R_k @ ca.DM(k.tip.point) + p_k
+    R_v, p_v = c.pose(veg)
+    half = (v.shape.size[0] / 2 if not isinstance(v.shape, Cylinder) else v.shape.radius) - 0.02
+    s = c.var(f"cut_at_{veg}", 1, -half, half, 0.0)
+    cut = R_v @ ca.vertcat(s, 0, height(v)) + p_v
+    _axis_down(c, R_k, f"{knife}", sign=1.0)
+    c.equal(f"{knife} blade on {veg}", blade - cut)
+    c.equal(f"{knife} blade across {veg}", ca.dot(R_k[:, 0], R_v[:, 0]))
+    fixings = []
+    for name in ("press", "slice"):
+        op, _frame, w = c.operation(name, veg)
+        op.task_frame = (R_k, cut)
+        exerted = _exerted(c, op, op.task_frame, w)
+        through_hand = exerted - c.gravity([knife])
+        c.grasp_joint(op, robot, through_hand, knife)
+        c.robot_joints(op, robot, through_hand, f"{robot} {name}:")
+        fixings.append(c.fixture(op, veg))
+        op.decision["fixturing"] = fixings[-1]
+        op.decision["cut_position"] = s
+    c.hand_clear_of(robot, {knife}, f"{robot} cutting {veg}")
+    c.twisted.add(veg)
+
+
+# --- the registry ----------------------------------------------------------------------------
+
+register_operator("pick", ("robot", "object"), pick, optional=("grasp",))
+register_operator("place", ("robot", "object", "support"), place)
+register_operator("close_vise", ("vise", "object"), close_vise)
+register_operator("open_vise", ("vise", "object"), open_vise)
+register_operator("pushin_rcontact", ("robot", "contact", "object"), pushin_rcontact)
+register_operator("pushout_rcontact", ("robot", "contact", "object"), pushout_rcontact)
+register_operator("pushin_tool", ("robot", "object", "object"), pushin_tool)
+register_operator("pushout_tool", ("robot", "object", "object"), pushout_tool)
+register_operator("grasp_twist", ("robot", "object", "object"), grasp_twist, ("bottle",),
+                  optional=("grasp",))
+register_operator("contact_twist", ("robot", "contact", "object", "object"), contact_twist,
+                  ("bottle",))
+register_operator("tool_twist", ("robot", "object", "object", "object"), tool_twist_bottle,
+                  ("bottle",))
+register_operator("remove_cap", ("robot", "object", "object"), remove_cap, ("bottle",),
+                  optional=("grasp",))
+register_operator("hand_twist", ("robot", "object", "object"), hand_twist, ("nut",),
+                  optional=("grasp",))
+register_operator("tool_twist", ("robot", "object", "object", "object"), tool_twist_nut,
+                  ("nut",))
+register_operator("slice_cut", ("robot", "object", "object"), slice_cut, ("cutting",))
