@@ -193,6 +193,7 @@ class Compiler:
         self.twisted: set[str] = set()
         self.removed: set[str] = set()
         self.loaded_robots: set[str] = set()
+        self.carry_joints: list[tuple[int, ChainJoint]] = []
         self._init_state()
 
     # --- variables and constraints ------------------------------------------------------
@@ -566,8 +567,9 @@ class Compiler:
         """A held object must stay in the hand under its weight, and the arm hold it."""
         names = self.assembly(obj)
         support = -self.gravity(names)  # the hand holds the weight up
-        self.grasp_joint(None, robot, support, obj)
-        self.robot_joints(None, robot, support, f"{robot} carrying {obj}:")
+        self.carry_joints.append((self.k, self.grasp_joint(None, robot, support, obj)))
+        self.carry_joints.append((self.k, self.robot_joints(None, robot, support,
+                                                            f"{robot} carrying {obj}:")))
 
     def fixture(self, op: ForcefulOperation, acted: str) -> str:
         """Add the chain that keeps the root of ``acted`` still under the operation's exerted

@@ -41,13 +41,20 @@ objects:
     pose: {xyz: [0.5, -0.25, 0.05]}
     on: vise                             # already in the (open) vise
     grasps: [top]
+  - name: rack
+    kind: block
+    shape: {type: box, size: [0.05, 0.16, 0.12]}   # a stand under the blade; the handle overhangs
+    mass: 1.0
+    pose: {xyz: [0.55, 0.205, 0.0]}
+    on: table
+    movable: false
   - name: knife
     kind: knife
     shape: {type: box, size: [0.26, 0.02, 0.03]}   # x from the handle butt (-0.13) to the tip
     mass: 0.12
-    com: [-0.04, 0.0, 0.015]
-    pose: {xyz: [0.30, -0.05, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
-    on: table
+    com: [-0.02, 0.0, 0.015]             # a heavy steel blade keeps the centre of mass forward
+    pose: {xyz: [0.55, 0.15, 0.12], rpy: [0.0, 0.0, 1.5707963267948966]}  # handle towards -y
+    on: rack                             # raised 12 cm: room for the hand beside the handle
     grasps: [top]                        # the experiment restricts the knife to top grasps
     handle: {axis: x, start: -0.13, end: -0.03, width: 0.02}  # 10 cm handle from the butt
     tip: {point: [0.03, 0.0, 0.0], radius: 0.005, mu: 0.3}  # cut point: 6-16 cm from any grasp

@@ -1,0 +1,148 @@
+"""Solve one hand-written skeleton against a problem: compile, optimise, certify, verify.
+
+This is the Python entry point for users who write skeletons by hand::
+
+    from lgpforce import load_problem, solve_skeleton
+    problem = load_problem("problems/bottle_fixturing_two_arms.yaml")
+    result = solve_skeleton(problem, "pick right bottle; grasp_twist left cap bottle; "
+                                     "remove_cap left cap bottle")
+    result.solved, result.plan["forceful_operations"][0]["decision"]["fixturing"]
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from lgpforce import operators as ops
+from lgpforce.nlp import CompileError, Compiler, Held, SolveOptions, SolveResult
+from lgpforce.nlp import compile_skeleton as _compile
+from lgpforce.nlp import solve_compiled
+from lgpforce.plan import certificate
+from lgpforce.problem import Problem
+from lgpforce.scene import Scene
+from lgpforce.skeleton import Skeleton, SkeletonError, check_skeleton, load_skeleton
+from lgpforce.verify import VerifyReport, verify
+
+
+@dataclass
+class PlanResult:
+    """What a skeleton solve produced: the certificate, and why it failed if it did."""
+
+    solved: bool
+    plan: dict[str, Any]
+    reasons: list[str] = field(default_factory=list)
+    solve: SolveResult | None = None
+    verification: VerifyReport | None = None
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        """A few lines for the terminal."""
+        head = self.plan.get("skeleton_text", "")
+        if self.solved:
+            lines = [f"solved in {self.seconds:.2f} s: {head}"]
+            for op in self.plan["forceful_operations"]:
+                worst = max(op["chain"], key=lambda j: j["value"] / j["limit"])
+                lines.append(f"  {op['operation']} at keyframe {op['keyframe']}: fixturing "
+                             f"{op['decision'].get('fixturing', '-')}; tightest joint "
+                             f"{worst['name']} ({worst['value']:.2f} of {worst['limit']:g})")
+            return "\n".join(lines)
+        return "\n".join([f"infeasible ({self.seconds:.2f} s): {head}",
+                          *[f"  {r}" for r in self.reasons]])
+
+
+_SCENES: dict[str, Scene] = {}
+
+
+def scene_of(problem: Problem) -> Scene:
+    """The scene of a problem (cached by the problem's content)."""
+    key = problem.model_dump_json()
+    if key not in _SCENES:
+        if len(_SCENES) > 32:
+            _SCENES.clear()
+        _SCENES[key] = Scene.from_problem(problem)
+    return _SCENES[key]
+
+
+def as_skeleton(skeleton: Skeleton | str) -> Skeleton:
+    """A skeleton from a :class:`Skeleton`, its text, or a ``skeletons/*.txt`` path."""
+    return skeleton if isinstance(skeleton, Skeleton) else load_skeleton(skeleton)
+
+
+def check(problem: Problem, skeleton: Skeleton | str) -> Skeleton:
+    """Parse and check a skeleton against the problem's operators and scene."""
+    sk = as_skeleton(skeleton)
+    known = ops.operators(problem.domain)
+
+    def signature(name: str):
+        op = known.get(name)
+        return op.signature if op else None
+
+    check_skeleton(sk, problem, signature, list(known))
+    return sk
+
+
+def compile_skeleton(problem: Problem, skeleton: Skeleton | str) -> Compiler:
+    """Check and compile a skeleton (raises SkeletonError / CompileError)."""
+    sk = check(problem, skeleton)
+    return _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder)
+
+
+def goal_reached(c: Compiler) -> list[str]:
+    """The goal facts of the problem that the compiled skeleton does not achieve."""
+    missing = []
+    for fact in c.problem.task.goal:
+        words = fact.split()
+        pred, args = words[0], words[1:]
+        if pred == "Uncapped":
+            ok = isinstance(c.state[args[0]], Held)
+        else:  # Twisted / Sliced
+            ok = args[0] in c.twisted
+        if not ok:
+            missing.append(fact)
+    return missing
+
+
+def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
+                   options: SolveOptions | None = None, require_goal: bool = True,
+                   check_collisions: bool = True) -> PlanResult:
+    """Solve exactly this skeleton; the plan is 'solved' only if it also passes verify.
+
+    Raises :class:`SkeletonError` for a skeleton that does not fit the problem (unknown
+    action, wrong arguments); a skeleton whose symbolic preconditions break or whose NLP is
+    infeasible gives an unsolved result with the reasons.
+    """
+    start = time.perf_counter()
+    sk = check(problem, skeleton)
+    try:
+        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder)
+    except CompileError as exc:
+        plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
+                "problem": {"name": problem.name, "file": problem.source},
+                "violations": [str(exc)]}
+        return PlanResult(False, plan, [str(exc)], seconds=time.perf_counter() - start)
+    missing = goal_reached(c) if require_goal else []
+    if missing:
+        reason = f"the skeleton does not reach the goal: {', '.join(missing)}"
+        plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
+                "problem": {"name": problem.name, "file": problem.source},
+                "violations": [reason]}
+        return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start)
+    result = solve_compiled(c, options)
+    plan = certificate(result)
+    if not result.success:
+        return PlanResult(False, plan, [str(v) for v in result.violations[:8]], result,
+                          seconds=time.perf_counter() - start)
+    report = verify(plan, problem, collisions=check_collisions)
+    if not report.ok:
+        plan["status"] = "infeasible"
+        plan["violations"] = [f"verification: {f}" for f in report.failures]
+        return PlanResult(False, plan, plan["violations"][:8], result, report,
+                          seconds=time.perf_counter() - start)
+    plan["timing"]["total_seconds"] = time.perf_counter() - start
+    plan["verification"] = {"checks": report.checks, "passed": True}
+    return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start)
+
+
+__all__ = ["PlanResult", "SkeletonError", "check", "compile_skeleton", "solve_skeleton"]
