@@ -82,6 +82,59 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from lgpforce.nlp import SolveOptions
+    from lgpforce.plan import save
+    from lgpforce.planner import solve_skeleton
+    from lgpforce.skeleton import SkeletonError
+
+    try:
+        problem = load_problem(args.file)
+    except ProblemError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.skeleton is None:
+        print("error: give the strategy with --skeleton TEXT or --skeleton FILE "
+              "(skeleton search is not part of this release)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        result = solve_skeleton(problem, args.skeleton, SolveOptions(seed=args.seed))
+    except SkeletonError as exc:
+        print(f"error: --skeleton: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.out:
+        save(result.plan, args.out)
+    if args.json:
+        import json
+
+        print(json.dumps({"status": result.plan["status"], "seconds": result.seconds,
+                          "skeleton": result.plan.get("skeleton_text"),
+                          "reasons": result.reasons, "out": args.out}))
+    elif not args.quiet:
+        print(result.summary())
+        if args.out:
+            print(f"plan written to {args.out}")
+    return EXIT_OK if result.solved else EXIT_NO_PLAN
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from lgpforce.plan import load
+    from lgpforce.verify import verify
+
+    try:
+        plan = load(args.plan)
+        problem = load_problem(args.problem or plan["problem"]["file"])
+    except ProblemError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    report = verify(plan, problem)
+    print(report)
+    return EXIT_OK if report.ok else EXIT_NO_PLAN
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -97,6 +150,22 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("files", nargs="+", metavar="FILE", help="problem file(s), YAML")
     check.add_argument("-q", "--quiet", action="store_true", help="print only 'ok' per file")
     check.set_defaults(func=_cmd_check)
+
+    solve = sub.add_parser("solve", help="solve a problem with a given skeleton, write the plan")
+    solve.add_argument("file", metavar="FILE", help="problem file, YAML")
+    solve.add_argument("--skeleton", metavar="TEXT|FILE",
+                       help="the strategy: 'pick left bottle; place left bottle vise; ...' or "
+                            "a skeletons/*.txt file")
+    solve.add_argument("--out", metavar="PLAN.json", help="write the plan certificate here")
+    solve.add_argument("--seed", type=int, default=0, help="seed of the initial guesses")
+    solve.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")
+    solve.add_argument("--json", action="store_true", help="print one JSON line")
+    solve.set_defaults(func=_cmd_solve)
+
+    ver = sub.add_parser("verify", help="re-check a plan certificate with plain Pinocchio + coal")
+    ver.add_argument("plan", metavar="PLAN.json")
+    ver.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    ver.set_defaults(func=_cmd_verify)
     return parser
 
 

@@ -33,6 +33,10 @@ Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 MARGIN_WEIGHT = 1e-2
 #: Keyframe objects must stay this far apart (m) beyond their footprint discs.
 CLEARANCE = 0.005
+#: Links whose fitted spheres join the hand spheres in keyframe collision avoidance.
+ARM_SPHERE_LINKS = ("panda_link5", "panda_link6", "panda_link7")
+#: Distance from the Panda hand frame to its grasp frame (panda_hand_tcp), m.
+TCP_OFFSET = 0.1034
 #: A load-dependent normal force must stay above this (N) so ratios stay finite.
 MIN_NORMAL = 0.2
 
@@ -164,7 +168,6 @@ class SolveOptions:
     verbose: bool = False
     margin_weight: float = MARGIN_WEIGHT
     hessian: str = "exact"  # or "limited-memory": cheaper to build, more iterations
-    warm_iter: int = 150
 
 
 class Compiler:
@@ -377,8 +380,25 @@ class Compiler:
 
     # --- geometry helpers ---------------------------------------------------------------
 
+    def ik_guess(self, robot: str, target: Pose, frame: str = GRASP_FRAME,
+                 offset: Any = None, axis_only: bool = False) -> None:
+        """Start this keyframe's configuration from numeric IK towards ``target`` (evaluated
+        at the current guess), so Ipopt begins kinematically consistent."""
+        from lgpforce.ik import solve_ik
+        from lgpforce.spatial import homogeneous
+
+        info = self.scene.robots[robot]
+        rs = self.robots[robot]
+        T = homogeneous(np.array(self.guess(target[0])), np.array(self.guess(target[1])))
+        q, err = solve_ik(info.kin.model, info.base, frame, T, rs.q_guess, offset,
+                          axis_only=axis_only, seed=self.k)
+        if not isinstance(rs.q, np.ndarray):
+            self.set_guess(rs.q, q)
+        rs.q_guess = q
+
     def reach(self, robot: str, target: Pose, label: str) -> None:
         """The robot's grasp frame must coincide with ``target`` (position + orientation)."""
+        self.ik_guess(robot, target)
         R, p = self.tcp(robot)
         R_t, p_t = target
         self.equal(f"{label} position", p - p_t)
@@ -391,49 +411,142 @@ class Compiler:
             fam = grasp_family(self.scene.object(obj), family, info.max_opening)
         except ValueError as exc:
             raise CompileError(f"action {self.k} ({self.action}): {exc}") from None
-        init = fam.initial()
         R_o, p_o = self.pose(obj)
-        if fam.names[0] == "yaw":
-            R_obj = self.guess(R_o)
-            yaws = np.linspace(-np.pi, np.pi, 16, endpoint=False)
-            init[0] = min(yaws, key=lambda y: self.hand_turn(
-                robot, R_obj @ fam.pose(np.array([y, init[1]]))[0], self.guess(p_o)))
+        init = self._grasp_guess(robot, obj, fam, self.guess(R_o), self.guess(p_o).reshape(3))
         params = self.var(f"grasp_{obj}", len(fam.names), fam.lower, fam.upper, init)
         R_g, p_g = fam.pose(params)
         self.reach(robot, (R_o @ R_g, R_o @ p_g + p_o), f"{robot} hand at {family} grasp on {obj}")
         return fam, params
 
+    def _grasp_guess(self, robot: str, obj: str, fam: GraspFamily, R_obj: np.ndarray,
+                     p_obj: np.ndarray) -> np.ndarray:
+        """Initial grasp parameters: among a grid, the one whose hand (at the grasp) clears
+        the other objects and vises best, then the most natural hand orientation."""
+        axes = []
+        for name, lo, hi in zip(fam.names, fam.lower, fam.upper, strict=True):
+            if name == "yaw":
+                axes.append(np.linspace(-np.pi, np.pi, 16, endpoint=False))
+            else:
+                axes.append(np.linspace(lo, hi, 5) if hi > lo else np.array([lo]))
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+        ignore = set(self.assembly(self.scene.root(obj))) | set(self.assembly(obj))
+        best, best_score = fam.initial(), -np.inf
+        for params in grid:
+            R_g, p_g = fam.pose(params)
+            R_t, p_t = R_obj @ R_g, R_obj @ p_g + p_obj
+            gap = self._hand_gap_numeric(robot, R_t, p_t, ignore)
+            score = 5.0 * min(gap, 0.02) - self.hand_turn(robot, R_t, p_t)
+            if score > best_score:
+                best, best_score = params, score
+        return np.asarray(best, float)
+
+    def _hand_gap_numeric(self, robot: str, R_t: np.ndarray, p_t: np.ndarray,
+                          ignore: set[str]) -> float:
+        """Smallest clearance of the hand spheres, with the grasp frame at (R_t, p_t), to the
+        table, the vises and every object not in ``ignore`` (at their guessed poses)."""
+        worst = np.inf
+        table_top = min(s.centre[2] for s in self.problem.surfaces)
+        solids = []
+        for o in self.state:
+            if o in ignore:
+                continue
+            R_o, p_o = (np.array(self.guess(e)) for e in self.pose(o))
+            info = self.scene.object(o)
+            half = None if info.shape.type == "cylinder" else (info.shape.size[0] / 2,
+                                                              info.shape.size[1] / 2)
+            solids.append((R_o, p_o.reshape(3), height(info), half,
+                           info.shape.radius if half is None else 0.0))
+        for _part, T, size in self.vise_segments(ignore):
+            solids.append((T[:3, :3], T[:3, 3] - T[:3, :3] @ [0, 0, size[2] / 2], size[2],
+                           (size[0] / 2, size[1] / 2), 0.0))
+        for x, y, z, r in self.hand_spheres(robot):
+            c = R_t @ np.array([x, y, z - TCP_OFFSET]) + p_t
+            worst = min(worst, c[2] - table_top - r)
+            for R_o, p_o, h, half, rad in solids:
+                local = R_o.T @ (c - p_o)
+                radial = None if half is not None else float(np.hypot(local[0], local[1])) - rad
+                worst = min(worst, float(_solid_gap(ca.DM(local), r, h, half, radial)))
+        return worst
+
+    def robot_spheres(self, robot: str) -> list[tuple[Any, float]]:
+        """World spheres (centre expression, radius) covering the distal arm and the hand
+        at the robot's current configuration: the hand spheres below and spheres fitted to
+        the collision meshes of links 5-7 (:mod:`lgpforce.spheres`)."""
+        from lgpforce.spheres import fit_link_spheres
+
+        kin = self.scene.robots[robot].kin
+        q = self._q_sx(robot)
+        R, p = kin.frame_pose(q, "panda_hand")
+        out = [(R @ ca.DM([x, y, z]) + p, r) for x, y, z, r in self.hand_spheres(robot)]
+        for link in fit_link_spheres(links=ARM_SPHERE_LINKS):
+            R_l, p_l = kin.frame_pose(q, link.frame)
+            for centre, radius in zip(link.centres, link.radii, strict=True):
+                if radius > 0.015:
+                    out.append((R_l @ ca.DM(centre) + p_l, float(radius)))
+        return out
+
+    def hand_spheres(self, robot: str) -> list[tuple[float, float, float, float]]:
+        """Spheres (x, y, z, r) in the hand frame covering the Panda hand and fingers."""
+        opening = self.scene.robots[robot].finger_opening
+        return [(0.0, 0.0, 0.03, 0.05), (0.0, 0.06, 0.03, 0.04), (0.0, -0.06, 0.03, 0.04),
+                *[(0.0, s * (opening + 0.01), 0.085, 0.012) for s in (1, -1)]]
+
     def hand_clear_of(self, robot: str, ignore: set[str], label: str) -> None:
         """The hand (spheres) stays off every object not in ``ignore`` and above surfaces."""
-        kin = self.scene.robots[robot].kin
-        R, p = kin.frame_pose(self._q_sx(robot), "panda_hand")
-        centres = [(0.0, 0.0, 0.03, 0.05), (0.0, 0.06, 0.03, 0.04), (0.0, -0.06, 0.03, 0.04)]
-        opening = self.scene.robots[robot].finger_opening
-        centres += [(0.0, s * (opening + 0.01), 0.085, 0.012) for s in (1, -1)]
         table_top = min(s.centre[2] for s in self.problem.surfaces)
-        for i, (x, y, z, r) in enumerate(centres):
-            c = R @ ca.DM([x, y, z]) + p
+        vise_parts = self.vise_segments(ignore)
+        mine = self.robot_spheres(robot)
+        for other in self.robots:
+            if other == robot:
+                continue
+            theirs = self.robot_spheres(other)
+            for i, (c1, r1) in enumerate(mine):
+                for j, (c2, r2) in enumerate(theirs):
+                    self.add(f"{label}: clear of {other} ({i},{j})",
+                             ca.sumsqr(c1 - c2) - (r1 + r2) ** 2, 0.0, np.inf, "geometry")
+        for i, (c, r) in enumerate(mine):
             self.add(f"{label}: hand above the table ({i})", c[2] - table_top, r, np.inf,
                      "geometry")
             for obj in self.state:
                 if obj in ignore or obj in self.removed:
                     continue
                 self._sphere_off_object(c, r, obj, f"{label}: hand clear of {obj} ({i})")
+            for part, T, size in vise_parts:
+                local = ca.DM(T[:3, :3]).T @ (c - ca.DM(T[:3, 3])) + ca.DM([0, 0, size[2] / 2])
+                gap = _solid_gap(local, r, size[2], (size[0] / 2, size[1] / 2), None)
+                self.add(f"{label}: hand clear of {part} ({i})", gap, 0.0, np.inf, "geometry")
+
+    def vise_segments(self, ignore: set[str]) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Boxes (label, centre pose 4x4, size) of every vise's jaws at their current opening
+        (closed on an object, or fully open) — the same geometry the coal check uses."""
+        from lgpforce.collision import vise_boxes
+
+        out = []
+        for v in self.problem.vises:
+            if v.name in ignore:
+                continue
+            held = self.vise_closed[v.name]
+            opening = v.max_opening
+            if held is not None:
+                shape = self.scene.object(held).shape
+                opening = 2 * shape.radius if shape.type == "cylinder" else shape.size[1]
+            for part, size, T in vise_boxes(self.problem, v, opening):
+                out.append((f"{v.name} {part}", T, size))
+        return out
 
     def _sphere_off_object(self, c: Any, r: float, obj: str, label: str) -> None:
+        obj_info = self.scene.object(obj)
         R_o, p_o = self.pose(obj)
-        centres, rad = footprint_discs(self.scene.object(obj))
-        h = height(self.scene.object(obj))
-        for j, (dx, dy) in enumerate(centres):
-            base = R_o @ ca.DM([dx, dy, 0.0]) + p_o
-            top = R_o @ ca.DM([dx, dy, h]) + p_o
-            # distance from the sphere centre to the object's axis segment
-            d = top - base
-            t = ca.fmin(1, ca.fmax(0, ca.dot(c - base, d) / ca.dot(d, d)))
-            closest = base + t * d
-            gap = ca.sumsqr(c - closest) - (r + rad) ** 2
-            self.add(f"{label}{'' if len(centres) == 1 else f'.{j}'}", gap, 0.0, np.inf,
-                     "geometry")
+        local = R_o.T @ (c - p_o)
+        shape = obj_info.shape
+        if shape.type == "cylinder":
+            half = None
+            radial = ca.sqrt(local[0] ** 2 + local[1] ** 2 + 1e-12) - shape.radius
+        else:
+            half = (shape.size[0] / 2, shape.size[1] / 2)
+            radial = None
+        gap = _solid_gap(local, r, height(obj_info), half, radial)
+        self.add(label, gap, 0.0, np.inf, "geometry")
 
     def apart(self, obj: str, pose: Pose, ignore: set[str], label: str) -> None:
         """Footprint discs of ``obj`` at ``pose`` stay off every other object they overlap
@@ -670,6 +783,21 @@ class Compiler:
         return ca.vertcat(*self._x)
 
 
+def _solid_gap(local: Any, r: float, h: float, half: tuple[float, float] | None,
+               radial: Any) -> Any:
+    """Separation of a sphere (centre ``local`` in a solid's bottom-centre frame, radius r)
+    from an upright box (``half`` extents) or cylinder (``radial`` = distance from the axis
+    minus the radius): the largest face-plane gap, ``>= 0`` implies apart (conservative at
+    edges and corners, exact on faces)."""
+    above = local[2] - h - r
+    below = -local[2] - r
+    if half is not None:
+        side = ca.fmax(ca.fabs(local[0]) - half[0], ca.fabs(local[1]) - half[1]) - r
+    else:
+        side = radial - r
+    return ca.fmax(side, ca.fmax(above, below))
+
+
 # --- solving ------------------------------------------------------------------------------
 
 
@@ -737,7 +865,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveRes
     start = time.perf_counter()
     nlp, bounds = c.transcribe(options.margin_weight)
     solver = _ipopt(nlp, options)
-    warm = _ipopt(nlp, options, max_iter=options.warm_iter)
+    warm = solver  # one instance: building the derivatives dominates small solves
     report = ca.Function("report", [nlp["x"]], [ca.vertcat(*[g.value for g in c.groups])
                                                if c.groups else ca.SX(0, 1)])
     lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]

@@ -135,6 +135,19 @@ def _exerted(c: Compiler, op: ForcefulOperation, frame: tuple, wrench: np.ndarra
     return c.exerted_load(op)
 
 
+def _tool_guess(c: Compiler, robot: str, tool: str, tip_target: ca.SX,
+                yaw: float | None = None) -> None:
+    """IK start for a keyframe where a held, upright tool puts its tip on ``tip_target``."""
+    st = c.state[tool]
+    t = c.scene.object(tool)
+    R_now = np.array(c.guess(c.pose(tool)[0]))
+    heading = float(np.arctan2(R_now[1, 0], R_now[0, 0])) if yaw is None else yaw
+    R_tool = rot_z(heading)
+    p_tool = np.array(c.guess(tip_target)).reshape(3) - R_tool @ np.array(t.tip.point)
+    R_g, p_g = st.grasp.pose(c.guess(st.params).reshape(-1))
+    c.ik_guess(robot, (ca.DM(R_tool @ R_g), ca.DM(R_tool @ p_g + p_tool)))
+
+
 def _top_point(c: Compiler, obj: str) -> ca.SX:
     R, p = c.pose(obj)
     return R @ ca.DM([0.0, 0.0, height(c.scene.object(obj))]) + p
@@ -200,13 +213,34 @@ def _support_frame(c: Compiler, obj: str, support: str) -> tuple:
     return R, top, (-hx, -hy, -np.pi), (hx, hy, np.pi)
 
 
+def _free_spot(c: Compiler, obj: str, R_s: ca.DM, p_s: ca.DM, lo: tuple, hi: tuple,
+               robot: str) -> list[float]:
+    """A placement guess (x, y in the support frame): the candidate farthest from every other
+    object, within comfortable reach (0.35-0.7 m) of the robot's base."""
+    if hi[0] <= lo[0] and hi[1] <= lo[1]:
+        return [lo[0], lo[1]]
+    R, p = np.array(R_s), np.array(p_s).reshape(3)
+    base = c.scene.robots[robot].base[:3, 3]
+    others = [np.array(c.guess(c.pose(o)[1])).reshape(3) for o in c.state if o != obj]
+    rng = np.random.default_rng(c.k * 7919 + len(obj))
+    best, best_score = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])], -np.inf
+    for _ in range(200):
+        xy = rng.uniform(lo[:2], hi[:2])
+        world = R @ np.array([xy[0], xy[1], 0.0]) + p
+        reach = np.linalg.norm(world[:2] - base[:2])
+        clearance = min((np.linalg.norm(world[:2] - o[:2]) for o in others), default=1.0)
+        score = min(clearance, 0.25) - 2.0 * max(0.0, reach - 0.7) - 2.0 * max(0.0, 0.35 - reach)
+        if score > best_score:
+            best, best_score = [float(xy[0]), float(xy[1])], score
+    return best
+
+
 def place(c: Compiler, a: Action) -> None:
     """Put a held object down upright on a surface, into a vise or on another object."""
     robot, obj, support = a.args
     st = _holding(c, robot, obj)
     R_s, p_s, lo, hi = _support_frame(c, obj, support)
-    rng = np.random.default_rng(c.k * 7919 + len(obj))
-    init = [rng.uniform(lo[i], hi[i]) * 0.5 if hi[i] > lo[i] else lo[i] for i in range(2)]
+    init = _free_spot(c, obj, R_s, p_s, lo, hi, robot)
     # start from the yaw that turns the hand the least
     R_grasp = c.guess(st.grasp.pose(st.params)[0])
     R_sup, at = np.array(R_s), np.array(p_s).reshape(3)
@@ -364,6 +398,8 @@ def contact_twist(c: Compiler, a: Action) -> None:
     c.move(robot)
     R_c, p_c = c.contact_frame(robot, contact)
     op, frame, w = c.operation("push_twist", cap)
+    c.ik_guess(robot, (PRESS_FRAME @ ca.DM([[1, 0, 0], [0, 0, 1], [0, -1, 0]]), frame[1]),
+               frame=rc.frame, offset=np.array(rc.offset), axis_only=True)
     _axis_down(c, R_c, f"{robot} {contact}")
     c.equal(f"{robot} {contact} on {cap}", p_c - frame[1])
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
@@ -387,6 +423,7 @@ def tool_twist_bottle(c: Compiler, a: Action) -> None:
     R_t, p_t = c.pose(tool)
     tip = R_t @ ca.DM(t.tip.point) + p_t
     op, frame, w = c.operation("push_twist", cap)
+    _tool_guess(c, robot, tool, frame[1])
     _axis_down(c, R_t, f"{tool}", sign=1.0)
     c.equal(f"{tool} tip on {cap}", tip - frame[1])
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
@@ -457,6 +494,7 @@ def tool_twist_nut(c: Compiler, a: Action) -> None:
     tip = R_t @ ca.DM(t.tip.point) + p_t
     R_n, p_n = c.pose(nut)
     mid = R_n @ ca.DM([0.0, 0.0, height(c.scene.object(nut)) / 2]) + p_n
+    _tool_guess(c, robot, tool, mid)
     _axis_down(c, R_t, f"{tool}", sign=1.0)
     c.equal(f"{tool} head on {nut}", tip - mid)
     op, frame, w = c.operation("twist", nut)
@@ -490,6 +528,13 @@ def slice_cut(c: Compiler, a: Action) -> None:
     half = (v.shape.size[0] / 2 if not isinstance(v.shape, Cylinder) else v.shape.radius) - 0.02
     s = c.var(f"cut_at_{veg}", 1, -half, half, 0.0)
     cut = R_v @ ca.vertcat(s, 0, height(v)) + p_v
+    R_veg = np.array(c.guess(R_v))
+    veg_yaw = float(np.arctan2(R_veg[1, 0], R_veg[0, 0]))
+    candidates = [veg_yaw + np.pi / 2, veg_yaw - np.pi / 2]
+    R_now = np.array(c.guess(R_k))
+    now = float(np.arctan2(R_now[1, 0], R_now[0, 0]))
+    yaw = min(candidates, key=lambda y: abs(np.angle(np.exp(1j * (y - now)))))
+    _tool_guess(c, robot, knife, cut, yaw=yaw)
     _axis_down(c, R_k, f"{knife}", sign=1.0)
     c.equal(f"{knife} blade on {veg}", blade - cut)
     c.equal(f"{knife} blade across {veg}", ca.dot(R_k[:, 0], R_v[:, 0]))

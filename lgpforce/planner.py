@@ -16,9 +16,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lgpforce import operators as ops
-from lgpforce.nlp import CompileError, Compiler, Held, SolveOptions, SolveResult
+from lgpforce.nlp import CompileError, Compiler, Held, SolveOptions, SolveResult, solve_compiled
 from lgpforce.nlp import compile_skeleton as _compile
-from lgpforce.nlp import solve_compiled
 from lgpforce.plan import certificate
 from lgpforce.problem import Problem
 from lgpforce.scene import Scene

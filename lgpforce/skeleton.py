@@ -128,7 +128,7 @@ def check_skeleton(skeleton: Skeleton, problem: Problem,
         for arg, kind in zip(action.args, (*sig.required, *sig.optional), strict=False):
             if arg not in _names(problem, kind):
                 choices = ", ".join(sorted(_names(problem, kind))) or "none in this problem"
-                raise SkeletonError(f"{where}: {arg!r} is not a {kind} (expected one of "
+                raise SkeletonError(f"{where}: {arg!r} is not a known {kind} (expected one of "
                                     f"{choices})")
         if action.name in problem.task.forbid:
             raise SkeletonError(f"{where}: the problem forbids {action.name!r} (task.forbid)")

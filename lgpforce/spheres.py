@@ -3,35 +3,49 @@
 :func:`fit_link_spheres` covers the collision geometry of each moving link with a few spheres,
 expressed in the link's body frame (``"panda_link5"``, ``"panda_hand"``, ``"panda_leftfinger"``).
 Sphere-sphere distances ``|c_i - c_j| - r_i - r_j`` are smooth in the configuration, so the NLP
-can constrain them directly (CasADi), whereas mesh distances are not.
+can constrain them directly (CasADi), whereas mesh distances are not. Place the spheres with
+:func:`sphere_placements` (or ``data.oMf[frame] * centre`` symbolically).
 
 Construction (per link)
-    1. *Points.* Every collision geometry attached to the link is expressed in the link frame
-       (``frame.placement^-1 * geometry.placement``): mesh vertices for meshes
-       (``coal.BVHModel``), the 8 corners for ``coal.Box``, and the 8 corners of the local AABB
-       for any other coal shape (conservative).
-    2. *Hull.* The convex hull ``H`` of all these points (scipy/Qhull) contains every geometry
-       of the link (each is the convex hull of its points, or lies inside its AABB).
-    3. *Slabs.* ``H`` is cut along an axis ``u`` into ``per_link`` consecutive slabs
-       ``a_i <= u . x <= a_{i+1}``. Each piece ``H ∩ slab`` is a convex polytope whose vertices
-       are the hull vertices inside the slab and the crossings of hull edges with the two cut
-       planes; both are computed exactly.
-    4. *Spheres.* Each piece gets the minimal enclosing ball of its vertices (SLSQP), radius
-       ``max distance to the piece's vertices + margin``. A ball containing a polytope's
-       vertices contains the polytope, the pieces tile ``H``, so **the union of the spheres
-       contains H, hence every collision geometry of the link, with ``margin`` to spare at
-       the vertices** (this is a guarantee of the construction, not a sampled property).
-    5. *Tightness.* The axis (one of the three principal axes of ``H``'s vertices) and the
-       cut positions minimise the total sphere volume ``sum r_i^3``: a dynamic programme over
-       a grid of cut positions, then a Nelder-Mead refinement of the cuts.
+    1. *Points.* Every collision geometry attached to the link's frame is expressed in that
+       frame (``frame.placement^-1 * geometry.placement``, both relative to the parent joint):
+       the mesh vertices of a ``coal.BVHModel``, the 8 corners of a ``coal.Box`` (the Panda
+       finger pads) and the 8 corners of the local AABB for any other coal shape
+       (conservative). See :func:`link_points`.
+    2. *Hull.* The convex hull ``H`` of all these points (Qhull) contains every geometry of the
+       link. (The Panda collision meshes are convex, so ``H`` is exact for the arm links; for
+       the fingers it is the hull of the four pad boxes.)
+    3. *Partition.* ``H`` is tiled by ``per_link`` convex cells and each cell gets the minimal
+       enclosing ball of its vertices (SLSQP; the radius is then recomputed exactly as the
+       largest distance from the centre to the cell's vertices) plus ``margin``. A ball that
+       contains a convex cell's vertices contains the cell, so **the union of a link's spheres
+       contains H, hence the link's geometry, with at least ``margin`` to spare at the
+       vertices**; this holds by construction, whatever the optimisation below finds. Cell
+       vertices are computed exactly by clipping ``H`` with planes (hull vertices on the kept
+       side plus the crossings of hull edges with the plane).
+    4. *Tightness.* The cells minimise the total sphere volume ``sum (r_i + margin)^3``
+       locally: first ``per_link`` consecutive slabs across the principal axis of ``H`` (or a
+       secondary principal axis of similar extent), the cuts chosen by a dynamic programme over
+       a grid of levels and refined by golden-section coordinate descent; then Lloyd
+       iterations on the power diagram of the current spheres (cell ``i`` = the points whose
+       power ``|x - c_i|^2 - r_i^2`` is smallest for sphere ``i``; each step re-fits every
+       sphere to its cell, and the best cover seen is kept). Ratios ``sum of sphere volumes /
+       hull volume`` for the Panda with 3 spheres: 2.4-3.6 per arm link and 5.8 per finger
+       with the default 5 mm margin (1.99-2.75 and 2.7 without margin); the union of the
+       spheres sticks out of the hull by at most 33-56 mm on the arm links, 15 mm on the
+       fingers.
 
 Sphere count
-    Every link gets exactly ``per_link`` spheres (the slabs are never empty: each cut lies
-    strictly inside ``H``'s extent along ``u``); tiny links are not merged. A link whose hull
-    is degenerate (flat or a single point) is handled the same way (Qhull's joggle option).
+    Every link gets exactly ``per_link`` spheres: slabs are never empty, and a Lloyd step in
+    which a sphere would lose its whole cell is not taken. Tiny links are not merged, but the
+    optimiser may make a sphere small when it barely helps (the Panda ``link3``, ``link4`` and
+    ``link6`` each get one of 9-17 mm, margin included); a link whose points are all one point
+    gets ``per_link`` copies of one sphere.
 
-Results are cached per argument tuple (:func:`functools.lru_cache`); the returned arrays are
-read-only, and each call returns a fresh list.
+Results are cached per argument tuple (:func:`functools.lru_cache`): the first call for the
+Panda takes about 1.3 s (plus about 0.9 s to load the URDF and meshes if nothing loaded them
+yet), later calls are free. The returned arrays are read-only and each call
+returns a fresh list.
 """
 
 from __future__ import annotations
@@ -60,7 +74,20 @@ __all__ = [
 ]
 
 #: Interior cut positions tried per axis by the dynamic programme (before refinement).
-_GRID = 10
+_GRID = 8
+
+#: Golden-section steps per cut when refining the slab cuts.
+_GOLDEN_STEPS = 8
+
+#: Coordinate-descent sweeps over the cuts.
+_SWEEPS = 1
+
+#: A secondary principal axis is tried for the slabs when its extent is at least this
+#: fraction of the principal axis extent.
+_AXIS_EXTENT_RATIO = 0.75
+
+#: Maximum number of power-diagram Lloyd iterations refining the slab cover.
+_LLOYD_ITERATIONS = 20
 
 
 @dataclass(frozen=True)
@@ -137,33 +164,103 @@ def link_points(model: str | os.PathLike[str] = "panda",
     return {name: pts for name, pts, _ in _link_points(_key(model), float(finger_opening))}
 
 
-class _Hull:
-    """Convex hull of a point set: vertices, edges and volume."""
+class _Polytope:
+    """A convex polytope as its vertices and a superset of its edges.
 
-    def __init__(self, points: np.ndarray):
+    Every listed edge is a segment inside the polytope, and every true edge is a union of
+    listed edges, which is all :meth:`clip` and :meth:`slab` need to find the vertices of a
+    clipped polytope: the vertices on the kept side plus the crossings of edges with the plane
+    (the extra crossings of non-edges lie inside the polytope, so they change nothing).
+    """
+
+    def __init__(self, vertices: np.ndarray, edges: np.ndarray | None):
+        self.vertices = vertices
+        self.edges = edges
+
+    @classmethod
+    def hull(cls, points: np.ndarray) -> _Polytope:
+        """The convex hull of ``points``; flat, collinear and single-point sets included."""
+        points = np.asarray(points, dtype=float)
         try:
             hull = ConvexHull(points)
-        except QhullError:
-            hull = ConvexHull(points, qhull_options="QJ")
-        self.volume = float(hull.volume)
-        idx = np.unique(hull.simplices)
+        except (QhullError, ValueError):
+            return cls._degenerate_hull(points)
+        idx = hull.vertices
         remap = np.full(len(points), -1)
         remap[idx] = np.arange(len(idx))
-        self.vertices = np.asarray(points[idx], dtype=float)
-        s = remap[hull.simplices]
-        edges = np.vstack([s[:, [0, 1]], s[:, [1, 2]], s[:, [0, 2]]])
-        self.edges = np.unique(np.sort(edges, axis=1), axis=0)
+        s = np.sort(remap[hull.simplices], axis=1)
+        n = len(idx)
+        keys = np.unique(np.concatenate([s[:, 0] * n + s[:, 1], s[:, 1] * n + s[:, 2],
+                                         s[:, 0] * n + s[:, 2]]))
+        return cls(points[idx], np.column_stack([keys // n, keys % n]))
 
-    def piece(self, t: np.ndarray, a: float, b: float) -> np.ndarray:
-        """Vertices of the hull clipped to ``a <= u . x <= b`` (``t = vertices @ u``)."""
-        parts = [self.vertices[(t >= a) & (t <= b)]]
+    @classmethod
+    def _degenerate_hull(cls, points: np.ndarray) -> _Polytope:
+        centre = points.mean(axis=0)
+        _, sv, vt = np.linalg.svd(points - centre)
+        rank = int(np.sum(sv > 1e-9 * max(float(sv[0]), 1e-300))) if len(sv) else 0
+        if rank == 2:
+            try:
+                poly = ConvexHull((points - centre) @ vt[:2].T)
+            except (QhullError, ValueError):
+                rank = 1
+            else:
+                ring = poly.vertices  # counter-clockwise: consecutive vertices are edges
+                n = len(ring)
+                edges = np.column_stack([np.arange(n), (np.arange(n) + 1) % n])
+                return cls(points[ring], edges)
+        if rank >= 1:
+            t = (points - centre) @ vt[0]
+            return cls(points[[int(t.argmin()), int(t.argmax())]], np.array([[0, 1]]))
+        return cls(points[:1], np.zeros((0, 2), dtype=int))
+
+    def clip(self, a: np.ndarray, b: float, need_edges: bool = True) -> _Polytope | None:
+        """The part with ``a . x <= b`` (None if empty); without edges if not ``need_edges``."""
+        s = self.vertices @ a - b
+        keep = s <= 0.0
+        if not keep.any():
+            return None
+        if keep.all():
+            return self
         p, q = self.edges[:, 0], self.edges[:, 1]
-        for level in (a, b):
-            cross = (t[p] - level) * (t[q] - level) < 0.0
-            tp, tq = t[p[cross]], t[q[cross]]
-            w = ((level - tp) / (tq - tp))[:, None]
-            parts.append(self.vertices[p[cross]] * (1.0 - w) + self.vertices[q[cross]] * w)
+        cross = (s[p] < 0.0) != (s[q] < 0.0)
+        cross &= (s[p] != 0.0) & (s[q] != 0.0)
+        p, q = p[cross], q[cross]
+        w = (s[p] / (s[p] - s[q]))[:, None]
+        new = self.vertices[p] * (1.0 - w) + self.vertices[q] * w
+        points = np.vstack([self.vertices[keep], new])
+        return _Polytope.hull(points) if need_edges else _Polytope(points, None)
+
+
+    def slab(self, u: np.ndarray, lo: float | None, hi: float | None) -> np.ndarray:
+        """Vertices of the part with ``lo <= u . x <= hi`` (None: no bound; may be empty).
+
+        Both planes cut the original edges (they are parallel), so no intermediate hull.
+        """
+        t = self.vertices @ u
+        inside = np.ones(len(t), dtype=bool)
+        if lo is not None:
+            inside &= t >= lo
+        if hi is not None:
+            inside &= t <= hi
+        parts = [self.vertices[inside]]
+        p, q = self.edges[:, 0], self.edges[:, 1]
+        for level in (lo, hi):
+            if level is None:
+                continue
+            d = t - level
+            cross = ((d[p] < 0.0) != (d[q] < 0.0)) & (d[p] != 0.0) & (d[q] != 0.0)
+            a, b = p[cross], q[cross]
+            w = (d[a] / (d[a] - d[b]))[:, None]
+            parts.append(self.vertices[a] * (1.0 - w) + self.vertices[b] * w)
         return np.vstack(parts)
+
+
+def _hull_volume(points: np.ndarray) -> float:
+    try:
+        return float(ConvexHull(points).volume)
+    except (QhullError, ValueError):
+        return 0.0
 
 
 def _min_ball(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -192,74 +289,153 @@ def _min_ball(points: np.ndarray) -> tuple[np.ndarray, float]:
     return c0, r0
 
 
-def _fit_axis(hull: _Hull, u: np.ndarray, k: int, margin: float
-              ) -> tuple[float, list[tuple[np.ndarray, float]]]:
-    """Best ``k`` slabs along ``u``: (cost sum (r + margin)^3, [(centre, radius)])."""
+def _slab_ball(hull: _Polytope, u: np.ndarray, lo: float | None, hi: float | None
+               ) -> tuple[np.ndarray, float]:
+    """Minimal ball of the hull's part with ``lo <= u . x <= hi`` (None: no bound)."""
+    points = hull.slab(u, lo, hi)
+    if len(points) == 0:
+        return np.zeros(3), math.inf
+    return _min_ball(points)
+
+
+def _slabs(hull: _Polytope, u: np.ndarray, k: int, margin: float
+           ) -> tuple[float, list[float | None]]:
+    """Best ``k`` consecutive slabs along ``u`` with cuts on a grid: (cost, boundaries).
+
+    A dynamic programme over ``_GRID`` evenly spaced interior cut levels; the cost is
+    ``sum (r + margin)^3``, the boundaries are the k + 1 levels, None for the two extremes.
+    """
     t = hull.vertices @ u
     tmin, tmax = float(t.min()), float(t.max())
     span = tmax - tmin
-
-    def balls(cuts: Sequence[float]) -> list[tuple[np.ndarray, float]]:
-        levels = [tmin, *cuts, tmax]
-        return [_min_ball(hull.piece(t, levels[i], levels[i + 1])) for i in range(k)]
-
-    def cost(bs: list[tuple[np.ndarray, float]]) -> float:
-        return sum((r + margin) ** 3 for _, r in bs)
-
-    if k == 1 or span <= 1e-9:
-        bs = balls(np.linspace(tmin, tmax, k + 1)[1:-1])
-        return cost(bs), bs
-
-    # Dynamic programme over grid levels: best[j][m] = cheapest m slabs covering [tmin, g_j].
+    if span <= 1e-9 * max(float(np.ptp(hull.vertices, axis=0).max()), 1e-300):
+        return math.inf, []  # flat across u: no slabs
     grid = np.linspace(tmin, tmax, max(_GRID, k - 1) + 2)
     n = len(grid)
-    slab = {(i, j): (_min_ball(hull.piece(t, grid[i], grid[j]))[1] + margin) ** 3
-            for i in range(n) for j in range(i + 1, n)}
+
+    def level(i: int) -> float | None:  # the extreme levels are not clipped at all
+        return None if i in (0, n - 1) else float(grid[i])
+
+    cost = {(i, j): (_slab_ball(hull, u, level(i), level(j))[1] + margin) ** 3
+            for i in range(n - 1) for j in range(i + 1, n)}
     best = np.full((n, k + 1), np.inf)
     arg = np.zeros((n, k + 1), dtype=int)
     best[0, 0] = 0.0
     for m in range(1, k + 1):
         for j in range(1, n):
             for i in range(j):
-                v = best[i, m - 1] + slab[i, j]
+                v = best[i, m - 1] + cost[i, j]
                 if v < best[j, m]:
                     best[j, m], arg[j, m] = v, i
-    cuts_idx, j = [], n - 1
+    idx, j = [n - 1], n - 1
     for m in range(k, 0, -1):
-        j = arg[j, m]
-        cuts_idx.append(j)
-    cuts = grid[sorted(cuts_idx)[1:]]
+        j = int(arg[j, m])
+        idx.append(j)
+    return float(best[n - 1, k]), [level(i) for i in reversed(idx)]
 
-    # Refine the cuts continuously (kept ordered and strictly inside the extent).
-    def objective(x: np.ndarray) -> float:
-        c = np.sort(np.clip(x, 0.0, 1.0)) * span + tmin
-        return cost(balls(c))
 
-    res = minimize(objective, (cuts - tmin) / span, method="Nelder-Mead",
-                   options={"xatol": 1e-4, "fatol": 1e-12, "maxiter": 60 * (k - 1)})
-    x = res.x if res.fun < objective((cuts - tmin) / span) else (cuts - tmin) / span
-    bs = balls(np.sort(np.clip(x, 0.0, 1.0)) * span + tmin)
-    return cost(bs), bs
+def _refine_slabs(hull: _Polytope, u: np.ndarray, levels: list[float | None], margin: float
+                  ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Golden-section coordinate descent on each interior cut level, between its neighbours.
+
+    ``levels`` are the k + 1 slab boundaries (None for the two extremes); returns
+    (sum (r + margin)^3, centres, radii) of the refined slabs.
+    """
+    k = len(levels) - 1
+    levels = list(levels)
+    t = hull.vertices @ u
+    tmin, tmax = float(t.min()), float(t.max())
+    balls = [_slab_ball(hull, u, levels[i], levels[i + 1]) for i in range(k)]
+
+    def pair_cost(q: int, x: float) -> tuple[float, tuple[np.ndarray, float],
+                                             tuple[np.ndarray, float]]:
+        left = _slab_ball(hull, u, levels[q - 1], x)
+        right = _slab_ball(hull, u, x, levels[q + 1])
+        return (left[1] + margin) ** 3 + (right[1] + margin) ** 3, left, right
+
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    for _sweep in range(_SWEEPS):
+        for q in range(1, k):
+            lo = tmin if levels[q - 1] is None else levels[q - 1]
+            hi = tmax if levels[q + 1] is None else levels[q + 1]
+            a, b = lo + 1e-3 * (hi - lo), hi - 1e-3 * (hi - lo)
+            x1, x2 = b - golden * (b - a), a + golden * (b - a)
+            f1, f2 = pair_cost(q, x1)[0], pair_cost(q, x2)[0]
+            for _ in range(_GOLDEN_STEPS):
+                if f1 <= f2:
+                    b, x2, f2 = x2, x1, f1
+                    x1 = b - golden * (b - a)
+                    f1 = pair_cost(q, x1)[0]
+                else:
+                    a, x1, f1 = x1, x2, f2
+                    x2 = a + golden * (b - a)
+                    f2 = pair_cost(q, x2)[0]
+            x = x1 if f1 <= f2 else x2
+            trial, left, right = pair_cost(q, x)
+            current = (balls[q - 1][1] + margin) ** 3 + (balls[q][1] + margin) ** 3
+            if trial < current:
+                levels[q], balls[q - 1], balls[q] = x, left, right
+    total = float(sum((r + margin) ** 3 for _, r in balls))
+    return total, np.array([c for c, _ in balls]), np.array([r for _, r in balls])
+
+
+def _power_cells(hull: _Polytope, centres: np.ndarray, radii: np.ndarray
+                 ) -> list[np.ndarray | None]:
+    """Vertices of the hull's power-diagram cells of the given balls (None when empty)."""
+    k = len(centres)
+    cells: list[np.ndarray | None] = []
+    sq = (centres**2).sum(axis=1) - radii**2
+    for i in range(k):
+        cell: _Polytope | None = hull
+        others = [j for j in range(k) if j != i]
+        for n, j in enumerate(others):
+            # |x - c_i|^2 - r_i^2 <= |x - c_j|^2 - r_j^2  <=>  2 (c_j - c_i) . x <= sq_j - sq_i
+            cell = cell.clip(2.0 * (centres[j] - centres[i]), sq[j] - sq[i],
+                             need_edges=n < len(others) - 1)
+            if cell is None:
+                break
+        cells.append(None if cell is None else cell.vertices)
+    return cells
 
 
 def _fit_points(points: np.ndarray, k: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    hull = _Hull(points)
-    centred = hull.vertices - hull.vertices.mean(axis=0)
-    _, vecs = np.linalg.eigh(centred.T @ centred)
-    best: tuple[float, list[tuple[np.ndarray, float]]] | None = None
-    for axis in vecs.T[::-1]:  # principal axis first
-        fit = _fit_axis(hull, axis, k, margin)
-        if best is None or fit[0] < best[0] - 1e-15:
-            best = fit
-    assert best is not None
-    centres = np.array([c for c, _ in best[1]])
-    radii = np.array([r for _, r in best[1]]) + margin
-    # The radius is the exact max distance to the piece vertices (+ margin); re-check every
-    # original point against the union so that rounding can never leave one out.
-    d = np.linalg.norm(points[:, None, :] - centres[None], axis=2) - radii
-    worst = d.min(axis=1).max()
-    if worst > -margin:
-        radii = radii + max(worst + margin, 0.0) + 1e-12
+    """``k`` balls whose union contains the convex hull of ``points``: (centres, radii)."""
+    hull = _Polytope.hull(np.asarray(points, dtype=float))
+    verts = hull.vertices
+    if k == 1 or len(verts) < 2:
+        c, r = _min_ball(verts)
+        centres, radii = np.tile(c, (k, 1)), np.full(k, r + margin)
+    else:
+        centred = verts - verts.mean(axis=0)
+        _, axes = np.linalg.eigh(centred.T @ centred)
+        axes = axes.T[::-1]  # principal axis first
+        extent = np.ptp(verts @ axes.T, axis=0)
+        fits = [(_slabs(hull, u, k, margin), u) for u, e in zip(axes, extent, strict=True)
+                if e >= _AXIS_EXTENT_RATIO * extent[0]]
+        (_, levels), u = min(fits, key=lambda fit: fit[0][0])
+        cost, c, r = _refine_slabs(hull, u, levels, margin)
+        # Power-diagram Lloyd iterations: every step is a valid cover (the cells of the current
+        # balls tile the hull and each new ball is the minimal ball of its cell).
+        best = (cost, c, r)
+        prev = math.inf
+        for _ in range(_LLOYD_ITERATIONS):
+            cells = _power_cells(hull, c, r + margin)
+            if any(cell is None for cell in cells):
+                break  # a ball lost its cell: keep k balls, stop here
+            balls = [_min_ball(cell) for cell in cells if cell is not None]
+            c = np.array([b[0] for b in balls])
+            r = np.array([b[1] for b in balls])
+            cost = float(((r + margin) ** 3).sum())
+            if cost < best[0]:
+                best = (cost, c, r)
+            if abs(prev - cost) <= 1e-5 * cost:
+                break
+            prev = cost
+        centres, radii = best[1], best[2] + margin
+    # Safety net against rounding: every original point inside the union, with the margin.
+    gap = (np.linalg.norm(points[:, None, :] - centres[None], axis=2) - radii).min(axis=1).max()
+    if gap > -margin:
+        radii = radii + (gap + margin)
     return centres, radii
 
 
@@ -289,9 +465,9 @@ def fit_link_spheres(model: str | os.PathLike[str] = "panda", finger_opening: fl
     """Cover each link's collision geometry with ``per_link`` spheres (in its body frame).
 
     ``model`` and ``finger_opening`` are as in :func:`lgpforce.robots.load_arm_with_geometry`.
-    ``margin`` [m] (>= 0) is added to every radius. ``links`` are frame names; by default every
-    moving link that has collision geometry, in the collision model's order (for the Panda
-    ``panda_link1`` ... ``panda_link7``, ``panda_hand``, ``panda_leftfinger``,
+    ``margin`` [m] (>= 0) is added to every radius. ``links`` are frame names (or one name);
+    by default every moving link that has collision geometry, in the collision model's order
+    (for the Panda ``panda_link1`` ... ``panda_link7``, ``panda_hand``, ``panda_leftfinger``,
     ``panda_rightfinger``; the static ``panda_link0`` only on request). The union of a link's
     spheres contains the convex hull of its collision geometry (see the module docstring).
     """
@@ -314,7 +490,7 @@ def link_hull_volume(model: str | os.PathLike[str] = "panda", finger_opening: fl
     if link not in points:
         raise ValueError(f"link {link!r} has no collision geometry: expected one of "
                          f"{sorted(points)}")
-    return _Hull(np.asarray(points[link])).volume
+    return _hull_volume(np.asarray(points[link]))
 
 
 def sphere_placements(model: pin.Model, data: pin.Data, spheres: Sequence[LinkSpheres]

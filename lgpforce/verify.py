@@ -276,11 +276,17 @@ def _check_operation(report: VerifyReport, problem: Problem, robots: _Robots, op
     report.expect(_close_wrench(mech.transform_wrench(F[:3, :3], F[:3, 3], local),
                                 op["exerted_wrench_world"]),
                   f"{where}: exerted wrench in world does not match its task frame")
-    obj = problem.object(problem.task.operations[op["operation"]].object)
+    spec = problem.task.operations[op["operation"]]
+    obj = problem.object(spec.object)
     T = poses[obj.name]
-    p_local = inverse(T) @ np.append(F[:3, 3], 1.0)
-    on_top = abs(p_local[2] - shape_height(obj.shape)) <= POSITION_TOL
-    report.expect(on_top, f"{where}: the task frame is not on top of {obj.name}")
+    if problem.domain == "cutting":  # the cut point is chosen along the vegetable's top
+        p_local = inverse(T) @ np.append(F[:3, 3], 1.0)
+        report.expect(abs(p_local[2] - shape_height(obj.shape)) <= POSITION_TOL,
+                      f"{where}: the cut point is not on top of {obj.name}")
+    else:
+        expected = T @ homogeneous(np.eye(3), np.array(spec.point, float))
+        report.expect(_close_pose(F, expected),
+                      f"{where}: the task frame is not at {obj.name}'s operation point")
     for joint in op["chain"]:
         _check_joint(report, problem, robots, joint, op, q, poses, kf, where)
 

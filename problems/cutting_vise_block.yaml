@@ -39,7 +39,7 @@ objects:
     kind: block
     shape: {type: box, size: [0.05, 0.05, 0.05]}
     mass: 0.1
-    pose: {xyz: [0.5, -0.25, 0.05]}
+    pose: {xyz: [0.5, -0.25, 0.05], rpy: [0.0, 0.0, 1.5707963267948966]}  # faces the jaws
     on: vise
     grasps: [top]
   - name: cucumber

@@ -29,8 +29,7 @@ objects:
     mass: 1.5                            # kg: an aluminium profile; alone it resists ~4.4 N*m
     pose: {xyz: [0.55, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
     on: table
-    movable: false
-    grasps: [top]
+    grasps: [top]                        # a second arm may hold it still
   - name: bolt
     kind: bolt
     shape: {type: cylinder, radius: 0.008, height: 0.05}
@@ -40,7 +39,7 @@ objects:
     kind: nut
     shape: {type: cylinder, radius: 0.012, height: 0.013}   # M16 nut, 24 mm across flats
     mass: 0.03
-    attached: {to: bolt, pose: {xyz: [0.0, 0.0, 0.01]}}
+    attached: {to: bolt, pose: {xyz: [0.0, 0.0, 0.03]}}  # high on the bolt: fingers clear the beam
     grasps: [top]
   - name: weight
     kind: weight
@@ -49,12 +48,19 @@ objects:
     pose: {xyz: [0.35, 0.35, 0.0]}
     on: table
     grasps: [side]
+  - name: stand
+    kind: block
+    shape: {type: box, size: [0.16, 0.05, 0.05]}  # a tool stand: the spanner is too flat to
+    mass: 1.0                                     # pick off the table without the fingertips
+    pose: {xyz: [0.32, -0.30, 0.0]}               # touching it
+    on: table
+    movable: false
   - name: spanner
     kind: spanner
     shape: {type: box, size: [0.25, 0.03, 0.01]}
     mass: 0.3
-    pose: {xyz: [0.30, -0.30, 0.0]}
-    on: table
+    pose: {xyz: [0.30, -0.30, 0.05]}
+    on: stand
     grasps: [top, side]
     handle: {axis: x, start: -0.065, end: 0.125, width: 0.03}
     tip: {point: [-0.11, 0.0, 0.005], radius: 0.012, mu: 0.5}  # ring head; lever up to 0.23 m

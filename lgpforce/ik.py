@@ -1,0 +1,59 @@
+"""Numeric inverse kinematics with plain Pinocchio, for initial guesses of the keyframe NLP.
+
+Damped least squares with joint-limit clamping and seeded random restarts. Fast (about a
+millisecond per try) and only used to start Ipopt near a kinematically consistent point:
+the NLP imposes the real constraints.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+
+def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
+             q0: np.ndarray, offset: np.ndarray | None = None, axis_only: bool = False,
+             restarts: int = 8, iterations: int = 80, seed: int = 0,
+             tol: float = 1e-4) -> tuple[np.ndarray, float]:
+    """Configuration placing ``frame`` (+ ``offset`` in it) at ``target`` (4x4, world).
+
+    With ``axis_only`` only the position and the z axis are matched (yaw about z free).
+    Returns the best configuration found and its residual norm (metres/radians).
+    """
+    data = model.createData()
+    fid = model.getFrameId(frame)
+    base_inv = np.linalg.inv(base)
+    goal = base_inv @ target
+    offset = np.zeros(3) if offset is None else np.asarray(offset, float)
+    lower, upper = model.lowerPositionLimit, model.upperPositionLimit
+    rng = np.random.default_rng(seed)
+    best_q, best_err = np.clip(q0, lower, upper), np.inf
+    for attempt in range(restarts):
+        q = (np.clip(q0, lower, upper) if attempt == 0
+             else rng.uniform(lower, upper) * 0.8 + 0.2 * np.clip(q0, lower, upper))
+        err_norm = np.inf
+        for _ in range(iterations):
+            pin.framesForwardKinematics(model, data, q)
+            M = data.oMf[fid]
+            point = M.translation + M.rotation @ offset
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+            # the Jacobian of the offset point: v_point = v_frame + w x (R offset)
+            arm = M.rotation @ offset
+            Jp = J[:3] - pin.skew(arm) @ J[3:]
+            e_pos = goal[:3, 3] - point
+            if axis_only:
+                e_rot = np.cross(M.rotation[:, 2], goal[:3, 2])
+            else:
+                e_rot = M.rotation @ pin.log3(M.rotation.T @ goal[:3, :3])
+            e = np.concatenate([e_pos, e_rot])
+            err_norm = float(np.linalg.norm(e))
+            if err_norm < tol:
+                break
+            Jfull = np.vstack([Jp, J[3:]])
+            step = Jfull.T @ np.linalg.solve(Jfull @ Jfull.T + 1e-4 * np.eye(6), e)
+            q = np.clip(q + np.clip(step, -0.4, 0.4), lower, upper)
+        if err_norm < best_err:
+            best_q, best_err = q.copy(), err_norm
+        if best_err < tol:
+            break
+    return best_q, best_err

@@ -1,0 +1,153 @@
+"""One skeleton, one NLP: the paper's main strategies solve and verify; impossible ones fail
+for the physical reason; one physical number flips a verdict."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgpforce import SkeletonError, load_problem, solve_skeleton, verify
+from lgpforce.problem import Handle
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+SKELETONS = ROOT / "skeletons"
+
+
+def solve(problem_file: str, skeleton: str, **kw):
+    problem = load_problem(PROBLEMS / problem_file)
+    sk = str(SKELETONS / skeleton) if skeleton.endswith(".txt") else skeleton
+    return problem, solve_skeleton(problem, sk, **kw)
+
+
+def fixturing(result) -> list[str]:
+    return [op["decision"]["fixturing"] for op in result.plan["forceful_operations"]]
+
+
+@pytest.mark.parametrize(("problem_file", "skeleton", "fixture"), [
+    ("bottle_fixturing_one_arm.yaml", "bottle_vise.txt", "vise vise"),
+    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", "held by right"),
+    ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", "surface on red_mat"),
+    ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", "weight on table"),
+    ("cutting_vise_block.yaml", "cutting_vise_side.txt", "vise vise"),
+], ids=["bottle-vise", "bottle-second-arm", "bottle-red-mat-palm", "nut-spanner-weight",
+        "cutting-block-vise-side-grasp"])
+def test_main_strategies_solve_and_verify(problem_file: str, skeleton: str, fixture: str) -> None:
+    problem, result = solve(problem_file, skeleton)
+    assert result.solved, result.summary()
+    assert set(fixturing(result)) == {fixture}
+    # the certificate alone re-verifies, after a JSON round trip
+    plan = json.loads(json.dumps(result.plan))
+    report = verify(plan, problem)
+    assert report.ok, str(report)
+    assert report.checks > 20
+    for op in plan["forceful_operations"]:
+        assert all(joint["value"] <= joint["limit"] * (1 + 1e-5) + 1e-9 for joint in op["chain"])
+
+
+def test_second_arm_plan_loads_the_holding_arm() -> None:
+    _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
+    op = result.plan["forceful_operations"][0]
+    names = [j["name"] for j in op["chain"]]
+    assert names == ["left grasp on cap", "left joints", "right grasp on bottle", "right joints"]
+    # the right arm's grasp carries the push (10 N), the weights (2.06 N) and the twist
+    held = next(j for j in op["chain"] if j["name"] == "right grasp on bottle")
+    f = np.array(held["transmitted_wrench_world"][:3])
+    assert f[2] == pytest.approx(10.0 + 0.21 * 9.81 + op["decision"]["extra_down_force"],
+                                 rel=1e-6)
+
+
+def test_surface_fixturing_on_the_low_friction_table_is_infeasible() -> None:
+    _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_table.txt")
+    assert not result.solved
+    assert any("bottle-table limit surface" in r for r in result.reasons), result.reasons
+
+
+def test_raising_the_table_friction_makes_table_fixturing_feasible() -> None:
+    problem = load_problem(PROBLEMS / "bottle_fixturing_two_arms.yaml")
+    table = problem.surfaces[0].model_copy(update={"mu": 0.5})
+    raised = problem.model_copy(update={"surfaces": [table, *problem.surfaces[1:]]})
+    result = solve_skeleton(raised, str(SKELETONS / "bottle_table.txt"))
+    assert result.solved, result.summary()
+    assert fixturing(result) == ["surface on table"]
+    push = result.plan["forceful_operations"][0]["decision"]["extra_down_force"]
+    # mu N >= t_z / (0.6 R): N >= 0.4 / (0.6 * 0.03 * 0.5) = 44.4 N, of which 10 N is the task
+    # push and 2.06 N the weight of bottle and cap
+    assert push >= 44.4 - 10.0 - 0.21 * 9.81 - 1e-3
+
+
+def test_knife_top_grasp_far_from_the_blade_under_5N_is_infeasible() -> None:
+    problem = load_problem(PROBLEMS / "cutting_knife_top_hard.yaml")
+    knife = problem.object("knife")
+    far = knife.model_copy(update={"handle": Handle(axis="x", start=-0.13, end=-0.09,
+                                                    width=0.02)})
+    objects = [far if o.name == "knife" else o for o in problem.objects]
+    result = solve_skeleton(problem.model_copy(update={"objects": objects}),
+                            str(SKELETONS / "cutting_top.txt"))
+    assert not result.solved
+    assert any("left grasp on knife limit surface" in r for r in result.reasons), result.reasons
+
+
+def test_placing_into_the_occupied_vise_is_infeasible() -> None:
+    _problem, result = solve("cutting_vise_block.yaml", "pick left cucumber; place left "
+                             "cucumber vise", require_goal=False)
+    assert not result.solved
+    assert any("cucumber clear of block" in r for r in result.reasons), result.reasons
+
+
+def test_twisting_beyond_the_wrist_torque_limit_is_infeasible() -> None:
+    # 12.5 N*m about the vertical through the hand loads panda_joint7 (12 N*m) fully
+    _problem, result = solve("nut_weight_spanner.yaml",
+                             "pick left weight; place left weight beam; hand_twist left nut bolt")
+    assert not result.solved
+    assert any("left twisting nut: joint torques" in r for r in result.reasons), result.reasons
+
+
+@pytest.mark.parametrize(("skeleton", "message"), [
+    ("pick left bottle; fly left", "unknown action 'fly'"),
+    ("pick left", "expected pick <robot> <object> [<grasp>]"),
+    ("pick left teapot", "'teapot' is not a known object"),
+    ("grasp_twist left cap bottle; remove_cap left cap bottle; contact_twist left palm cap "
+     "bottle", "the problem forbids 'contact_twist'"),
+])
+def test_bad_skeletons_are_rejected(skeleton: str, message: str) -> None:
+    problem = load_problem(PROBLEMS / "bottle_fixturing_two_arms.yaml")
+    with pytest.raises(SkeletonError, match=re.escape(message)):
+        solve_skeleton(problem, skeleton)
+
+
+def test_skeleton_that_misses_the_goal_is_reported() -> None:
+    _problem, result = solve("bottle_fixturing_two_arms.yaml", "pick right bottle")
+    assert not result.solved
+    assert result.reasons == ["the skeleton does not reach the goal: Uncapped cap bottle"]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "lgpforce.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_cli_solve_writes_a_plan_that_verify_accepts(tmp_path: Path) -> None:
+    out = tmp_path / "plan.json"
+    result = _cli("solve", str(PROBLEMS / "bottle_fixturing_one_arm.yaml"), "--skeleton",
+                  str(SKELETONS / "bottle_vise.txt"), "--out", str(out))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert json.loads(out.read_text())["status"] == "solved"
+    check = _cli("verify", str(out))
+    assert check.returncode == 0 and "plan verified" in check.stdout
+
+
+def test_cli_solve_exit_codes(tmp_path: Path) -> None:
+    problem = str(PROBLEMS / "bottle_fixturing_two_arms.yaml")
+    bad = _cli("solve", problem, "--skeleton", "pick left teapot")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "'teapot' is not a known object" in bad.stderr
+    infeasible = _cli("solve", problem, "--skeleton", str(SKELETONS / "bottle_table.txt"))
+    assert infeasible.returncode == 1
+    assert "bottle-table limit surface" in infeasible.stdout
