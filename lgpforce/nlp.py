@@ -23,7 +23,7 @@ import numpy as np
 
 from lgpforce import mechanics as mech
 from lgpforce.grasps import GraspFamily, grasp_family
-from lgpforce.scene import GRASP_FRAME, Scene, box_corners, footprint_discs, height
+from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
 from lgpforce.spatial import orientation_residual, rot_z, rotation_angle
 
@@ -35,6 +35,11 @@ MARGIN_WEIGHT = 1e-2
 CLEARANCE = 0.005
 #: Links whose fitted spheres join the hand spheres in keyframe collision avoidance.
 ARM_SPHERE_LINKS = ("panda_link5", "panda_link6", "panda_link7")
+#: Sphere pairs farther apart than this at the initial guess get no constraint (m).
+PAIR_CUTOFF = 0.3
+#: Links whose fitted spheres make up the hand.
+HAND_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+_HAND_SPHERES: dict[tuple[str, float], list[tuple[float, float, float, float]]] = {}
 #: Distance from the Panda hand frame to its grasp frame (panda_hand_tcp), m.
 TCP_OFFSET = 0.1034
 #: A load-dependent normal force must stay above this (N) so ratios stay finite.
@@ -197,6 +202,8 @@ class Compiler:
         self.removed: set[str] = set()
         self.loaded_robots: set[str] = set()
         self.carry_joints: list[tuple[int, ChainJoint]] = []
+        self._fk_cache: dict[tuple[str, int, str], tuple[Pose, Any]] = {}
+        self._sphere_cache: dict[tuple[str, int], list[tuple[Any, float]]] = {}
         self._init_state()
 
     # --- variables and constraints ------------------------------------------------------
@@ -309,7 +316,17 @@ class Compiler:
 
     def tcp(self, robot: str) -> Pose:
         """World pose of a robot's grasp frame at its current configuration."""
-        return self.scene.robots[robot].kin.frame_pose(self._q_sx(robot), GRASP_FRAME)
+        return self.fk(robot, GRASP_FRAME)
+
+    def fk(self, robot: str, frame: str) -> Pose:
+        """World pose of a robot frame at its current configuration (shared expressions:
+        SX graphs do not merge repeated subexpressions, so each is built once)."""
+        q = self.robots[robot].q
+        key = (robot, id(q), frame)
+        if key not in self._fk_cache:
+            self._fk_cache[key] = (self.scene.robots[robot].kin.frame_pose(self._q_sx(robot),
+                                                                           frame), q)
+        return self._fk_cache[key][0]
 
     def _q_sx(self, robot: str) -> Any:
         q = self.robots[robot].q
@@ -317,7 +334,7 @@ class Compiler:
 
     def frame_of(self, robot: str, frame: str, offset: Any) -> Pose:
         """World pose of a point ``offset`` in a robot frame (orientation of that frame)."""
-        R, p = self.scene.robots[robot].kin.frame_pose(self._q_sx(robot), frame)
+        R, p = self.fk(robot, frame)
         return R, p + R @ ca.DM(offset)
 
     def supported_by(self, name: str) -> list[str]:
@@ -440,17 +457,22 @@ class Compiler:
                 best, best_score = params, score
         return np.asarray(best, float)
 
+    def _guess_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        R, p = self.pose(name)
+        if isinstance(R, np.ndarray):
+            return R, np.asarray(p, float).reshape(3)
+        return np.array(self.guess(R)), np.array(self.guess(p)).reshape(3)
+
     def _hand_gap_numeric(self, robot: str, R_t: np.ndarray, p_t: np.ndarray,
                           ignore: set[str]) -> float:
         """Smallest clearance of the hand spheres, with the grasp frame at (R_t, p_t), to the
         table, the vises and every object not in ``ignore`` (at their guessed poses)."""
-        worst = np.inf
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         solids = []
         for o in self.state:
             if o in ignore:
                 continue
-            R_o, p_o = (np.array(self.guess(e)) for e in self.pose(o))
+            R_o, p_o = self._guess_pose(o)
             info = self.scene.object(o)
             half = None if info.shape.type == "cylinder" else (info.shape.size[0] / 2,
                                                               info.shape.size[1] / 2)
@@ -459,13 +481,14 @@ class Compiler:
         for _part, T, size in self.vise_segments(ignore):
             solids.append((T[:3, :3], T[:3, 3] - T[:3, :3] @ [0, 0, size[2] / 2], size[2],
                            (size[0] / 2, size[1] / 2), 0.0))
-        for x, y, z, r in self.hand_spheres(robot):
-            c = R_t @ np.array([x, y, z - TCP_OFFSET]) + p_t
-            worst = min(worst, c[2] - table_top - r)
-            for R_o, p_o, h, half, rad in solids:
-                local = R_o.T @ (c - p_o)
-                radial = None if half is not None else float(np.hypot(local[0], local[1])) - rad
-                worst = min(worst, float(_solid_gap(ca.DM(local), r, h, half, radial)))
+        spheres = np.array(self.hand_spheres(robot))
+        centres = (R_t @ (spheres[:, :3] - [0.0, 0.0, TCP_OFFSET]).T).T + p_t
+        radii = spheres[:, 3]
+        worst = float(np.min(centres[:, 2] - table_top - radii))
+        for R_o, p_o, h, half, rad in solids:
+            local = (centres - p_o) @ R_o
+            radial = None if half is not None else np.hypot(local[:, 0], local[:, 1]) - rad
+            worst = min(worst, float(np.min(_solid_gap(local.T, radii, h, half, radial))))
         return worst
 
     def robot_spheres(self, robot: str) -> list[tuple[Any, float]]:
@@ -474,25 +497,46 @@ class Compiler:
         the collision meshes of links 5-7 (:mod:`lgpforce.spheres`)."""
         from lgpforce.spheres import fit_link_spheres
 
-        kin = self.scene.robots[robot].kin
-        q = self._q_sx(robot)
-        R, p = kin.frame_pose(q, "panda_hand")
+        key = (robot, id(self.robots[robot].q))
+        if key in self._sphere_cache:
+            return self._sphere_cache[key]
+        R, p = self.fk(robot, HAND_FRAME)
         out = [(R @ ca.DM([x, y, z]) + p, r) for x, y, z, r in self.hand_spheres(robot)]
         for link in fit_link_spheres(links=ARM_SPHERE_LINKS):
-            R_l, p_l = kin.frame_pose(q, link.frame)
+            R_l, p_l = self.fk(robot, link.frame)
             for centre, radius in zip(link.centres, link.radii, strict=True):
                 if radius > 0.015:
                     out.append((R_l @ ca.DM(centre) + p_l, float(radius)))
+        self._sphere_cache[key] = out
         return out
 
     def hand_spheres(self, robot: str) -> list[tuple[float, float, float, float]]:
-        """Spheres (x, y, z, r) in the hand frame covering the Panda hand and fingers."""
-        opening = self.scene.robots[robot].finger_opening
-        return [(0.0, 0.0, 0.03, 0.05), (0.0, 0.06, 0.03, 0.04), (0.0, -0.06, 0.03, 0.04),
-                *[(0.0, s * (opening + 0.01), 0.085, 0.012) for s in (1, -1)]]
+        """Spheres (x, y, z, r) in the hand frame covering the hand and the locked fingers,
+        fitted to their collision meshes (:mod:`lgpforce.spheres`)."""
+        info = self.scene.robots[robot]
+        key = (robot, info.finger_opening)
+        if key not in _HAND_SPHERES:
+            import pinocchio as pin
+
+            from lgpforce.spheres import fit_link_spheres
+
+            model = info.kin.model
+            data = model.createData()
+            pin.framesForwardKinematics(model, data, info.home)
+            hand = data.oMf[model.getFrameId(HAND_FRAME)]
+            out = []
+            for link in fit_link_spheres(finger_opening=info.finger_opening, links=HAND_LINKS):
+                rel = hand.actInv(data.oMf[model.getFrameId(link.frame)])
+                for centre, radius in zip(link.centres, link.radii, strict=True):
+                    x, y, z = rel.act(np.asarray(centre, float))
+                    out.append((float(x), float(y), float(z), float(radius)))
+            _HAND_SPHERES[key] = out
+        return _HAND_SPHERES[key]
 
     def hand_clear_of(self, robot: str, ignore: set[str], label: str) -> None:
-        """The hand (spheres) stays off every object not in ``ignore`` and above surfaces."""
+        """The hand and distal arm (spheres) stay off every object not in ``ignore``, the
+        vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF`` at
+        the initial guess are left out; the coal check of every plan catches a miss."""
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         vise_parts = self.vise_segments(ignore)
         mine = self.robot_spheres(robot)
@@ -500,8 +544,12 @@ class Compiler:
             if other == robot:
                 continue
             theirs = self.robot_spheres(other)
+            guess_mine = self.guess(ca.horzcat(*[c1 for c1, _ in mine])).T
+            guess_theirs = self.guess(ca.horzcat(*[c2 for c2, _ in theirs])).T
             for i, (c1, r1) in enumerate(mine):
                 for j, (c2, r2) in enumerate(theirs):
+                    if np.linalg.norm(guess_mine[i] - guess_theirs[j]) > r1 + r2 + PAIR_CUTOFF:
+                        continue
                     self.add(f"{label}: clear of {other} ({i},{j})",
                              ca.sumsqr(c1 - c2) - (r1 + r2) ** 2, 0.0, np.inf, "geometry")
         for i, (c, r) in enumerate(mine):
@@ -789,13 +837,15 @@ def _solid_gap(local: Any, r: float, h: float, half: tuple[float, float] | None,
     from an upright box (``half`` extents) or cylinder (``radial`` = distance from the axis
     minus the radius): the largest face-plane gap, ``>= 0`` implies apart (conservative at
     edges and corners, exact on faces)."""
+    numeric = isinstance(local, np.ndarray)
+    fmax, fabs = (np.maximum, np.abs) if numeric else (ca.fmax, ca.fabs)
     above = local[2] - h - r
     below = -local[2] - r
     if half is not None:
-        side = ca.fmax(ca.fabs(local[0]) - half[0], ca.fabs(local[1]) - half[1]) - r
+        side = fmax(fabs(local[0]) - half[0], fabs(local[1]) - half[1]) - r
     else:
         side = radial - r
-    return ca.fmax(side, ca.fmax(above, below))
+    return fmax(side, fmax(above, below))
 
 
 # --- solving ------------------------------------------------------------------------------
@@ -937,7 +987,7 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any
 
 
 #: Tries of each keyframe's warm-start solve (from perturbed starts) before moving on.
-WARM_RETRIES = 3
+WARM_RETRIES = 2
 #: Slack weights of the elastic diagnosis: give way on physics before geometry.
 ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0, "kinematics": 1000.0}
 

@@ -28,7 +28,8 @@ surfaces:
 
 vises:
   - name: vise
-    centre: [0.5, -0.25, 0.07]           # floor at z = 0.05
+    centre: [0.5, -0.25, 0.17]           # raised on a pedestal (floor at z = 0.15) so a side
+                                         # grasp on the knife clears the table while cutting
     jaw: {normal_force: 60, pad_radius: 0.015, mu: 0.6}   # reference vise force 60 N
     max_opening: 0.1
     jaw_height: 0.04
@@ -38,7 +39,7 @@ objects:
     kind: vegetable
     shape: {type: box, size: [0.16, 0.04, 0.04]}   # a cucumber approximated by its bounding box
     mass: 0.3
-    pose: {xyz: [0.5, -0.25, 0.05]}
+    pose: {xyz: [0.5, -0.25, 0.15]}
     on: vise                             # already in the (open) vise
     grasps: [top]
   - name: rack

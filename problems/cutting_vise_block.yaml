@@ -29,7 +29,8 @@ surfaces:
 
 vises:
   - name: vise
-    centre: [0.5, -0.25, 0.07]           # floor at z = 0.05
+    centre: [0.5, -0.25, 0.17]           # raised on a pedestal (floor at z = 0.15) so a side
+                                         # grasp on the knife clears the table while cutting
     jaw: {normal_force: 60, pad_radius: 0.015, mu: 0.6}   # reference vise force 60 N
     max_opening: 0.1
     jaw_height: 0.04
@@ -39,7 +40,7 @@ objects:
     kind: block
     shape: {type: box, size: [0.05, 0.05, 0.05]}
     mass: 0.1
-    pose: {xyz: [0.5, -0.25, 0.05], rpy: [0.0, 0.0, 1.5707963267948966]}  # faces the jaws
+    pose: {xyz: [0.5, -0.25, 0.15], rpy: [0.0, 0.0, 1.5707963267948966]}  # faces the jaws
     on: vise
     grasps: [top]
   - name: cucumber
