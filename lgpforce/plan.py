@@ -21,6 +21,7 @@ from lgpforce.skeleton import Action
 from lgpforce.spatial import homogeneous, inverse, pose_to_list
 
 FORMAT = 1
+_SYMBOLIC = (ca.SX, ca.DM, ca.MX)
 
 
 class _Ref(int):
@@ -175,10 +176,10 @@ def _joint_refs(batch: _Batch, j: ChainJoint) -> dict[str, Any]:
                             "transmitted": batch.add(j.transmitted.expr()),
                             "local": batch.add(j.wrench_local), "value": batch.add(j.value),
                             "terms": [(lbl, sign, batch.add(w),
-                                       {k: batch.add(v) if isinstance(v, ca.SX) else v
+                                       {k: batch.add(v) if isinstance(v, _SYMBOLIC) else v
                                         for k, v in meta.items()})
                                       for lbl, sign, w, meta in j.transmitted.terms]}
-    refs["params"] = {k: batch.add(v) if isinstance(v, ca.SX) else v
+    refs["params"] = {k: batch.add(v) if isinstance(v, _SYMBOLIC) else v
                       for k, v in j.params.items()}
     refs["extra"] = {k: batch.add(v) for k, v in j.extra.items()}
     return refs
