@@ -1,6 +1,6 @@
 # Nut twisting (paper Sec. 3.2, Table "nut"): twist a nut on a bolt that stands in a beam.
 # A loose nut: 3 N*m of twist. Expected outcome: the fingers can exert it (below the wrist
-# joint 7 limit of 12 N*m) and the bare beam resists it on the bench (~4.4 N*m), so the
+# joint 7 limit of 12 N*m) and the bare beam resists it on the bench (~5.2 N*m), so the
 # shortest plan twists with a finger grasp and neither the spanner nor the weight is used.
 format: 1
 name: nut-fingers
@@ -20,13 +20,14 @@ surfaces:
     centre: [0.5, 0.0, 0.0]
     size: [1.4, 1.4]
     thickness: 0.05
-    mu: 0.6          # rubber-topped workbench: with the weight on it the beam resists 12.5 N*m
+    mu: 0.7          # rubber-topped bench: the bare beam resists 5.2 N*m; with 2.6 kg near the
+                     # bolt 12.8 N*m (just enough), with 4.4 kg up to 18 N*m
 
 objects:
   - name: beam
     kind: beam
     shape: {type: box, size: [1.0, 0.08, 0.04]}
-    mass: 1.5                            # kg: an aluminium profile; alone it resists ~4.4 N*m
+    mass: 1.5                            # kg: an aluminium profile; alone it resists ~5.2 N*m
     pose: {xyz: [0.55, 0.0, 0.0], rpy: [0.0, 0.0, 1.5707963267948966]}
     on: table
     grasps: [top]                        # a second arm may hold it still
