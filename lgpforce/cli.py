@@ -135,6 +135,26 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_OK if report.ok else EXIT_NO_PLAN
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from lgpforce.bench import bench_skeletons, skeleton_table
+
+    root = Path(args.root)
+    if not (root / "problems").is_dir() or not (root / "skeletons").is_dir():
+        print(f"error: --root {root}: expected the repository root (with problems/ and "
+              "skeletons/)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
+    table = skeleton_table(rows, args.repeat)
+    if args.out:
+        Path(args.out).write_text(table + "\n")
+        print(f"table written to {args.out}")
+    else:
+        print(table)
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -166,6 +186,15 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument("plan", metavar="PLAN.json")
     ver.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
     ver.set_defaults(func=_cmd_verify)
+
+    bench = sub.add_parser("bench", help="benchmarks (timings are reported, never asserted)")
+    bench.add_argument("suite", choices=["skeletons"],
+                       help="skeletons: every hand-written paper strategy, median solve time")
+    bench.add_argument("--repeat", type=int, default=3, help="runs per case (median)")
+    bench.add_argument("--root", default=".", help="repository root (problems/, skeletons/)")
+    bench.add_argument("--out", metavar="FILE.md", help="write the markdown table here")
+    bench.add_argument("--quiet", action="store_true")
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

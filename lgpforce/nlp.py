@@ -34,16 +34,19 @@ MARGIN_WEIGHT = 1e-2
 #: Keyframe objects must stay this far apart (m) beyond their footprint discs.
 CLEARANCE = 0.005
 #: Links whose fitted spheres join the hand spheres in keyframe collision avoidance.
-ARM_SPHERE_LINKS = ("panda_link5", "panda_link6", "panda_link7")
+ARM_SPHERE_LINKS = ("panda_link7", "panda_link6", "panda_link5")
 #: Sphere pairs farther apart than this at the initial guess get no constraint (m).
-PAIR_CUTOFF = 0.3
+PAIR_CUTOFF = 0.15
+#: The first spheres of :meth:`Compiler.robot_spheres` (hand, fingers, link 7) used between
+#: two robots.
+ROBOT_PAIR_SPHERES = 12
 #: Links whose fitted spheres make up the hand.
 HAND_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
 _HAND_SPHERES: dict[tuple[str, float], list[tuple[float, float, float, float]]] = {}
 #: Distance from the Panda hand frame to its grasp frame (panda_hand_tcp), m.
 TCP_OFFSET = 0.1034
-#: A load-dependent normal force must stay above this (N) so ratios stay finite.
-MIN_NORMAL = 0.2
+#: Capacity scale (N) of load-dependent limit surfaces in the NLP (residual normalisation).
+LOAD_SCALE = 20.0
 
 
 class CompileError(ValueError):
@@ -64,6 +67,9 @@ class Held:
     robot: str
     grasp: GraspFamily
     params: Any  # SX grasp parameters
+    #: grasped where it rests (picked, the hand not moved since): its support still carries
+    #: its weight and shares any load with the grasp
+    on: str | None = None
 
 
 @dataclass
@@ -367,12 +373,17 @@ class Compiler:
         prev = rs.q if not isinstance(rs.q, np.ndarray) else ca.DM(rs.q)
         self.minimize(ca.sumsqr(q - prev))
         rs.q = q
+        held = self.state.get(rs.holding) if rs.holding else None
+        if isinstance(held, Held) and held.on is not None:
+            held.on = None  # the hand moves: the object leaves its support
         return q
 
     def end(self) -> None:
         assert self.action is not None
         for robot, rs in self.robots.items():
-            if rs.holding is not None and robot not in self.loaded_robots:
+            held = self.state.get(rs.holding) if rs.holding else None
+            if (isinstance(held, Held) and held.on is None
+                    and robot not in self.loaded_robots):
                 self.carry_chain(robot, rs.holding)
         self._record_keyframe(str(self.action))
 
@@ -383,7 +394,8 @@ class Compiler:
                 attachments[name] = {"kind": "resting", "on": st.support}
             elif isinstance(st, Held):
                 attachments[name] = {"kind": "held", "robot": st.robot, "frame": GRASP_FRAME,
-                                     "grasp": st.grasp.family, "params": st.params}
+                                     "grasp": st.grasp.family, "params": st.params,
+                                     "on": st.on}
             else:
                 attachments[name] = {"kind": "attached", "to": st.parent, "rel": st.rel}
             for v, held in self.vise_closed.items():
@@ -544,10 +556,12 @@ class Compiler:
             if other == robot:
                 continue
             theirs = self.robot_spheres(other)
-            guess_mine = self.guess(ca.horzcat(*[c1 for c1, _ in mine])).T
-            guess_theirs = self.guess(ca.horzcat(*[c2 for c2, _ in theirs])).T
-            for i, (c1, r1) in enumerate(mine):
-                for j, (c2, r2) in enumerate(theirs):
+            # robot against robot: the hands and wrists only (where arms meet in these tasks)
+            mine_near, theirs_near = mine[:ROBOT_PAIR_SPHERES], theirs[:ROBOT_PAIR_SPHERES]
+            guess_mine = self.guess(ca.horzcat(*[c1 for c1, _ in mine_near])).T
+            guess_theirs = self.guess(ca.horzcat(*[c2 for c2, _ in theirs_near])).T
+            for i, (c1, r1) in enumerate(mine_near):
+                for j, (c2, r2) in enumerate(theirs_near):
                     if np.linalg.norm(guess_mine[i] - guess_theirs[j]) > r1 + r2 + PAIR_CUTOFF:
                         continue
                     self.add(f"{label}: clear of {other} ({i},{j})",
@@ -656,15 +670,20 @@ class Compiler:
         w_local = mech.inverse_transform_wrench_ca(frame[0], frame[1], transmitted.expr())
         pads = mech.PADS[kind]
         N = w_local[1] if normal is None else normal
-        if normal is None:
-            self.add(f"{name} normal force", N, MIN_NORMAL, np.inf, "stability")
         residual = mech.limit_surface_residual_ca(w_local, mu, N, radius, pads)
         value = mech.limit_surface_value_ca(w_local, mu, N, radius, pads)
-        # normalised form: the residual divided by the squared capacity (N >= MIN_NORMAL
-        # keeps it smooth) is ``value - 1``, so every stability group reads on one scale.
-        smooth = residual / (pads * mu * N) ** 2 + 1.0
-        self.add(f"{name} limit surface", smooth, -np.inf, 1.0, "stability", value, 1.0)
-        self.margin_terms.append(smooth)
+        if normal is None:
+            # the normal force comes from the load: the squared cone, scaled by a fixed
+            # capacity, stays smooth as N -> 0 (the ratio would not)
+            self.add(f"{name} normal force", N, 0.0, np.inf, "stability")
+            scaled = residual / (pads * mu * LOAD_SCALE) ** 2
+            self.add(f"{name} limit surface", scaled, -np.inf, 0.0, "stability", value, 1.0)
+            self.margin_terms.append(scaled)
+        else:
+            # a prescribed normal force: residual / capacity^2 + 1 is exactly the ratio
+            ratio = residual / (pads * mu * N) ** 2 + 1.0
+            self.add(f"{name} limit surface", ratio, -np.inf, 1.0, "stability", value, 1.0)
+            self.margin_terms.append(ratio)
         joint = ChainJoint(name, kind.value, frame, transmitted,
                            {"mu": mu, "r": radius, "pads": pads, "N": N}, value, w_local)
         if op is not None:
@@ -739,11 +758,22 @@ class Compiler:
         load = self.exerted_load(op) + self.gravity(self.assembly(root))
         st = self.state[root]
         closed_in = [v for v, held in self.vise_closed.items() if held == root]
-        if isinstance(st, Held):
+        if isinstance(st, Held) and st.on is None:
             transmitted = -load
             self.grasp_joint(op, st.robot, transmitted, root)
             self.robot_joints(op, st.robot, transmitted, f"{st.robot} holding {root}:")
             return f"held by {st.robot}"
+        shared = Load()
+        if isinstance(st, Held):
+            # held where it rests: the grasp and the support share the load (a wrench variable
+            # the grasp transmits, the rest through the support)
+            w = self.var(f"grasp_share_{root}", 6, -200.0, 200.0, 0.0)
+            shared = Load([(f"{st.robot} grasp share", 1.0, w,
+                            {"kind": "shared", "robot": st.robot, "object": root})])
+            self.grasp_joint(op, st.robot, shared, root)
+            self.robot_joints(op, st.robot, shared, f"{st.robot} holding {root}:")
+            load = load + shared
+            st = Resting(st.on, self.pose(root))
         if closed_in:
             vise = next(v for v in self.problem.vises if v.name == closed_in[0])
             R_v = rot_z(vise.yaw)
@@ -770,6 +800,8 @@ class Compiler:
         else:
             self.patch_joint(op, f"{root}-{st.support}", root, -load, mu)
         method = "weight" if on_top else ("pressed" if pushes else "surface")
+        if shared.terms:
+            return f"held by {shared.terms[0][3]['robot']} on {st.support}"
         return f"{method} on {st.support}"
 
     def _press_wrench(self, robot: str, obj: str) -> Load:
@@ -816,6 +848,9 @@ class Compiler:
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*[grp.expr for grp in self.groups]) if self.groups else ca.SX(0, 1)
         f = self.cost + margin_weight * sum(self.margin_terms, ca.SX(0))
+        # merge repeated subexpressions (SX graphs keep duplicates): ~30% fewer nodes
+        g = ca.cse(g)
+        f = ca.cse(f)
         nlp = {"x": x, "f": f, "g": g}
         bounds = {
             "lbx": np.concatenate(self._lbx) if self._lbx else np.zeros(0),
@@ -861,6 +896,9 @@ class Violation:
     kind: str
 
     def __str__(self) -> str:
+        if self.kind == "binding":
+            return (f"{self.label} at keyframe {self.keyframe} ({self.action}): at its limit "
+                    f"({self.value:.3g} of {self.limit:.3g})")
         return (f"{self.label} at keyframe {self.keyframe} ({self.action}): value "
                 f"{self.value:.3g} > {self.limit:.3g}")
 
@@ -905,77 +943,71 @@ def compile_skeleton(scene: Scene, skeleton: Skeleton,
 def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveResult:
     """Solve the compiled NLP.
 
-    First a sequential warm start: keyframe by keyframe, only that keyframe's variables are
-    free and only its constraints active (the same Ipopt instance, staged through bounds),
-    so every keyframe starts kinematically consistent. Then the joint program, from that
-    point and from seeded perturbations of it. If no attempt is feasible, an elastic
-    program (every group relaxed by a weighted slack) names the groups that must give.
+    1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
+       constraints active, solved as an *elastic* program (geometry and stability groups
+       relaxed by weighted slacks, kinematics hard) so every stage converges.
+    2. If the warm start needed no slack, polish with the real program from there.
+    3. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
+       slack means a feasible point, polished by the real program; positive slack means the
+       skeleton is infeasible, and the groups that had to give are the reasons, with the
+       stability groups at their limits in the same keyframes (the other side of the
+       conflict).
     """
     options = options or SolveOptions()
     start = time.perf_counter()
     nlp, bounds = c.transcribe(options.margin_weight)
     solver = _ipopt(nlp, options)
-    warm = solver  # one instance: building the derivatives dominates small solves
+    elastic = _Elastic(c, nlp, bounds, options)
     report = ca.Function("report", [nlp["x"]], [ca.vertcat(*[g.value for g in c.groups])
                                                if c.groups else ca.SX(0, 1)])
     lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]
-    x_guess = np.clip(bounds["x0"], lbx, ubx)
-    iterations, attempts = 0, 0
-    rng = np.random.default_rng(options.seed)
-    block_k = np.concatenate([np.full(b.shape[0], k) for b, k in zip(c._x, c._xk, strict=True)])
-    group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
-               if c.groups else np.zeros(0))
+    x = np.clip(bounds["x0"], lbx, ubx)
+    stats_log: list[str] = []
     for k in range(1, c.k + 1):
-        free = block_k == k
-        if not free.any():
-            continue
-        active = group_k == k
-        for retry in range(WARM_RETRIES):
-            x0 = x_guess.copy()
-            if retry:
-                span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
-                kick = rng.normal(0.0, 0.2, x0.shape) * np.minimum(span, 2.0)
-                x0 = np.where(free, np.clip(x0 + kick, lbx, ubx), x0)
-            sol = warm(x0=x0, lbx=np.where(free, lbx, x_guess), ubx=np.where(free, ubx, x_guess),
-                       lbg=np.where(active, lbg, -np.inf), ubg=np.where(active, ubg, np.inf))
-            stats = warm.stats()
-            iterations += int(stats.get("iter_count", 0))
-            if options.verbose:
-                print(f"warm start keyframe {k} try {retry}: {stats.get('iter_count')} "
-                      f"iterations, {stats.get('return_status')}")
-            x_try = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
-            if retry == 0 or stats.get("success", False):
-                x_best = x_try
-            if stats.get("success", False):
-                break
-        x_guess = x_best
-    best_x, best_viol, status = None, None, "not run"
+        x, _slack = elastic.solve(x, keyframe=k)
+        stats_log.append(f"warm start keyframe {k}: {elastic.last}")
+    rng = np.random.default_rng(options.seed)
+    attempts, status, best = 0, "not run", None
     for attempt in range(max(1, options.seeds)):
         attempts += 1
-        x0 = x_guess.copy()
-        if attempt > 0:
+        if attempt == 0:
+            x0, total = x, elastic.total_slack(x)
+        else:
             span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
-            x0 = np.clip(x0 + rng.normal(0.0, 0.15, x0.shape) * np.minimum(span, 2.0), lbx, ubx)
+            x0 = np.clip(x + rng.normal(0.0, 0.15, x.shape) * np.minimum(span, 2.0), lbx, ubx)
+            total = np.inf
+        if total > SLACK_TOL:
+            x0, total = elastic.solve(x0)
+            stats_log.append(f"elastic attempt {attempt}: {elastic.last}, slack {total:.3g}")
+        if best is None or total < best[1]:
+            best = (x0, total)
+        if total > SLACK_TOL:
+            continue
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
-        iterations += int(stats.get("iter_count", 0))
+        elastic.iterations += int(stats.get("iter_count", 0))
         status = str(stats.get("return_status", ""))
-        x = np.array(sol["x"]).reshape(-1)
-        viol = _violations(c, report(x))
-        if options.verbose:
-            print(f"attempt {attempt}: {stats.get('iter_count')} iterations, {status}, "
-                  f"{len(viol)} groups violated")
-        if best_viol is None or _badness(viol) < _badness(best_viol):
-            best_x, best_viol = x, viol
+        x_sol = np.array(sol["x"]).reshape(-1)
+        viol = _violations(c, report(x_sol))
+        stats_log.append(f"polish {attempt}: {stats.get('iter_count')} iterations, {status}, "
+                         f"{len(viol)} groups violated")
         if not viol:
+            best = (x_sol, 0.0)
             break
-    if best_viol:
-        best_viol = _elastic_diagnosis(c, nlp, bounds, x_guess, options, report) or best_viol
+        if not _violations(c, report(x0)):  # the elastic point itself is feasible
+            best = (x0, 0.0)
+            break
+    if options.verbose:
+        print("\n".join(stats_log))
+    x_best, slack = best
+    violations = [] if slack <= SLACK_TOL else elastic.reasons(x_best, report)
+    if slack <= SLACK_TOL:
+        violations = _violations(c, report(x_best))
     ng = int(nlp["g"].shape[0])
-    return SolveResult(success=not best_viol, compiler=c, x=best_x, violations=best_viol or [],
-                       seconds=time.perf_counter() - start, iterations=iterations,
+    return SolveResult(success=not violations, compiler=c, x=x_best, violations=violations,
+                       seconds=time.perf_counter() - start, iterations=elastic.iterations,
                        attempts=attempts, n_variables=int(nlp["x"].shape[0]),
-                       n_constraints=ng, status=status)
+                       n_constraints=ng, status=status if not violations else "infeasible")
 
 
 def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any:
@@ -986,66 +1018,115 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any
                                            "error_on_fail": False})
 
 
-#: Tries of each keyframe's warm-start solve (from perturbed starts) before moving on.
-WARM_RETRIES = 2
-#: Slack weights of the elastic diagnosis: give way on physics before geometry.
-ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0, "kinematics": 1000.0}
+#: Slack weights of the elastic program: give way on physics before geometry.
+ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0}
+#: Total weighted slack below which an elastic solution counts as feasible.
+SLACK_TOL = 1e-6
 
 
-def _elastic_diagnosis(c: Compiler, nlp: dict, bounds: dict, x0: np.ndarray,
-                       options: SolveOptions, report: Any) -> list[Violation]:
-    """Relax every group by a weighted slack; the groups whose slack stays positive are the
-    reason the skeleton is infeasible (reported with their values at that point)."""
-    slacks, g_rows, lb_rows, ub_rows, weights = [], [], [], [], []
-    hard = [g for g in c.groups if g.kind == "kinematics"]
-    soft = [g for g in c.groups if g.kind != "kinematics"]
-    for grp in hard:
-        for j in range(grp.expr.shape[0]):
-            g_rows.append(grp.expr[j])
-            lb_rows.append(grp.lb[j])
-            ub_rows.append(grp.ub[j])
-    for i, grp in enumerate(soft):
-        s = ca.SX.sym(f"s{i}")
-        slacks.append(s)
-        weights.append(ELASTIC_WEIGHT[grp.kind])
-        for j in range(grp.expr.shape[0]):
-            lo, hi = grp.lb[j], grp.ub[j]
-            if np.isfinite(hi):
-                g_rows.append(grp.expr[j] - s)
-                lb_rows.append(-np.inf)
-                ub_rows.append(hi)
-            if np.isfinite(lo):
-                g_rows.append(grp.expr[j] + s)
-                lb_rows.append(lo)
-                ub_rows.append(np.inf)
-    if not slacks:
-        return []
-    svec = ca.vertcat(*slacks)
-    f = ca.dot(ca.DM(weights), svec) + 1e-4 * nlp["f"]
-    elastic = {"x": ca.vertcat(nlp["x"], svec), "f": f, "g": ca.vertcat(*g_rows)}
-    solver = _ipopt(elastic, options)
-    n = len(slacks)
-    sol = solver(x0=np.concatenate([x0, np.ones(n)]),
-                 lbx=np.concatenate([bounds["lbx"], np.zeros(n)]),
-                 ubx=np.concatenate([bounds["ubx"], np.full(n, np.inf)]),
-                 lbg=np.array(lb_rows), ubg=np.array(ub_rows))
-    xs = np.array(sol["x"]).reshape(-1)
-    s_opt = xs[-n:]
-    values = np.array(report(xs[:-n])).reshape(-1)
-    out = []
-    slack_of = {id(g): v for g, v in zip(soft, s_opt, strict=True)}
-    for grp, v in zip(c.groups, values, strict=True):
-        tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
-        if v > grp.limit + tol and (slack_of.get(id(grp), 0.0) > 1e-5
-                                    or grp.kind == "kinematics"):
-            out.append(Violation(grp.label, grp.keyframe, grp.action, float(v), grp.limit,
-                                 grp.kind))
-    out.sort(key=lambda vi: -(vi.value - vi.limit))
-    return out
+class _Elastic:
+    """The elastic twin of the NLP: every geometry and stability group gets one slack
+    (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
+
+    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
+        self.c = c
+        self.soft = [g for g in c.groups if g.kind != "kinematics"]
+        rows, lb, ub, row_k = [], [], [], []
+        slacks = [ca.SX.sym(f"s{i}") for i in range(len(self.soft))]
+        soft_index = {id(g): i for i, g in enumerate(self.soft)}
+        for grp in c.groups:
+            i = soft_index.get(id(grp))
+            for j in range(grp.expr.shape[0]):
+                lo, hi = grp.lb[j], grp.ub[j]
+                e = grp.expr[j]
+                if i is None:
+                    rows.append(e)
+                    lb.append(lo)
+                    ub.append(hi)
+                    row_k.append(grp.keyframe)
+                    continue
+                if np.isfinite(hi):
+                    rows.append(e - slacks[i])
+                    lb.append(-np.inf)
+                    ub.append(hi)
+                    row_k.append(grp.keyframe)
+                if np.isfinite(lo):
+                    rows.append(e + slacks[i])
+                    lb.append(lo)
+                    ub.append(np.inf)
+                    row_k.append(grp.keyframe)
+        self.n = len(slacks)
+        self.weights = np.array([ELASTIC_WEIGHT[g.kind] for g in self.soft])
+        svec = ca.vertcat(*slacks) if slacks else ca.SX(0, 1)
+        f = (ca.dot(ca.DM(self.weights), svec) if slacks else 0) + 1e-4 * nlp["f"]
+        program = {"x": ca.vertcat(nlp["x"], svec), "f": f,
+                   "g": ca.vertcat(*rows) if rows else ca.SX(0, 1)}
+        self.solver = _ipopt(program, options)
+        self.lbx, self.ubx = bounds["lbx"], bounds["ubx"]
+        self.lbg, self.ubg = np.array(lb, float), np.array(ub, float)
+        self.row_k = np.array(row_k)
+        self.block_k = np.concatenate([np.full(b.shape[0], k)
+                                       for b, k in zip(c._x, c._xk, strict=True)]
+                                      ) if c._x else np.zeros(0)
+        self.slack_k = np.array([g.keyframe for g in self.soft])
+        self.residual = ca.Function("soft", [nlp["x"]], [ca.vertcat(
+            *[_group_excess(g) for g in self.soft]) if self.soft else ca.SX(0, 1)])
+        self.iterations = 0
+        self.last = ""
+
+    def total_slack(self, x: np.ndarray) -> float:
+        """Weighted slack the point ``x`` needs (0 iff every soft group holds)."""
+        if not self.n:
+            return 0.0
+        excess = np.maximum(np.array(self.residual(x)).reshape(-1), 0.0)
+        return float(self.weights @ excess)
+
+    def solve(self, x0: np.ndarray, keyframe: int | None = None) -> tuple[np.ndarray, float]:
+        """Minimise the weighted slack from ``x0`` (one keyframe free, or all)."""
+        free = np.ones_like(self.lbx, bool) if keyframe is None else self.block_k == keyframe
+        rows = np.ones_like(self.lbg, bool) if keyframe is None else self.row_k == keyframe
+        if not free.any():
+            return x0, self.total_slack(x0)
+        s0 = np.maximum(np.array(self.residual(x0)).reshape(-1), 0.0) if self.n else np.zeros(0)
+        sol = self.solver(
+            x0=np.concatenate([x0, s0 + 1e-3]),
+            lbx=np.concatenate([np.where(free, self.lbx, x0), np.zeros(self.n)]),
+            ubx=np.concatenate([np.where(free, self.ubx, x0), np.full(self.n, np.inf)]),
+            lbg=np.where(rows, self.lbg, -np.inf), ubg=np.where(rows, self.ubg, np.inf))
+        stats = self.solver.stats()
+        self.iterations += int(stats.get("iter_count", 0))
+        self.last = f"{stats.get('iter_count')} iterations, {stats.get('return_status')}"
+        x = np.clip(np.array(sol["x"]).reshape(-1)[: len(x0)], self.lbx, self.ubx)
+        return x, self.total_slack(x)
+
+    def reasons(self, x: np.ndarray, report: Any) -> list[Violation]:
+        """The violated groups at an elastic optimum, then the binding stability groups of the
+        same keyframes (the other side of the conflict)."""
+        values = np.array(report(x)).reshape(-1)
+        out = list(_violations(self.c, values))
+        frames = {v.keyframe for v in out}
+        for grp, v in zip(self.c.groups, values, strict=True):
+            if (grp.kind == "stability" and grp.keyframe in frames and grp.limit > 0
+                    and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
+                out.append(Violation(grp.label, grp.keyframe, grp.action, float(v),
+                                     grp.limit, "binding"))
+        return out
+
+
+def _group_excess(grp: Group) -> Any:
+    """How far a group's rows exceed their bounds (the slack the group needs)."""
+    parts = []
+    for j in range(grp.expr.shape[0]):
+        if np.isfinite(grp.ub[j]):
+            parts.append(grp.expr[j] - grp.ub[j])
+        if np.isfinite(grp.lb[j]):
+            parts.append(grp.lb[j] - grp.expr[j])
+    return ca.mmax(ca.vertcat(*parts)) if parts else ca.SX(0)
 
 
 #: Tolerances when judging a constraint group at a returned point.
-TOLERANCE = {"geometry": 1e-5, "kinematics": 1e-5, "stability": 1e-5, "limits": 1e-6}
+TOLERANCE = {"geometry": 1e-5, "kinematics": 1e-5, "stability": 1e-5, "limits": 1e-6,
+             "binding": 1e-5}
 
 
 def _violations(c: Compiler, values: Any) -> list[Violation]:
@@ -1058,7 +1139,3 @@ def _violations(c: Compiler, values: Any) -> list[Violation]:
                                  grp.kind))
     out.sort(key=lambda vi: -(vi.value - vi.limit))
     return out
-
-
-def _badness(viol: list[Violation]) -> float:
-    return sum(min(v.value - v.limit, 1e6) if np.isfinite(v.value) else 1e6 for v in viol)

@@ -172,7 +172,7 @@ def pick(c: Compiler, a: Action) -> None:
     c.move(robot)
     fam, params = c.new_grasp(robot, obj, family)
     c.hand_clear_of(robot, set(c.assembly(obj)), f"{robot} picking {obj}")
-    c.state[obj] = Held(robot, fam, params)
+    c.state[obj] = Held(robot, fam, params, on=st.support)
     c.robots[robot].holding = obj
 
 

@@ -138,7 +138,8 @@ def certificate(result: SolveResult, timing: dict[str, Any] | None = None) -> di
                 rel = inverse(T(tcp_refs[att["robot"]])) @ T(refs)
                 entry["attached"] = {"kind": "held", "robot": att["robot"],
                                      "frame": att["frame"], "grasp": att["grasp"],
-                                     "relative_pose": pose_to_list(rel)}
+                                     "relative_pose": pose_to_list(rel),
+                                     "resting_on": att.get("on")}
             elif att["kind"] == "attached":
                 entry["attached"] = {"kind": "attached", "to": att["to"],
                                      "relative_pose": pose_to_list(att["rel"])}

@@ -222,6 +222,11 @@ def _allowed_contacts(problem: Problem, plan: dict, i: int) -> set[frozenset[str
         if att["kind"] == "held":
             for part in assembly(name):
                 allowed.add(frozenset((f"object/{part}", f"robot/{att['robot']}")))
+            support = att.get("resting_on")
+            if support:
+                prefix = ("surface" if any(s.name == support for s in problem.surfaces) else
+                          "vise" if any(v.name == support for v in problem.vises) else "object")
+                allowed.add(frozenset((f"object/{name}", f"{prefix}/{support}")))
         elif att["kind"] == "attached":
             allowed.add(frozenset((f"object/{name}", f"object/{att['to']}")))
         else:
@@ -310,6 +315,8 @@ def _check_joint(report: VerifyReport, problem: Problem, robots: _Robots, joint:
                           f"{where}: wrong mass for {term['object']}")
         elif kind == "exerted":
             w = np.array(op["exerted_wrench_world"] if op is not None else term["wrench_world"])
+        elif kind == "shared":  # a load split between a grasp and a support: a decision
+            w = np.array(term["wrench_world"], float)
         else:  # a press by a robot contact: the point must be that contact's point
             w = mech.point_force_wrench(np.array(term["point"]),
                                         np.array([0.0, 0.0, -term["force"]]))

@@ -17,7 +17,7 @@ robots:
     grasp: {normal_force: 45, pad_radius: 0.01, mu: 0.6}   # 2 pads x 0.6 x 45 N carry 54 N
   - name: right
     model: panda
-    base: {xyz: [0.55, 0.75, 0.0], rpy: [0.0, 0.0, -1.5707963267948966]}  # beside the beam end
+    base: {xyz: [0.55, 1.05, 0.0], rpy: [0.0, 0.0, -1.5707963267948966]}  # past the beam end
     finger_opening: 0.04
     grasp: {normal_force: 45, pad_radius: 0.01, mu: 0.6}
 

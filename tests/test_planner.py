@@ -32,7 +32,7 @@ def fixturing(result) -> list[str]:
 
 @pytest.mark.parametrize(("problem_file", "skeleton", "fixture"), [
     ("bottle_fixturing_one_arm.yaml", "bottle_vise.txt", "vise vise"),
-    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", "held by right"),
+    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", "held by right on table"),
     ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", "surface on red_mat"),
     ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", "weight on table"),
     ("cutting_vise_block.yaml", "cutting_vise_side.txt", "vise vise"),
@@ -51,16 +51,24 @@ def test_main_strategies_solve_and_verify(problem_file: str, skeleton: str, fixt
         assert all(joint["value"] <= joint["limit"] * (1 + 1e-5) + 1e-9 for joint in op["chain"])
 
 
-def test_second_arm_plan_loads_the_holding_arm() -> None:
+def test_second_arm_and_table_share_the_load_in_static_equilibrium() -> None:
     _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
     op = result.plan["forceful_operations"][0]
     names = [j["name"] for j in op["chain"]]
-    assert names == ["left grasp on cap", "left joints", "right grasp on bottle", "right joints"]
-    # the right arm's grasp carries the push (10 N), the weights (2.06 N) and the twist
+    assert names == ["left grasp on cap", "left joints", "right grasp on bottle", "right joints",
+                     "bottle-table"]
+    # the bottle (with its cap) is in equilibrium: what the grasp and the table transmit to it
+    # balances the exerted push-twist and its weight
     held = next(j for j in op["chain"] if j["name"] == "right grasp on bottle")
-    f = np.array(held["transmitted_wrench_world"][:3])
-    assert f[2] == pytest.approx(10.0 + 0.21 * 9.81 + op["decision"]["extra_down_force"],
-                                 rel=1e-6)
+    table = next(j for j in op["chain"] if j["name"] == "bottle-table")
+    weight = np.array([0.0, 0.0, -0.21 * 9.81])
+    exerted = np.array(op["exerted_wrench_world"])
+    forces = (np.array(held["transmitted_wrench_world"][:3])
+              + np.array(table["transmitted_wrench_world"][:3]) + exerted[:3] + weight)
+    assert np.abs(forces).max() < 1e-6
+    # the low-friction table alone could not resist the 0.4 N*m twist: the grasp takes part
+    # of the twist (about the vertical)
+    assert abs(held["transmitted_wrench_world"][5]) > 0.05
 
 
 def test_surface_fixturing_on_the_low_friction_table_is_infeasible() -> None:

@@ -1,0 +1,112 @@
+"""Benchmarks (``lgpforce bench``): timings are measured here, never asserted in tests.
+
+``lgpforce bench skeletons [--repeat N] [--out docs/benchmarks.md]`` solves every hand-written
+strategy of the reference paper ``N`` times and reports the median wall time of a whole
+``solve_skeleton`` call (compile, warm start, Ipopt, certificate, verification) and the NLP size.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from lgpforce.nlp import SolveOptions
+from lgpforce.planner import solve_skeleton
+from lgpforce.problem import load_problem
+
+#: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
+SKELETON_CASES: list[tuple[str, str, bool]] = [
+    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", True),
+    ("bottle_fixturing_two_arms.yaml", "bottle_table.txt", False),
+    ("bottle_fixturing_high_friction_table.yaml", "bottle_table.txt", True),
+    ("bottle_fixturing_one_arm.yaml", "bottle_red_mat.txt", True),
+    ("bottle_fixturing_one_arm.yaml", "bottle_vise.txt", True),
+    ("bottle_pushtwist_mat.yaml", "bottle_grasp.txt", True),
+    ("bottle_pushtwist_mat.yaml", "bottle_palm.txt", True),
+    ("bottle_pushtwist_mat.yaml", "bottle_fingertips.txt", False),
+    ("bottle_pushtwist_mat_tool.yaml", "bottle_pusher.txt", True),
+    ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", True),
+    ("nut_fingers.yaml", "nut_fingers.txt", True),
+    ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", True),
+    ("nut_second_arm.yaml", "nut_second_arm_spanner.txt", True),
+    ("cutting_vise_block.yaml", "cutting_vise_side.txt", True),
+    ("cutting_knife_top_soft.yaml", "cutting_top.txt", True),
+    ("cutting_knife_top_hard.yaml", "cutting_top.txt", False),
+]
+
+
+@dataclass
+class SkeletonRow:
+    problem: str
+    skeleton: str
+    actions: int
+    verdict: str
+    expected: bool
+    median_s: float
+    min_s: float
+    variables: int
+    constraints: int
+    iterations: int
+    reason: str
+
+
+def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[SkeletonRow]:
+    """Solve every case ``repeat`` times (seed 0); one row per case."""
+    rows = []
+    for problem_file, skeleton_file, expected in SKELETON_CASES:
+        problem = load_problem(root / "problems" / problem_file)
+        skeleton = str(root / "skeletons" / skeleton_file)
+        times, result = [], None
+        for _ in range(repeat):
+            start = time.perf_counter()
+            result = solve_skeleton(problem, skeleton, SolveOptions(seed=0))
+            times.append(time.perf_counter() - start)
+        assert result is not None
+        solve = result.solve
+        row = SkeletonRow(
+            problem_file.removesuffix(".yaml"), skeleton_file.removesuffix(".txt"),
+            len(result.plan.get("skeleton", [])) or skeleton_text_len(skeleton),
+            "solved" if result.solved else "infeasible", expected, statistics.median(times),
+            min(times), solve.n_variables if solve else 0, solve.n_constraints if solve else 0,
+            solve.iterations if solve else 0, "" if result.solved else result.reasons[0])
+        rows.append(row)
+        if progress:
+            mark = "" if (row.verdict == "solved") == expected else "  (UNEXPECTED)"
+            print(f"{row.problem:38s} {row.skeleton:24s} {row.verdict:10s} "
+                  f"{row.median_s:6.2f} s  {row.variables:3d} vars {row.constraints:4d} cons"
+                  f"{mark}", flush=True)
+    return rows
+
+
+def skeleton_text_len(path: str) -> int:
+    from lgpforce.skeleton import load_skeleton
+
+    return len(load_skeleton(path))
+
+
+def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
+    """Markdown table of :func:`bench_skeletons` rows."""
+    lines = [f"Measured on {platform.machine()} / Python {platform.python_version()}, "
+             f"median of {repeat} runs of `solve_skeleton` (compile + warm start + Ipopt + "
+             "certificate + verification, seed 0).", "",
+             "| problem | skeleton | actions | verdict | median s | min s | variables | "
+             "constraints | Ipopt iterations |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        expected = (r.verdict == "solved") == r.expected
+        verdict = r.verdict if expected else f"**{r.verdict}** (unexpected)"
+        lines.append(f"| {r.problem} | {r.skeleton} | {r.actions} | {verdict} | "
+                     f"{r.median_s:.2f} | {r.min_s:.2f} | {r.variables} | {r.constraints} | "
+                     f"{r.iterations} |")
+    solved = [r.median_s for r in rows if r.verdict == "solved"]
+    failed = [r.median_s for r in rows if r.verdict != "solved"]
+    lines.append("")
+    if solved:
+        lines.append(f"Median over solved skeletons: {statistics.median(solved):.2f} s; "
+                     f"over infeasible ones: {statistics.median(failed):.2f} s."
+                     if failed else f"Median over solved skeletons: "
+                     f"{statistics.median(solved):.2f} s.")
+    return "\n".join(lines)
