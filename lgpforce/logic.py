@@ -1,0 +1,332 @@
+"""The symbolic layer: PDDL domains from ``skeletons/domains``, the symbolic task of a problem,
+and skeleton enumeration.
+
+A domain is ``core.pddl`` (pick-and-place, vises, contacts, the fixturing derived facts)
+merged with the problem's domain file (``bottle.pddl``, ``nut.pddl``, ``cutting.pddl``),
+parsed with the ``pddl`` package. Every symbolic action must have a constraint builder in
+:mod:`lgpforce.operators` and every builder a symbolic action; a mismatch is a
+:class:`DomainError` at load time. The first parameters of a symbolic action are the
+builder's arguments; any further ones are symbolic only (the support a pick lifts from).
+
+Skeletons are enumerated breadth-first by length: the reachable symbolic states are explored
+once, each state's distance to the goal is computed backwards, and only action sequences that
+can still reach the goal within the length budget are extended (symbolic dead ends pruned).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from pddl import parse_domain
+from pddl.logic.base import And, ExistsCondition, ForallCondition, Imply, Not, Or
+from pddl.logic.predicates import DerivedPredicate, EqualTo, Predicate
+
+from lgpforce import operators as ops
+from lgpforce.problem import Problem
+from lgpforce.skeleton import Action, Skeleton
+
+DOMAIN_DIR = Path(__file__).resolve().parents[1] / "skeletons" / "domains"
+Atom = tuple[str, ...]
+
+
+class DomainError(ValueError):
+    """A symbolic domain that does not match the constraint builders, or cannot be read."""
+
+
+@dataclass(frozen=True)
+class SymbolicAction:
+    name: str
+    params: tuple[tuple[str, str], ...]  # (variable, type)
+    precondition: object
+    effect: object
+    builder_arity: int
+
+
+@dataclass
+class SymbolicDomain:
+    """A merged domain: types, actions, derived predicates."""
+
+    name: str
+    parents: dict[str, str | None]
+    actions: dict[str, SymbolicAction]
+    derived: list[DerivedPredicate]
+    files: list[Path] = field(default_factory=list)
+
+    def subtypes(self, t: str) -> set[str]:
+        """``t`` and every type below it."""
+        out = {t}
+        changed = True
+        while changed:
+            changed = False
+            for child, parent in self.parents.items():
+                if parent in out and child not in out:
+                    out.add(child)
+                    changed = True
+        return out
+
+
+@lru_cache(maxsize=8)
+def load_domain(domain: str, directory: Path = DOMAIN_DIR) -> SymbolicDomain:
+    """Parse and merge ``core.pddl`` with ``<domain>.pddl``; check it against the builders."""
+    files = [directory / "core.pddl", directory / f"{domain}.pddl"]
+    parents: dict[str, str | None] = {}
+    actions: dict[str, SymbolicAction] = {}
+    derived: list[DerivedPredicate] = []
+    registered = ops.operators(domain)
+    for path in files:
+        if not path.is_file():
+            raise DomainError(f"symbolic domain file {path} not found")
+        try:
+            parsed = parse_domain(str(path))
+        except Exception as exc:  # the parser raises several kinds; name the file
+            raise DomainError(f"{path}: cannot parse the PDDL domain ({exc})") from None
+        for t, parent in parsed.types.items():
+            parents[str(t)] = str(parent) if parent is not None else None
+        derived.extend(parsed.derived_predicates)
+        for a in parsed.actions:
+            if a.name in actions:
+                raise DomainError(f"{path}: action {a.name!r} defined twice")
+            builder = registered.get(a.name)
+            if builder is None:
+                raise DomainError(f"{path}: action {a.name!r} has no constraint builder in "
+                                  f"domain {domain} (lgpforce.operators)")
+            arity = len(builder.signature.required) + len(builder.signature.optional)
+            params = tuple((str(v.name), next(iter(v.type_tags)) if v.type_tags else "object")
+                           for v in a.parameters)
+            if len(params) < arity:
+                raise DomainError(f"{path}: action {a.name!r} has {len(params)} parameters, "
+                                  f"its builder takes {arity}")
+            actions[a.name] = SymbolicAction(a.name, params, a.precondition, a.effect, arity)
+    missing = sorted(set(registered) - set(actions))
+    if missing:
+        raise DomainError(f"domain {domain}: constraint builders without a symbolic action: "
+                          f"{', '.join(missing)} (add them to {files[-1].name})")
+    return SymbolicDomain(domain, parents, actions, derived, files)
+
+
+# --- the symbolic task of a problem -----------------------------------------------------------
+
+KIND_PREDICATES = {"weight", "beam", "pusher", "spanner", "knife", "vegetable", "cap", "bottle",
+                   "nut", "bolt"}
+
+
+@dataclass
+class SymbolicTask:
+    """Objects by type, the initial state and the goal of a problem."""
+
+    domain: SymbolicDomain
+    objects: dict[str, set[str]]  # type -> names (including subtypes)
+    init: frozenset[Atom]
+    goal: frozenset[Atom]
+    forbid: frozenset[str]
+
+    @classmethod
+    def from_problem(cls, problem: Problem) -> SymbolicTask:
+        """Derive the symbolic initial state and goal from the scene."""
+        domain = load_domain(problem.domain)
+        direct: dict[str, set[str]] = {"robot": set(), "item": set(), "surface": set(),
+                                       "vise": set(), "rcontact": set(), "gfamily": set()}
+        atoms: set[Atom] = set()
+        for r in problem.robots:
+            direct["robot"].add(r.name)
+            atoms.add(("handempty", r.name))
+            for contact in r.contacts:
+                direct["rcontact"].add(contact)
+                atoms.add(("has-contact", r.name, contact))
+        direct["gfamily"] |= {"side", "top"}
+        direct["surface"] |= {s.name for s in problem.surfaces}
+        for v in problem.vises:
+            direct["vise"].add(v.name)
+        for o in problem.objects:
+            direct["item"].add(o.name)
+            if o.movable:
+                atoms.add(("movable", o.name))
+            for g in o.grasps:
+                atoms.add(("graspable", o.name, g))
+            if o.kind in KIND_PREDICATES:
+                atoms.add((o.kind, o.name))
+            if o.attached is not None:
+                atoms.add(("attached", o.name, o.attached.to))
+            elif o.on is not None:
+                atoms.add(("on", o.name, o.on))
+        for v in problem.vises:
+            if v.closed:
+                atoms.add(("closed", v.name))
+                for o in problem.objects:
+                    if o.on == v.name:
+                        atoms.add(("clamped", o.name, v.name))
+        objects = {t: set() for t in domain.parents}
+        for t, names in direct.items():
+            for parent in _ancestors(domain, t):
+                objects.setdefault(parent, set()).update(names)
+        objects.setdefault("object", set()).update(*direct.values())
+        goal = set()
+        for fact in problem.task.goal:
+            words = fact.split()
+            goal.add((words[0].lower(), *words[1:]))
+        return cls(domain, objects, frozenset(atoms), frozenset(goal),
+                   frozenset(problem.task.forbid))
+
+    # --- semantics ----------------------------------------------------------------------
+
+    def closure(self, state: frozenset[Atom]) -> frozenset[Atom]:
+        """``state`` with every derived fact added (fixpoint)."""
+        facts = set(state)
+        while True:
+            added = False
+            for dp in self.domain.derived:
+                terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
+                for values in itertools.product(*(sorted(self.objects.get(t, ()))
+                                                  for _v, t in terms)):
+                    atom = (dp.predicate.name, *values)
+                    if atom in facts:
+                        continue
+                    binding = {v: val for (v, _t), val in zip(terms, values, strict=True)}
+                    if self._holds(dp.condition, facts, binding):
+                        facts.add(atom)
+                        added = True
+            if not added:
+                return frozenset(facts)
+
+    def _holds(self, f: object, facts: set[Atom] | frozenset[Atom], b: dict[str, str]) -> bool:
+        if isinstance(f, Predicate):
+            return (f.name, *(b.get(str(t.name), str(t.name)) for t in f.terms)) in facts
+        if isinstance(f, And):
+            return all(self._holds(o, facts, b) for o in f.operands)
+        if isinstance(f, Or):
+            return any(self._holds(o, facts, b) for o in f.operands)
+        if isinstance(f, Not):
+            return not self._holds(f.argument, facts, b)
+        if isinstance(f, Imply):
+            return (not self._holds(f.operands[0], facts, b)) or self._holds(f.operands[1],
+                                                                            facts, b)
+        if isinstance(f, EqualTo):
+            return b.get(str(f.left.name), str(f.left)) == b.get(str(f.right.name), str(f.right))
+        if isinstance(f, ExistsCondition | ForallCondition):
+            names = [(str(v.name), next(iter(v.type_tags))) for v in f.variables]
+            combos = itertools.product(*(sorted(self.objects.get(t, ())) for _v, t in names))
+            test = (self._holds(f.condition, facts, b | dict(zip([n for n, _ in names], c,
+                                                                   strict=True)))
+                    for c in combos)
+            return any(test) if isinstance(f, ExistsCondition) else all(test)
+        raise DomainError(f"unsupported PDDL formula {f!r}")
+
+    def _apply(self, effect: object, state: frozenset[Atom], b: dict[str, str]
+               ) -> frozenset[Atom]:
+        adds, dels = set(), set()
+        literals = effect.operands if isinstance(effect, And) else (effect,)
+        for lit in literals:
+            if isinstance(lit, Not):
+                p = lit.argument
+                dels.add((p.name, *(b[str(t.name)] for t in p.terms)))
+            else:
+                adds.add((lit.name, *(b[str(t.name)] for t in lit.terms)))
+        return frozenset((state - dels) | adds)
+
+    def successors(self, state: frozenset[Atom]) -> list[tuple[tuple[str, ...],
+                                                              frozenset[Atom]]]:
+        """Every applicable ground action (name and all its arguments) and its next state."""
+        facts = self.closure(state)
+        out = []
+        for name in sorted(self.domain.actions):
+            if name in self.forbid:
+                continue
+            a = self.domain.actions[name]
+            for values in itertools.product(*(sorted(self.objects.get(t, ()))
+                                              for _v, t in a.params)):
+                b = {v: val for (v, _t), val in zip(a.params, values, strict=True)}
+                if self._holds(a.precondition, facts, b):
+                    out.append(((name, *values), self._apply(a.effect, state, b)))
+        return out
+
+    def reached(self, state: frozenset[Atom]) -> bool:
+        return self.goal <= self.closure(state)
+
+    def to_action(self, ground: tuple[str, ...]) -> Action:
+        """The skeleton action (builder arguments only) of a ground symbolic action."""
+        a = self.domain.actions[ground[0]]
+        return Action(ground[0], tuple(ground[1:1 + a.builder_arity]))
+
+
+@dataclass
+class Enumeration:
+    """Candidate skeletons in search order, with the symbolic pruning statistics."""
+
+    candidates: list[Skeleton]
+    states: int
+    dead_ends: int
+    shortest: int | None
+    truncated: bool
+
+
+def enumerate_skeletons(task: SymbolicTask, max_length: int,
+                        limit: int = 5000) -> Enumeration:
+    """Skeletons reaching the goal, breadth-first by length (ties in action order), at most
+    ``limit``. States from which the goal cannot be reached within the remaining length are
+    never entered; no skeleton revisits a symbolic state or reaches the goal before its end."""
+    init = task.init
+    graph: dict[frozenset[Atom], list[tuple[tuple[str, ...], frozenset[Atom]]]] = {}
+    depth = {init: 0}
+    queue = deque([init])
+    while queue:
+        s = queue.popleft()
+        if depth[s] >= max_length or task.reached(s):
+            graph[s] = []
+            continue
+        graph[s] = task.successors(s)
+        for _a, t in graph[s]:
+            if t not in depth:
+                depth[t] = depth[s] + 1
+                queue.append(t)
+    # distance to the goal, backwards over the explored graph
+    dist: dict[frozenset[Atom], int] = {s: 0 for s in graph if task.reached(s)}
+    reverse: dict[frozenset[Atom], list[frozenset[Atom]]] = {}
+    for s, succ in graph.items():
+        for _a, t in succ:
+            reverse.setdefault(t, []).append(s)
+    queue = deque(dist)
+    while queue:
+        t = queue.popleft()
+        for s in reverse.get(t, ()):
+            if s not in dist:
+                dist[s] = dist[t] + 1
+                queue.append(s)
+    dead = sum(1 for s in graph if s not in dist)
+    out: list[Skeleton] = []
+    shortest = dist.get(init)
+    truncated = False
+    if shortest is not None:
+        for length in range(shortest, max_length + 1):
+            stack: list[tuple[frozenset[Atom], tuple, frozenset]] = [(init, (), frozenset({init}))]
+            found: list[tuple] = []
+            while stack:
+                s, path, seen = stack.pop()
+                if len(path) == length:
+                    if task.reached(s):
+                        found.append(path)
+                    continue
+                if task.reached(s):
+                    continue
+                for a, t in reversed(graph.get(s, [])):
+                    if t in seen or dist.get(t, 10**9) > length - len(path) - 1:
+                        continue
+                    stack.append((t, (*path, a), seen | {t}))
+            for path in found:
+                out.append(Skeleton(tuple(task.to_action(a) for a in path)))
+                if len(out) >= limit:
+                    truncated = True
+                    break
+            if truncated:
+                break
+    return Enumeration(out, len(graph), dead, shortest, truncated)
+
+
+def _ancestors(domain: SymbolicDomain, t: str) -> list[str]:
+    out = [t]
+    while domain.parents.get(out[-1]):
+        out.append(domain.parents[out[-1]])
+    return out
