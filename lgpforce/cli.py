@@ -94,9 +94,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.skeleton is None:
-        print("error: give the strategy with --skeleton TEXT or --skeleton FILE "
-              "(skeleton search is not part of this release)", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _search_and_report(problem, args)
     try:
         result = solve_skeleton(problem, args.skeleton, SolveOptions(seed=args.seed))
     except SkeletonError as exc:
@@ -115,6 +113,73 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         if args.out:
             print(f"plan written to {args.out}")
     return EXIT_OK if result.solved else EXIT_NO_PLAN
+
+
+def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
+    import json
+
+    from lgpforce.logic import DomainError
+    from lgpforce.plan import save
+    from lgpforce.search import search
+
+    def progress(message: str) -> None:
+        if not (args.quiet or args.json):
+            print(message, file=sys.stderr, flush=True)
+
+    try:
+        result = search(problem, args.max_length, args.time_limit, args.seed, progress)
+    except DomainError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if result.solved and args.out:
+        save(result.plan, args.out)
+    if args.json:
+        print(json.dumps({"status": "solved" if result.solved else "no plan",
+                          "seconds": result.seconds, "candidates": result.candidates,
+                          "bounds": result.counts(), "stop": result.stop,
+                          "skeleton": result.plan["skeleton_text"] if result.plan else None,
+                          "tried": [a.__dict__ for a in result.attempts], "out": args.out}))
+    elif not args.quiet:
+        if result.solved:
+            plan = result.plan
+            fix = ", ".join(op["decision"].get("fixturing", "-")
+                            for op in plan["forceful_operations"])
+            print(f"solved in {result.seconds:.1f} s after {len(result.attempts)} of "
+                  f"{result.candidates} candidates: {plan['skeleton_text']}")
+            print(f"  fixturing: {fix}; bounds used: {result.counts()}")
+            if args.out:
+                print(f"plan written to {args.out}")
+        else:
+            print(f"no plan ({result.stop}); tried {len(result.attempts)} skeletons:")
+            for a in result.attempts[:25]:
+                print(f"  [{a.bound}] {a.skeleton}: {a.reason}")
+    return EXIT_OK if result.solved else EXIT_NO_PLAN
+
+
+def _cmd_skeletons(args: argparse.Namespace) -> int:
+    from lgpforce.logic import DomainError, SymbolicTask, enumerate_skeletons
+
+    try:
+        problem = load_problem(args.file)
+        task = SymbolicTask.from_problem(problem)
+        enum = enumerate_skeletons(task, args.max_length)
+    except ProblemError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except DomainError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"{len(enum.candidates)} candidate skeletons up to length {args.max_length}, in "
+          f"search order ({enum.states} symbolic states explored; {enum.dead_ends} dead-end "
+          "states pruned: the goal is unreachable from them within the length budget"
+          f"{'; list truncated' if enum.truncated else ''})")
+    if task.forbid:
+        print(f"actions forbidden by the problem: {', '.join(sorted(task.forbid))}")
+    for i, sk in enumerate(enum.candidates[: args.limit], start=1):
+        print(f"{i:4d}. [{len(sk)}] {sk}")
+    if len(enum.candidates) > args.limit:
+        print(f"... {len(enum.candidates) - args.limit} more (--limit)")
+    return EXIT_OK if enum.candidates else EXIT_NO_PLAN
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
@@ -171,16 +236,26 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("-q", "--quiet", action="store_true", help="print only 'ok' per file")
     check.set_defaults(func=_cmd_check)
 
-    solve = sub.add_parser("solve", help="solve a problem with a given skeleton, write the plan")
+    solve = sub.add_parser("solve", help="find a verified plan (search), or solve one skeleton")
     solve.add_argument("file", metavar="FILE", help="problem file, YAML")
     solve.add_argument("--skeleton", metavar="TEXT|FILE",
-                       help="the strategy: 'pick left bottle; place left bottle vise; ...' or "
-                            "a skeletons/*.txt file")
+                       help="solve only this strategy: 'pick left bottle; place left bottle "
+                            "vise; ...' or a skeletons/*.txt file (default: search)")
+    solve.add_argument("--max-length", type=int, default=7, metavar="K",
+                       help="longest skeleton the search considers (default 7)")
+    solve.add_argument("--time-limit", type=float, default=300.0, metavar="S",
+                       help="stop searching after S seconds (default 300)")
     solve.add_argument("--out", metavar="PLAN.json", help="write the plan certificate here")
     solve.add_argument("--seed", type=int, default=0, help="seed of the initial guesses")
     solve.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")
     solve.add_argument("--json", action="store_true", help="print one JSON line")
     solve.set_defaults(func=_cmd_solve)
+
+    sks = sub.add_parser("skeletons", help="list the candidate skeletons in search order")
+    sks.add_argument("file", metavar="FILE", help="problem file, YAML")
+    sks.add_argument("--max-length", type=int, default=7, metavar="K")
+    sks.add_argument("--limit", type=int, default=50, help="print at most this many")
+    sks.set_defaults(func=_cmd_skeletons)
 
     ver = sub.add_parser("verify", help="re-check a plan certificate with plain Pinocchio + coal")
     ver.add_argument("plan", metavar="PLAN.json")

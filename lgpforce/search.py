@@ -170,10 +170,11 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
 
 
 def _only_at(result: PlanResult, keyframe: int) -> bool:
-    """Whether every violation of a failed solve is a stability condition of one keyframe
-    (so the forceful action there, in its situation, is what failed)."""
+    """Whether every violation of a failed solve is a stability or geometry condition of one
+    keyframe (so the forceful action there, in its situation, is what failed)."""
     solve = result.solve
     if solve is None or not solve.violations:
         return False
     hard = [v for v in solve.violations if v.kind != "binding"]
-    return bool(hard) and all(v.keyframe == keyframe and v.kind == "stability" for v in hard)
+    return bool(hard) and all(v.keyframe == keyframe and v.kind in ("stability", "geometry")
+                              for v in hard)

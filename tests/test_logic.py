@@ -1,0 +1,74 @@
+"""The symbolic layer: domain files match the constraint builders, the symbolic task follows
+from the scene, enumeration is breadth-first and prunes dead ends."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from lgpforce.logic import DomainError, SymbolicTask, enumerate_skeletons, load_domain
+from lgpforce.operators import operators
+from lgpforce.problem import load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+DOMAINS = ROOT / "skeletons" / "domains"
+
+
+@pytest.mark.parametrize("domain", ["bottle", "nut", "cutting"])
+def test_every_builder_has_a_symbolic_action_and_back(domain: str) -> None:
+    sym = load_domain(domain)
+    assert set(sym.actions) == set(operators(domain))
+
+
+def test_a_symbolic_action_without_a_builder_is_an_error(tmp_path: Path) -> None:
+    shutil.copy(DOMAINS / "core.pddl", tmp_path / "core.pddl")
+    text = (DOMAINS / "nut.pddl").read_text().replace("hand_twist", "finger_twist")
+    (tmp_path / "nut.pddl").write_text(text)
+    with pytest.raises(DomainError, match="'finger_twist' has no constraint builder"):
+        load_domain("nut", tmp_path)
+
+
+def test_a_builder_without_a_symbolic_action_is_an_error(tmp_path: Path) -> None:
+    shutil.copy(DOMAINS / "core.pddl", tmp_path / "core.pddl")
+    text = (DOMAINS / "cutting.pddl").read_text()
+    start = text.index("  (:action slice_cut")
+    (tmp_path / "cutting.pddl").write_text(text[:start] + ")\n")
+    with pytest.raises(DomainError, match="builders without a symbolic action: slice_cut"):
+        load_domain("cutting", tmp_path)
+
+
+def test_initial_state_and_goal_come_from_the_scene() -> None:
+    task = SymbolicTask.from_problem(load_problem(ROOT / "problems" /
+                                                  "bottle_fixturing_two_arms.yaml"))
+    assert ("on", "bottle", "table") in task.init
+    assert ("attached", "cap", "bottle") in task.init
+    assert ("handempty", "right") in task.init
+    assert task.goal == {("uncapped", "cap", "bottle")}
+    closure = task.closure(task.init)
+    assert ("fixtured", "bottle") in closure  # SurfaceFixtured: resting on the table
+    assert ("secured", "cap") in closure      # through its attachment to the bottle
+
+
+def test_enumeration_is_breadth_first_and_reaches_the_goal() -> None:
+    task = SymbolicTask.from_problem(load_problem(ROOT / "problems" /
+                                                  "bottle_fixturing_one_arm.yaml"))
+    enum = enumerate_skeletons(task, 6)
+    lengths = [len(s) for s in enum.candidates]
+    assert lengths == sorted(lengths) and lengths[0] == 2
+    texts = [str(s) for s in enum.candidates]
+    assert ("pick left bottle side; place left bottle vise; close_vise vise bottle; "
+            "grasp_twist left cap bottle top; remove_cap left cap bottle top") in texts
+    # forbidden actions never appear; every candidate ends with the cap removed
+    assert not any("contact_twist" in t or "tool_twist" in t for t in texts)
+    assert all(t.split("; ")[-1].startswith("remove_cap") for t in texts)
+
+
+def test_dead_ends_are_pruned() -> None:
+    # on the push-twist mat problem, twisting with the pusher needs it in the hand first:
+    # states where the hand holds the cap can never lead on to a twist, and are pruned
+    task = SymbolicTask.from_problem(load_problem(ROOT / "problems" / "bottle_pushtwist_mat.yaml"))
+    enum = enumerate_skeletons(task, 5)
+    assert enum.dead_ends > 0
+    assert all(len(s) <= 5 for s in enum.candidates)

@@ -1,0 +1,93 @@
+"""The paper's strategy results, found by the search from the problem files alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lgpforce import load_problem, solve_skeleton
+from lgpforce.search import search
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def found(problem_file: str, max_length: int, problem=None):
+    problem = problem or load_problem(ROOT / "problems" / problem_file)
+    result = search(problem, max_length, time_limit=600)
+    assert result.solved, result.stop
+    plan = result.plan
+    return result, plan["skeleton_text"], [op["decision"]["fixturing"]
+                                           for op in plan["forceful_operations"]]
+
+
+def test_low_friction_table_with_second_arm_fixtures_with_the_other_arm() -> None:
+    result, skeleton, fixing = found("bottle_fixturing_two_arms.yaml", 5)
+    assert fixing[0].startswith("held by")
+    assert skeleton.startswith("pick ")
+    # the two-action table strategy was tried first and failed on the physics
+    assert "grasp_twist" in result.attempts[0].skeleton and not result.attempts[0].solved
+
+
+def test_without_the_second_arm_the_bottle_goes_to_the_mat_or_the_vise() -> None:
+    _result, skeleton, fixing = found("bottle_fixturing_one_arm.yaml", 6)
+    assert fixing[0] in ("surface on red_mat", "vise vise")
+    assert "place left bottle" in skeleton
+
+
+def test_raised_table_friction_gives_the_shortest_table_strategy() -> None:
+    _result, skeleton, fixing = found("bottle_fixturing_high_friction_table.yaml", 5)
+    assert fixing == ["surface on table"]
+    assert len(skeleton.split("; ")) == 2
+
+
+def test_push_twist_on_the_mat_uses_palm_or_grasp_not_fingertips() -> None:
+    result, skeleton, _fixing = found("bottle_pushtwist_mat.yaml", 4)
+    assert "fingertips" not in skeleton
+    assert "palm" in skeleton or "grasp_twist" in skeleton
+    tried = {a.skeleton: a.solved for a in result.attempts}
+    assert not any(ok for sk, ok in tried.items() if "fingertips" in sk)
+
+
+def test_fingertips_become_feasible_with_a_smaller_twist() -> None:
+    problem = load_problem(ROOT / "problems" / "bottle_pushtwist_mat.yaml")
+    op = problem.task.operations["push_twist"]
+    gentle = op.model_copy(update={"wrench": [0, 0, -10, 0, 0, 0.1]})
+    task = problem.task.model_copy(update={"operations": {"push_twist": gentle}})
+    easy = problem.model_copy(update={"task": task})
+    result = solve_skeleton(easy, str(ROOT / "skeletons" / "bottle_fingertips.txt"))
+    assert result.solved, result.summary()
+
+
+def test_with_grasp_palm_and_fingertips_forbidden_the_pusher_is_used() -> None:
+    _result, skeleton, _fixing = found("bottle_pushtwist_mat_tool.yaml", 5)
+    assert "tool_twist left pusher" in skeleton
+
+
+def test_loose_nut_is_twisted_with_the_fingers() -> None:
+    _result, skeleton, _fixing = found("nut_fingers.yaml", 3)
+    assert skeleton == "hand_twist left nut bolt top"
+
+
+def test_tight_nut_needs_the_spanner_and_a_weight_carried_onto_the_beam() -> None:
+    result, skeleton, fixing = found("nut_weight_spanner.yaml", 4)
+    assert "tool_twist left spanner" in skeleton
+    assert "place left weight beam" in skeleton
+    assert fixing == ["weight on table"]
+    assert any("hand_twist" in a.skeleton and not a.solved for a in result.attempts)
+
+
+@pytest.mark.slow
+def test_second_arm_or_weight_fixtures_the_beam() -> None:
+    _result, skeleton, fixing = found("nut_second_arm.yaml", 4)
+    assert "tool_twist left spanner" in skeleton
+    assert fixing[0].startswith("held by right") or fixing[0] == "weight on table"
+
+
+def test_cutting_moves_the_block_then_vises_the_vegetable() -> None:
+    _result, skeleton, fixing = found("cutting_vise_block.yaml", 7)
+    actions = skeleton.split("; ")
+    assert actions[0] == "pick left block top" and actions[1].startswith("place left block")
+    assert "place left cucumber vise" in skeleton and "close_vise vise cucumber" in skeleton
+    assert actions[-1] == "slice_cut left knife cucumber"
+    assert fixing == ["vise vise", "vise vise"]
