@@ -110,3 +110,74 @@ def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
                      if failed else f"Median over solved skeletons: "
                      f"{statistics.median(solved):.2f} s.")
     return "\n".join(lines)
+
+
+#: The reference paper's planning times (Table "ablation": PDDLStream, another machine), s.
+PAPER_TIMES = {
+    "bottle_fixturing_high_friction_table": ("Surface(Table)*", 4, "177 (51)"),
+    "bottle_fixturing_two_arms": ("Robot Grasp", 6, "60 (9.4)"),
+    "bottle_fixturing_one_arm": ("Surface(Mat)** / Vise grasp**", "8 / 9", "142 (73) / 95 (35)"),
+    "bottle_pushtwist_mat": ("Grasp / Palm / Fingertip*", 4, "37 (1.8) / 25 (3.1) / 63 (35)"),
+    "bottle_pushtwist_mat_tool": ("Pusher Tool**", 8, "40 (5.1)"),
+}
+
+
+@dataclass
+class SearchRow:
+    problem: str
+    skeleton: str
+    actions: int
+    tried: int
+    candidates: int
+    median_s: float
+    min_s: float
+    fixturing: str
+
+
+def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
+                 progress: bool = True) -> list[SearchRow]:
+    """Run the search on every problem file ``repeat`` times; one row per problem."""
+    from lgpforce.search import search
+
+    rows = []
+    for path in sorted((root / "problems").glob("*.yaml")):
+        problem = load_problem(path)
+        times, result = [], None
+        for _ in range(repeat):
+            start = time.perf_counter()
+            result = search(problem, max_length, time_limit=600.0)
+            times.append(time.perf_counter() - start)
+        assert result is not None
+        plan = result.plan
+        row = SearchRow(
+            path.stem, plan["skeleton_text"] if plan else f"no plan: {result.stop}",
+            len(plan["skeleton"]) if plan else 0, len(result.attempts), result.candidates,
+            statistics.median(times), min(times),
+            ", ".join(sorted({op["decision"]["fixturing"]
+                              for op in plan["forceful_operations"]})) if plan else "-")
+        rows.append(row)
+        if progress:
+            print(f"{row.problem:38s} {row.median_s:7.1f} s  {row.tried:3d} tried  "
+                  f"{row.skeleton}", flush=True)
+    return rows
+
+
+def search_table(rows: list[SearchRow], repeat: int, max_length: int) -> str:
+    """Markdown table of :func:`bench_search` rows beside the paper's published times."""
+    lines = [f"`lgpforce bench search --repeat {repeat}` (max length {max_length}), measured on "
+             f"{platform.machine()} / Python {platform.python_version()}: median and minimum of "
+             f"{repeat} runs of the whole search (enumeration, bounds, NLPs, certificate, "
+             "verification). The paper's column is PDDLStream on another machine (mean (SE) "
+             "over five runs, its step counts include move actions).", "",
+             "| problem | strategy found | actions | skeletons evaluated / enumerated | "
+             "fixturing | median s | min s | paper: strategy, steps, s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        paper = PAPER_TIMES.get(r.problem)
+        ref = f"{paper[0]}, {paper[1]}, {paper[2]}" if paper else "-"
+        lines.append(f"| {r.problem} | `{r.skeleton}` | {r.actions} | {r.tried} / "
+                     f"{r.candidates} | {r.fixturing} | {r.median_s:.1f} | {r.min_s:.1f} | "
+                     f"{ref} |")
+    med = statistics.median(r.median_s for r in rows)
+    lines += ["", f"Median over problems: {med:.1f} s."]
+    return "\n".join(lines)

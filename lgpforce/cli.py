@@ -144,8 +144,8 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             plan = result.plan
             fix = ", ".join(op["decision"].get("fixturing", "-")
                             for op in plan["forceful_operations"])
-            print(f"solved in {result.seconds:.1f} s after {len(result.attempts)} of "
-                  f"{result.candidates} candidates: {plan['skeleton_text']}")
+            print(f"solved in {result.seconds:.1f} s, candidate {result.candidates} in search "
+                  f"order: {plan['skeleton_text']}")
             print(f"  fixturing: {fix}; bounds used: {result.counts()}")
             if args.out:
                 print(f"plan written to {args.out}")
@@ -203,15 +203,19 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from lgpforce.bench import bench_skeletons, skeleton_table
+    from lgpforce.bench import bench_search, bench_skeletons, search_table, skeleton_table
 
     root = Path(args.root)
     if not (root / "problems").is_dir() or not (root / "skeletons").is_dir():
         print(f"error: --root {root}: expected the repository root (with problems/ and "
               "skeletons/)", file=sys.stderr)
         return EXIT_BAD_INPUT
-    rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
-    table = skeleton_table(rows, args.repeat)
+    if args.suite == "search":
+        rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
+        table = search_table(rows, args.repeat, args.max_length)
+    else:
+        rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
+        table = skeleton_table(rows, args.repeat)
     if args.out:
         Path(args.out).write_text(table + "\n")
         print(f"table written to {args.out}")
@@ -263,8 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     ver.set_defaults(func=_cmd_verify)
 
     bench = sub.add_parser("bench", help="benchmarks (timings are reported, never asserted)")
-    bench.add_argument("suite", choices=["skeletons"],
-                       help="skeletons: every hand-written paper strategy, median solve time")
+    bench.add_argument("suite", choices=["skeletons", "search"],
+                       help="skeletons: every hand-written paper strategy, median solve time; "
+                            "search: every problem file, the strategy found and the time")
+    bench.add_argument("--max-length", type=int, default=7, metavar="K")
     bench.add_argument("--repeat", type=int, default=3, help="runs per case (median)")
     bench.add_argument("--root", default=".", help="repository root (problems/, skeletons/)")
     bench.add_argument("--out", metavar="FILE.md", help="write the markdown table here")

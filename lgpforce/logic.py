@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -263,29 +264,38 @@ class Enumeration:
     truncated: bool
 
 
-def enumerate_skeletons(task: SymbolicTask, max_length: int,
-                        limit: int = 5000) -> Enumeration:
-    """Skeletons reaching the goal, breadth-first by length (ties in action order), at most
-    ``limit``. States from which the goal cannot be reached within the remaining length are
-    never entered; no skeleton revisits a symbolic state or reaches the goal before its end."""
+@dataclass
+class StateGraph:
+    """The reachable symbolic states (up to a depth) and their distances to the goal."""
+
+    init: frozenset[Atom]
+    edges: dict[frozenset[Atom], list[tuple[tuple[str, ...], frozenset[Atom]]]]
+    dist: dict[frozenset[Atom], int]
+
+    @property
+    def dead_ends(self) -> int:
+        return sum(1 for s in self.edges if s not in self.dist)
+
+
+def state_graph(task: SymbolicTask, max_length: int) -> StateGraph:
+    """Explore the states breadth-first, then the goal distances backwards."""
     init = task.init
-    graph: dict[frozenset[Atom], list[tuple[tuple[str, ...], frozenset[Atom]]]] = {}
+    edges: dict[frozenset[Atom], list[tuple[tuple[str, ...], frozenset[Atom]]]] = {}
     depth = {init: 0}
     queue = deque([init])
     while queue:
         s = queue.popleft()
         if depth[s] >= max_length or task.reached(s):
-            graph[s] = []
+            edges[s] = []
             continue
-        graph[s] = task.successors(s)
-        for _a, t in graph[s]:
+        edges[s] = task.successors(s)
+        for _a, t in edges[s]:
             if t not in depth:
                 depth[t] = depth[s] + 1
                 queue.append(t)
-    # distance to the goal, backwards over the explored graph
-    dist: dict[frozenset[Atom], int] = {s: 0 for s in graph if task.reached(s)}
+    dist: dict[frozenset[Atom], int] = {s: 0 for s in edges if task.reached(s)}
     reverse: dict[frozenset[Atom], list[frozenset[Atom]]] = {}
-    for s, succ in graph.items():
+    for s, succ in edges.items():
         for _a, t in succ:
             reverse.setdefault(t, []).append(s)
     queue = deque(dist)
@@ -295,34 +305,48 @@ def enumerate_skeletons(task: SymbolicTask, max_length: int,
             if s not in dist:
                 dist[s] = dist[t] + 1
                 queue.append(s)
-    dead = sum(1 for s in graph if s not in dist)
-    out: list[Skeleton] = []
-    shortest = dist.get(init)
-    truncated = False
-    if shortest is not None:
-        for length in range(shortest, max_length + 1):
-            stack: list[tuple[frozenset[Atom], tuple, frozenset]] = [(init, (), frozenset({init}))]
-            found: list[tuple] = []
-            while stack:
-                s, path, seen = stack.pop()
-                if len(path) == length:
-                    if task.reached(s):
-                        found.append(path)
-                    continue
+    return StateGraph(init, edges, dist)
+
+
+def iter_skeletons(task: SymbolicTask, graph: StateGraph, max_length: int
+                   ) -> Iterator[Skeleton]:
+    """Skeletons reaching the goal, breadth-first by length (ties in action order), lazily:
+    length ``L + 1`` is only enumerated once every skeleton of length ``L`` was taken. States
+    from which the goal cannot be reached within the remaining length are never entered; no
+    skeleton revisits a state or reaches the goal before its end."""
+    shortest = graph.dist.get(graph.init)
+    if shortest is None:
+        return
+    for length in range(shortest, max_length + 1):
+        stack: list[tuple[frozenset[Atom], tuple, frozenset]] = [
+            (graph.init, (), frozenset({graph.init}))]
+        while stack:
+            s, path, seen = stack.pop()
+            if len(path) == length:
                 if task.reached(s):
+                    yield Skeleton(tuple(task.to_action(a) for a in path))
+                continue
+            if task.reached(s):
+                continue
+            for a, t in reversed(graph.edges.get(s, [])):
+                if t in seen or graph.dist.get(t, 10**9) > length - len(path) - 1:
                     continue
-                for a, t in reversed(graph.get(s, [])):
-                    if t in seen or dist.get(t, 10**9) > length - len(path) - 1:
-                        continue
-                    stack.append((t, (*path, a), seen | {t}))
-            for path in found:
-                out.append(Skeleton(tuple(task.to_action(a) for a in path)))
-                if len(out) >= limit:
-                    truncated = True
-                    break
-            if truncated:
-                break
-    return Enumeration(out, len(graph), dead, shortest, truncated)
+                stack.append((t, (*path, a), seen | {t}))
+
+
+def enumerate_skeletons(task: SymbolicTask, max_length: int,
+                        limit: int = 5000) -> Enumeration:
+    """The first ``limit`` skeletons of :func:`iter_skeletons`, with pruning statistics."""
+    graph = state_graph(task, max_length)
+    out: list[Skeleton] = []
+    truncated = False
+    for sk in iter_skeletons(task, graph, max_length):
+        if len(out) >= limit:
+            truncated = True
+            break
+        out.append(sk)
+    return Enumeration(out, len(graph.edges), graph.dead_ends, graph.dist.get(graph.init),
+                       truncated)
 
 
 def _ancestors(domain: SymbolicDomain, t: str) -> list[str]:

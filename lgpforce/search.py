@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from lgpforce.logic import SymbolicTask, enumerate_skeletons
+from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import PlanResult, solve_skeleton
 from lgpforce.problem import Problem
@@ -103,21 +103,24 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     start = time.perf_counter()
     say = progress or (lambda _msg: None)
     task = SymbolicTask.from_problem(problem)
-    enum = enumerate_skeletons(task, max_length)
-    result = SearchResult(False, None, candidates=len(enum.candidates))
-    say(f"{len(enum.candidates)} candidate skeletons up to length {max_length} "
-        f"({enum.states} symbolic states, {enum.dead_ends} dead ends pruned)")
-    if not enum.candidates:
+    graph = state_graph(task, max_length)
+    result = SearchResult(False, None)
+    say(f"searching skeletons up to length {max_length} ({len(graph.edges)} symbolic states, "
+        f"{graph.dead_ends} dead ends pruned)")
+    if graph.dist.get(graph.init) is None:
         result.stop = (f"no skeleton of length <= {max_length} reaches the goal symbolically")
         result.seconds = time.perf_counter() - start
         return result
     infeasible_keys: dict[tuple, str] = {}
     prefix_verdict: dict[str, tuple[bool, str]] = {}
     options = SolveOptions(seed=seed)
-    for n, sk in enumerate(enum.candidates, start=1):
+    n = 0
+    for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):
+        result.candidates = n
         elapsed = time.perf_counter() - start
         if elapsed > time_limit:
             result.stop = f"time limit of {time_limit:g} s reached after {n - 1} candidates"
+            result.candidates = n - 1
             break
         t0 = time.perf_counter()
         forceful = [i for i, a in enumerate(sk.actions) if a.name in FORCEFUL]
@@ -139,14 +142,14 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
             if not ok:
                 result.attempts.append(Attempt(str(sk), "pose", False,
                                                time.perf_counter() - t0, why))
-                say(f"[{n}/{len(enum.candidates)}] {sk}: pose bound infeasible: {why}")
+                say(f"[{n}] {sk}: pose bound infeasible: {why}")
                 continue
         verdict = solve_skeleton(problem, sk, options)
         dt = time.perf_counter() - t0
         if verdict.solved:
             result.attempts.append(Attempt(str(sk), "verified", True, dt))
             result.solved, result.plan = True, verdict.plan
-            say(f"[{n}/{len(enum.candidates)}] {sk}: solved and verified ({dt:.1f} s)")
+            say(f"[{n}] {sk}: solved and verified ({dt:.1f} s)")
             break
         why = verdict.reasons[0] if verdict.reasons else "infeasible"
         bound = "verified" if why.startswith("verification") else "sequence"
@@ -154,10 +157,10 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         for i in forceful:
             if _only_at(verdict, i + 1) and bound == "sequence":
                 infeasible_keys[keys[i]] = why
-        say(f"[{n}/{len(enum.candidates)}] {sk}: {bound} bound infeasible: {why}")
+        say(f"[{n}] {sk}: {bound} bound infeasible: {why}")
     else:
         if not result.solved:
-            result.stop = f"all {len(enum.candidates)} candidates infeasible"
+            result.stop = f"all {n} candidates up to length {max_length} infeasible"
     result.seconds = time.perf_counter() - start
     if result.plan is not None:
         result.plan["timing"]["total_seconds"] = result.seconds
