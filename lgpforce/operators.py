@@ -148,6 +148,17 @@ def _tool_guess(c: Compiler, robot: str, tool: str, tip_target: ca.SX,
     c.ik_guess(robot, (ca.DM(R_tool @ R_g), ca.DM(R_tool @ p_g + p_tool)))
 
 
+def _tool_on(c: Compiler, robot: str, tool: str, target: ca.SX, label: str) -> None:
+    """A new keyframe where the held tool stands upright with its tip on ``target``."""
+    t = c.scene.object(tool)
+    c.move(robot)
+    R_t, p_t = c.pose(tool)
+    tip = R_t @ ca.DM(t.tip.point) + p_t
+    _tool_guess(c, robot, tool, target)
+    _axis_down(c, R_t, f"{tool}", sign=1.0)
+    c.equal(label, tip - target)
+
+
 def _top_point(c: Compiler, obj: str) -> ca.SX:
     R, p = c.pose(obj)
     return R @ ca.DM([0.0, 0.0, height(c.scene.object(obj))]) + p
@@ -419,13 +430,8 @@ def tool_twist_bottle(c: Compiler, a: Action) -> None:
     _holding(c, robot, tool)
     _cap_and_bottle(c, cap, bottle)
     t = c.scene.object(tool)
-    c.move(robot)
-    R_t, p_t = c.pose(tool)
-    tip = R_t @ ca.DM(t.tip.point) + p_t
     op, frame, w = c.operation("push_twist", cap)
-    _tool_guess(c, robot, tool, frame[1])
-    _axis_down(c, R_t, f"{tool}", sign=1.0)
-    c.equal(f"{tool} tip on {cap}", tip - frame[1])
+    _tool_on(c, robot, tool, frame[1], f"{tool} tip on {cap}")
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
     exerted = _exerted(c, op, frame, w, extra_down=extra)
     c.circular_joint(op, f"{tool}-{cap}", mech.JointKind.ROBOT_CONTACT,
@@ -488,15 +494,10 @@ def tool_twist_nut(c: Compiler, a: Action) -> None:
     _need_kind(c, tool, "spanner")
     _holding(c, robot, tool)
     _nut_and_bolt(c, nut, bolt)
-    t = c.scene.object(tool)
-    c.move(robot)
-    R_t, p_t = c.pose(tool)
-    tip = R_t @ ca.DM(t.tip.point) + p_t
     R_n, p_n = c.pose(nut)
     mid = R_n @ ca.DM([0.0, 0.0, height(c.scene.object(nut)) / 2]) + p_n
-    _tool_guess(c, robot, tool, mid)
-    _axis_down(c, R_t, f"{tool}", sign=1.0)
-    c.equal(f"{tool} head on {nut}", tip - mid)
+    _tool_on(c, robot, tool, mid, f"{tool} head on {nut}")
+    R_t, p_t = c.pose(tool)
     op, frame, w = c.operation("twist", nut)
     lateral = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0)
     exerted = _exerted(c, op, frame, w, lateral=lateral)

@@ -502,6 +502,14 @@ def _attachment_cycles(p: Problem) -> list[tuple[str, str]]:
     return []
 
 
+def root_object(p: Problem, name: str) -> str:
+    """The object at the root of ``name``'s attachment chain (a cap's bottle, a nut's beam)."""
+    obj = p.object(name)
+    while obj.attached is not None:
+        obj = p.object(obj.attached.to)
+    return obj.name
+
+
 def world_pose(p: Problem, name: str) -> np.ndarray:
     """World placement (4x4) of an object, following attachments."""
     obj = p.object(name)

@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 
 from lgpforce.kinematics import ArmKinematics
-from lgpforce.problem import Box, Cylinder, Object, Problem, shape_height, world_pose
+from lgpforce.problem import Box, Cylinder, Object, Problem, root_object, shape_height, world_pose
 from lgpforce.robots import load_arm
 
 #: Neutral Panda configuration (example-robot-data "qready"), rad.
@@ -68,10 +68,7 @@ class Scene:
 
     def root(self, name: str) -> str:
         """The object at the root of ``name``'s attachment chain (cap -> bottle)."""
-        obj = self.object(name)
-        while obj.attached is not None:
-            obj = self.object(obj.attached.to)
-        return obj.name
+        return root_object(self.problem, name)
 
     def attached_children(self, name: str) -> list[str]:
         """Every object rigidly attached (transitively) to ``name``."""

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import PlanResult, solve_skeleton
-from lgpforce.problem import Problem
+from lgpforce.problem import Problem, root_object
 from lgpforce.skeleton import Skeleton
 
 #: Actions that exert a task wrench (their keyframes carry forceful kinematic chains).
@@ -58,13 +58,6 @@ class SearchResult:
         return out
 
 
-def _root(problem: Problem, name: str) -> str:
-    obj = problem.object(name)
-    while obj.attached is not None:
-        obj = problem.object(obj.attached.to)
-    return obj.name
-
-
 def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
     """The key of forceful action ``index``: the action, the fixturing situation of its
     acted-on object and the grasps of the tools it uses, replayed from the skeleton."""
@@ -86,7 +79,7 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
             clamped.discard(a.args[1])
         elif a.name.startswith("pushin"):
             where.setdefault(f"press:{a.args[2]}", ("pressed", a.args[0], a.args[1]))
-    roots = sorted({_root(problem, o) for o in acted})
+    roots = sorted({root_object(problem, o) for o in acted})
     situation = []
     for r in roots:
         o = problem.object(r)

@@ -17,7 +17,7 @@ import pinocchio as pin
 from lgpforce import mechanics as mech
 from lgpforce.collision import SceneCollisionChecker
 from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
-from lgpforce.problem import Box, Cylinder, Problem, load_problem, shape_height
+from lgpforce.problem import Box, Cylinder, Problem, load_problem, root_object, shape_height
 from lgpforce.robots import load_arm
 from lgpforce.spatial import homogeneous, inverse, list_to_pose, rot_z, rotation_angle
 
@@ -241,7 +241,7 @@ def _allowed_contacts(problem: Problem, plan: dict, i: int) -> set[frozenset[str
         touched = set()
         for a in args:
             if a in names:
-                touched |= assembly(a) | assembly(_root(problem, a))
+                touched |= assembly(a) | assembly(root_object(problem, a))
         held = {n for n, e in kf["objects"].items() if e["attached"]["kind"] == "held"}
         for r in acting:
             for o in touched:
@@ -251,13 +251,6 @@ def _allowed_contacts(problem: Problem, plan: dict, i: int) -> set[frozenset[str
                 if o != tool:
                     allowed.add(frozenset((f"object/{tool}", f"object/{o}")))
     return allowed
-
-
-def _root(problem: Problem, name: str) -> str:
-    obj = problem.object(name)
-    while obj.attached is not None:
-        obj = problem.object(obj.attached.to)
-    return obj.name
 
 
 # --- forceful operations ---------------------------------------------------------------------
