@@ -174,7 +174,7 @@ class SolveOptions:
 
     seeds: int = 2
     seed: int = 0
-    max_iter: int = 500
+    max_iter: int = 150
     tol: float = 1e-6
     verbose: bool = False
     margin_weight: float = MARGIN_WEIGHT
@@ -957,26 +957,48 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveRes
     start = time.perf_counter()
     nlp, bounds = c.transcribe(options.margin_weight)
     solver = _ipopt(nlp, options)
-    elastic = _Elastic(c, nlp, bounds, options)
+    lazy = _LazyElastic(c, nlp, bounds, options)
     report = ca.Function("report", [nlp["x"]], [ca.vertcat(*[g.value for g in c.groups])
                                                if c.groups else ca.SX(0, 1)])
     lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]
     x = np.clip(bounds["x0"], lbx, ubx)
     stats_log: list[str] = []
+    block_k = np.concatenate([np.full(b.shape[0], k) for b, k in zip(c._x, c._xk, strict=True)]
+                             ) if c._x else np.zeros(0)
+    group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
+               if c.groups else np.zeros(0))
+    exact_iterations = 0
     for k in range(1, c.k + 1):
-        x, _slack = elastic.solve(x, keyframe=k)
-        stats_log.append(f"warm start keyframe {k}: {elastic.last}")
+        free = block_k == k
+        if not free.any():
+            continue
+        active = group_k == k
+        # the exact program first, staged through bounds; the elastic one (built only when
+        # needed) when a stage fails
+        sol = solver(x0=x, lbx=np.where(free, lbx, x), ubx=np.where(free, ubx, x),
+                     lbg=np.where(active, lbg, -np.inf), ubg=np.where(active, ubg, np.inf))
+        stats = solver.stats()
+        exact_iterations += int(stats.get("iter_count", 0))
+        if stats.get("success", False):
+            x = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+            stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
+            continue
+        x, _slack = lazy.get().solve(x, keyframe=k)
+        stats_log.append(f"warm start keyframe {k}: exact failed, elastic {lazy.get().last}")
     rng = np.random.default_rng(options.seed)
     attempts, status, best = 0, "not run", None
     for attempt in range(max(1, options.seeds)):
         attempts += 1
+        elastic = lazy.get() if lazy.built or attempt > 0 else None
         if attempt == 0:
-            x0, total = x, elastic.total_slack(x)
+            x0 = x
+            total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
         else:
             span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
             x0 = np.clip(x + rng.normal(0.0, 0.15, x.shape) * np.minimum(span, 2.0), lbx, ubx)
             total = np.inf
         if total > SLACK_TOL:
+            elastic = lazy.get()
             x0, total = elastic.solve(x0)
             stats_log.append(f"elastic attempt {attempt}: {elastic.last}, slack {total:.3g}")
         if best is None or total < best[1]:
@@ -985,7 +1007,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveRes
             continue
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
-        elastic.iterations += int(stats.get("iter_count", 0))
+        exact_iterations += int(stats.get("iter_count", 0))
         status = str(stats.get("return_status", ""))
         x_sol = np.array(sol["x"]).reshape(-1)
         viol = _violations(c, report(x_sol))
@@ -1000,12 +1022,13 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveRes
     if options.verbose:
         print("\n".join(stats_log))
     x_best, slack = best
-    violations = [] if slack <= SLACK_TOL else elastic.reasons(x_best, report)
+    violations = [] if slack <= SLACK_TOL else lazy.get().reasons(x_best, report)
     if slack <= SLACK_TOL:
         violations = _violations(c, report(x_best))
     ng = int(nlp["g"].shape[0])
     return SolveResult(success=not violations, compiler=c, x=x_best, violations=violations,
-                       seconds=time.perf_counter() - start, iterations=elastic.iterations,
+                       seconds=time.perf_counter() - start,
+                       iterations=exact_iterations + lazy.iterations,
                        attempts=attempts, n_variables=int(nlp["x"].shape[0]),
                        n_constraints=ng, status=status if not violations else "infeasible")
 
@@ -1022,6 +1045,32 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any
 ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0}
 #: Total weighted slack below which an elastic solution counts as feasible.
 SLACK_TOL = 1e-6
+
+
+class _LazyElastic:
+    """Builds the elastic program on first use (most solves never need it)."""
+
+    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
+        self.args = (c, nlp, bounds, options)
+        self.program: _Elastic | None = None
+        self.c = c
+
+    @property
+    def built(self) -> bool:
+        return self.program is not None
+
+    @property
+    def iterations(self) -> int:
+        return self.program.iterations if self.program else 0
+
+    def get(self) -> _Elastic:
+        if self.program is None:
+            self.program = _Elastic(*self.args)
+        return self.program
+
+    def exact_slack(self, x: np.ndarray, report: Any) -> float:
+        """0 if every group holds at ``x`` (checked without building the elastic program)."""
+        return 0.0 if not _violations(self.c, report(x)) else np.inf
 
 
 class _Elastic:
