@@ -91,3 +91,43 @@ def test_cutting_moves_the_block_then_vises_the_vegetable() -> None:
     assert "place left cucumber vise" in skeleton and "close_vise vise cucumber" in skeleton
     assert actions[-1] == "slice_cut left knife cucumber"
     assert fixing == ["vise vise", "vise vise"]
+
+
+def _cli(*args: str):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "lgpforce.cli", *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_cli_solve_searches_and_reports_json(tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "plan.json"
+    run = _cli("solve", str(ROOT / "problems" / "nut_fingers.yaml"), "--json", "--out", str(out))
+    assert run.returncode == 0, run.stderr
+    line = json.loads(run.stdout)
+    assert line["status"] == "solved" and line["skeleton"] == "hand_twist left nut bolt top"
+    plan = json.loads(out.read_text())
+    assert plan["status"] == "solved" and plan["search"]["tried"][0]["bound"] == "verified"
+
+
+def test_cli_no_plan_lists_what_was_tried() -> None:
+    run = _cli("solve", str(ROOT / "problems" / "cutting_knife_top_hard.yaml"), "--max-length",
+               "3", "--quiet")
+    assert run.returncode == 1 and run.stdout == ""
+    run = _cli("solve", str(ROOT / "problems" / "cutting_knife_top_hard.yaml"), "--max-length",
+               "3")
+    assert run.returncode == 1
+    assert "no plan" in run.stdout and "left grasp on knife limit surface" in run.stdout
+
+
+def test_cli_skeletons_lists_candidates_in_order() -> None:
+    run = _cli("skeletons", str(ROOT / "problems" / "bottle_fixturing_one_arm.yaml"),
+               "--max-length", "5")
+    assert run.returncode == 0
+    lines = [ln for ln in run.stdout.splitlines() if ". [" in ln]
+    assert lines[0].split("] ", 1)[1] == ("grasp_twist left cap bottle top; remove_cap left cap "
+                                         "bottle top")
+    assert "actions forbidden by the problem: contact_twist, tool_twist" in run.stdout
