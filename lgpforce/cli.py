@@ -102,6 +102,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     if args.out:
         save(result.plan, args.out)
+    _present(result.plan, problem, args)
     if args.json:
         import json
 
@@ -113,6 +114,25 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         if args.out:
             print(f"plan written to {args.out}")
     return EXIT_OK if result.solved else EXIT_NO_PLAN
+
+
+def _present(plan: dict, problem: Problem, args: argparse.Namespace) -> None:
+    """``--html FILE`` writes the animation; ``--view`` serves it live and waits."""
+    if plan.get("status") != "solved" or not (args.html or args.view):
+        return
+    from lgpforce import viewer
+
+    if args.html:
+        path = viewer.write_html(plan, problem, args.html)
+        print(f"animation written to {path} (self-contained, opens without a network)")
+    if args.view:
+        url = viewer.show(plan, problem)
+        print(f"live viewer at {url} — press Enter to stop", flush=True)
+        try:
+            input()
+        except EOFError:
+            pass
+        viewer.stop_live_viewers()
 
 
 def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
@@ -133,6 +153,8 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     if result.solved and args.out:
         save(result.plan, args.out)
+    if result.solved:
+        _present(result.plan, problem, args)
     if args.json:
         print(json.dumps({"status": "solved" if result.solved else "no plan",
                           "seconds": result.seconds, "candidates": result.candidates,
@@ -180,6 +202,27 @@ def _cmd_skeletons(args: argparse.Namespace) -> int:
     if len(enum.candidates) > args.limit:
         print(f"... {len(enum.candidates) - args.limit} more (--limit)")
     return EXIT_OK if enum.candidates else EXIT_NO_PLAN
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from lgpforce.plan import load
+
+    try:
+        plan = load(args.plan)
+        problem = load_problem(args.problem or plan["problem"]["file"])
+    except ProblemError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if plan.get("status") != "solved":
+        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
+              "shown", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    args.view = not args.html
+    _present(plan, problem, args)
+    return EXIT_OK
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
@@ -251,6 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop searching after S seconds (default 300)")
     solve.add_argument("--out", metavar="PLAN.json", help="write the plan certificate here")
     solve.add_argument("--seed", type=int, default=0, help="seed of the initial guesses")
+    solve.add_argument("--html", metavar="FILE.html",
+                       help="write the plan's animation as a self-contained HTML page")
+    solve.add_argument("--view", action="store_true",
+                       help="show the plan in a live meshcat viewer (loopback; prints its URL)")
     solve.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")
     solve.add_argument("--json", action="store_true", help="print one JSON line")
     solve.set_defaults(func=_cmd_solve)
@@ -260,6 +307,12 @@ def build_parser() -> argparse.ArgumentParser:
     sks.add_argument("--max-length", type=int, default=7, metavar="K")
     sks.add_argument("--limit", type=int, default=50, help="print at most this many")
     sks.set_defaults(func=_cmd_skeletons)
+
+    view = sub.add_parser("view", help="show a saved plan: live viewer, or --html FILE")
+    view.add_argument("plan", metavar="PLAN.json")
+    view.add_argument("--html", metavar="FILE.html", help="write a self-contained animation")
+    view.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    view.set_defaults(func=_cmd_view)
 
     ver = sub.add_parser("verify", help="re-check a plan certificate with plain Pinocchio + coal")
     ver.add_argument("plan", metavar="PLAN.json")
