@@ -17,14 +17,20 @@ The scene is rebuilt from the certificate (``docs/plan-format.md``) and its prob
   meshcat itself depends on). ``meshcat`` 0.3 has no text primitive (no ``SceneText``).
 
 :func:`animate` turns the keyframes into a :class:`meshcat.animation.Animation`,
-:func:`write_html` into a self-contained HTML file (three.js inlined, no network),
-:func:`show` serves it live on ``127.0.0.1``.
+:func:`write_html` into a self-contained HTML file (three.js inlined, no network; open it as
+``plan.html#keyframe=K`` for one keyframe, still), :func:`show` serves it live on
+``127.0.0.1`` and :func:`screenshot` renders a page with headless Chromium.
+
+meshcat's orbit camera always looks at the world origin, so the default view is made by
+shifting the root node (``/meshcat``) by minus the view target: node transforms below it are
+world poses, only the whole picture is offset.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import math
 import os
 import pathlib
@@ -51,9 +57,10 @@ __all__ = [
     "Scene",
     "animate",
     "build_scene",
-    "keyframe_html",
     "set_keyframe",
+    "screenshot",
     "show",
+    "stop_live_viewers",
     "write_html",
 ]
 
@@ -371,7 +378,8 @@ def _between(scene: Scene, k: int, s: float, start: _State, end: _State) -> _Sta
     """The scene at fraction ``s`` of action ``k`` (from keyframe ``k - 1`` to ``k``).
 
     Joint angles are interpolated linearly. An object held by the same robot at both
-    keyframes follows that robot's hand (``FK(q, grasp frame) @ relative_pose``), as does one
+    keyframes follows that robot's hand (``FK(q, grasp frame) @ relative_pose`` of keyframe
+    ``k``), as does one
     being put down, when letting go where the hand ends matches its next pose; an object
     attached to another at both follows its parent; any other object's pose is interpolated
     (straight line, constant-speed rotation).
@@ -388,8 +396,8 @@ def _between(scene: Scene, k: int, s: float, start: _State, end: _State) -> _Sta
         T = None
         if a["kind"] == "held" and a["robot"] in scene.robots:
             view = scene.robots[a["robot"]]
-            relative = list_to_pose(a["relative_pose"])
             same = b["kind"] == "held" and b["robot"] == a["robot"]
+            relative = list_to_pose((b if same else a)["relative_pose"])
             if same or _close(view.frame(end.q[a["robot"]]) @ relative, end.poses[name]):
                 T = view.frame(q[a["robot"]]) @ relative
         elif (a["kind"] == b["kind"] == "attached" and a["to"] == b["to"] and depth < 32
@@ -440,9 +448,9 @@ def _camera(problem: Problem, plan: dict[str, Any]) -> tuple[np.ndarray, np.ndar
         return 0.5 * (p.min(axis=0) + p.max(axis=0))
 
     target = 0.35 * centre(bases) + 0.65 * centre(objects)
-    target[2] = max(0.15, min(0.4, float(target[2])))
+    target[2] = max(0.25, min(0.45, float(target[2])))
     extent = float(np.max(pts[:, :2].max(axis=0) - pts[:, :2].min(axis=0)))
-    distance = max(1.15, 1.4 * extent)
+    distance = max(1.0, 1.3 * extent)
     # Look across the robots' reach: from the objects' side, 32 degrees to the right, or,
     # when the robots surround the objects, from -y.
     reach = (centre(objects) - centre(bases))[:2]
@@ -463,7 +471,8 @@ def build_scene(plan: dict[str, Any], problem: Problem | None, vis: meshcat.Visu
     shapes; each forceful operation its force arrow, torque arc and chain-frame triads
     (hidden unless ``keyframe`` is the operation's); each keyframe a text plate with its
     action (only that of ``keyframe`` visible). Previous drawings under the same groups
-    are deleted, so a live viewer can be reused.
+    are deleted, so a live viewer can be reused. Sets the default camera, hides meshcat's
+    grid and axes, and shifts ``vis``'s node so that the view target is at the origin.
     """
     if problem is None:
         problem = load_problem(plan["problem"]["file"])
@@ -519,7 +528,9 @@ def build_scene(plan: dict[str, Any], problem: Problem | None, vis: meshcat.Visu
     vis["/Cameras/default/rotated/<object>"].set_property("position", [d[0], d[2], -d[1]])
 
     n = len(plan["keyframes"])
-    label_centre = target + np.array([0.0, 0.0, 0.6])
+    # The action plates float near the top of the default view, 0.8 m from the camera.
+    R = _look_at(position, target)
+    label_centre = position - 0.8 * R[:, 2] + 0.46 * R[:, 1]
     R = _look_at(position, label_centre)
     for k, kf in enumerate(plan["keyframes"]):
         text = "initial scene" if k == 0 else f"{k}/{n - 1}  {kf['action']}"
@@ -661,45 +672,85 @@ def _write(path: str | os.PathLike[str], html: str) -> pathlib.Path:
     return out
 
 
+_COMMAND = re.compile(r"data:application/octet-binary;base64,")
+_AUTOPLAY = """<script>
+// lgpforce: once every scene command above has been handled (meshcat handles them
+// asynchronously, and a short animation started earlier could end before the meshes are in),
+// play the animation; or, for a page address ending in #keyframe=K, show keyframe K still.
+(function () {
+  var total = %(total)d, handled = 0, times = %(times)s;
+  var handle = viewer.handle_command_bytearray.bind(viewer);
+  function start() {
+    var animator = viewer.animator, match = /keyframe=(-?[0-9]+)/.exec(location.hash);
+    if (match === null) { animator.reset(); animator.play(); return; }
+    var k = parseInt(match[1], 10);
+    if (k < 0) { k += times.length; }
+    k = Math.max(0, Math.min(times.length - 1, k));
+    animator.actions.forEach(function (action) { action.play(); });
+    animator.seek(times[k]);
+  }
+  viewer.handle_command_bytearray = function (bytes) {
+    try { handle(bytes); } finally {
+      handled += 1;
+      if (handled === total) { start(); }
+    }
+  };
+})();
+</script>
+</body>"""
+
+
+def _keyframe_times(n: int, fps: int, seconds_per_action: float) -> list[float]:
+    """Animation time [s] showing each keyframe: the end of its action's hold (0 for 0)."""
+    per_action = max(2, round(seconds_per_action * fps))
+    times = [0.0]
+    for k in range(1, n):
+        frame = k * per_action if k == n - 1 else k * per_action - 1
+        times.append(frame / fps)
+    return times
+
+
 def write_html(plan: dict[str, Any], problem: Problem | None, path: str | os.PathLike[str],
                fps: int = 30, seconds_per_action: float = 1.5) -> pathlib.Path:
     """Write the animated plan as one self-contained HTML file (no network needed to view).
 
     The file inlines meshcat's viewer (three.js included), the robot meshes and the
-    animation, which plays once on opening (the "Animations" panel replays and scrubs it).
-    ``problem`` defaults to the plan's problem file. Returns the path written.
+    animation, which plays once when the page has loaded (the "Animations" panel of "Open
+    Controls" replays and scrubs it). Opened as ``plan.html#keyframe=K`` it shows keyframe
+    ``K`` still instead (negative ``K`` counts from the end), with that action's label and
+    operation drawings. ``problem`` defaults to the plan's problem file. Returns the path.
     """
     if problem is None:
         problem = load_problem(plan["problem"]["file"])
-    with _private_visualizer() as vis:
-        scene = build_scene(plan, problem, vis)
-        anim = animate(plan, problem, vis, fps=fps, seconds_per_action=seconds_per_action,
-                       scene=scene)
-        vis.set_animation(anim, play=True, repetitions=1)
-        html = vis.static_html()
+
+    def page(play: bool) -> str:
+        with _private_visualizer() as vis:
+            scene = build_scene(plan, problem, vis)
+            anim = animate(plan, problem, vis, fps=fps, seconds_per_action=seconds_per_action,
+                           scene=scene)
+            vis.set_animation(anim, play=play, repetitions=1)
+            return vis.static_html()
+
+    html = page(play=False)
+    if html.count("</body>") == 1 and "viewer.handle_command_bytearray" in html:
+        times = _keyframe_times(len(plan["keyframes"]), fps, seconds_per_action)
+        html = html.replace("</body>", _AUTOPLAY % {"total": len(_COMMAND.findall(html)),
+                                                   "times": json.dumps(times)})
+    else:  # not the page layout we know: let meshcat start the animation itself
+        html = page(play=True)
     return _write(path, html)
 
 
-def keyframe_html(plan: dict[str, Any], problem: Problem | None,
-                  path: str | os.PathLike[str], keyframe: int = -1) -> pathlib.Path:
-    """Write one keyframe, still, as self-contained HTML (for screenshots and reports)."""
-    if problem is None:
-        problem = load_problem(plan["problem"]["file"])
-    with _private_visualizer() as vis:
-        build_scene(plan, problem, vis, keyframe=keyframe)
-        html = vis.static_html()
-    return _write(path, html)
-
-
-_LIVE: list[meshcat.Visualizer] = []  # keeps live viewers (and their servers) referenced
+_LIVE: list[meshcat.Visualizer] = []  # live viewers of show(), until stop_live_viewers()
 
 
 def show(plan: dict[str, Any], problem: Problem | None = None, open_browser: bool = False,
          fps: int = 30, seconds_per_action: float = 1.5) -> str:
     """Serve the animated plan on a live meshcat viewer (127.0.0.1) and return its URL.
 
-    Does not block: the meshcat server runs as a child process until this Python process
-    exits, so a script should wait (e.g. ``input()``) while the page is looked at.
+    Does not block: the meshcat server runs as a child process until
+    :func:`stop_live_viewers` or the end of this Python process, so a script should wait
+    (e.g. ``input()``) while the page is looked at.
     """
     if problem is None:
         problem = load_problem(plan["problem"]["file"])
@@ -713,3 +764,73 @@ def show(plan: dict[str, Any], problem: Problem | None = None, open_browser: boo
     if open_browser:
         vis.open()
     return vis.url()
+
+
+def stop_live_viewers() -> None:
+    """Stop the meshcat servers started by :func:`show`."""
+    while _LIVE:
+        window = _LIVE.pop().window
+        window.zmq_socket.close(linger=0)
+        proc = getattr(window, "server_proc", None)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+#: Chromium flags for an offline render (no network, throw-away profile). WebGL is asked of
+#: SwiftShader explicitly: the implicit software fallback is deprecated (Chromium warns); the
+#: page is our own, so its "unsafe" label does not matter here.
+CHROMIUM_FLAGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--enable-logging=stderr", "--v=0", "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+)
+
+
+def screenshot(html: str | os.PathLike[str], png: str | os.PathLike[str],
+               chromium: str | None = None, budget_ms: int = 8000,
+               size: tuple[int, int] = (1024, 768), timeout: float = 45.0,
+               attempts: int = 2, keyframe: int | None = None) -> str:
+    """Render an HTML file with headless Chromium into ``png``; return Chromium's stderr.
+
+    ``budget_ms`` of virtual time pass before the picture is taken (the page's timers and
+    animations run that long). ``keyframe`` opens a :func:`write_html` page at
+    ``#keyframe=K``: that keyframe, still (rendering a playing animation frame by frame in
+    software takes Chromium long). Each attempt runs in a fresh temporary profile and is killed,
+    with its child processes, after ``timeout`` seconds. Raises ``FileNotFoundError`` without
+    a Chromium (default: ``chromium`` on the PATH, else ``/usr/bin/chromium``) and
+    ``RuntimeError`` when no attempt produced the picture.
+    """
+    import shutil
+    import signal
+    import subprocess
+    import tempfile
+
+    exe = chromium or shutil.which("chromium") or "/usr/bin/chromium"
+    if not os.path.isfile(exe):
+        raise FileNotFoundError(f"no Chromium at {exe} (Debian: apt-get install -y chromium)")
+    html_path, png_path = pathlib.Path(html).resolve(), pathlib.Path(png).resolve()
+    url = html_path.as_uri() + ("" if keyframe is None else f"#keyframe={int(keyframe)}")
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    logs = []
+    for _attempt in range(max(1, attempts)):
+        png_path.unlink(missing_ok=True)
+        with tempfile.TemporaryDirectory(prefix="lgpforce-chromium-") as profile:
+            args = [exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                    f"--virtual-time-budget={int(budget_ms)}", f"--screenshot={png_path}",
+                    f"--window-size={size[0]},{size[1]}", url]
+            proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    start_new_session=True)
+            try:
+                _out, err = proc.communicate(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)  # Chromium and its helpers, ours only
+                _out, err = proc.communicate()
+                logs.append(err.decode("utf-8", "replace") + f"\n[timed out after {timeout} s]")
+                continue
+        log = err.decode("utf-8", "replace")
+        if proc.returncode == 0 and png_path.is_file() and png_path.stat().st_size > 0:
+            return log
+        logs.append(log + f"\n[exit code {proc.returncode}]")
+    raise RuntimeError(f"Chromium made no screenshot of {html_path}:\n" + logs[-1][-4000:])
