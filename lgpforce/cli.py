@@ -204,18 +204,25 @@ def _cmd_skeletons(args: argparse.Namespace) -> int:
     return EXIT_OK if enum.candidates else EXIT_NO_PLAN
 
 
-def _cmd_view(args: argparse.Namespace) -> int:
+def _load_plan(args: argparse.Namespace) -> tuple[dict, Problem] | None:
+    """The plan certificate ``args.plan`` and its problem, or None after printing why not."""
     from lgpforce.plan import load
 
     try:
         plan = load(args.plan)
-        problem = load_problem(args.problem or plan["problem"]["file"])
+        return plan, load_problem(args.problem or plan["problem"]["file"])
     except ProblemError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
+    return None
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    loaded = _load_plan(args)
+    if loaded is None:
         return EXIT_BAD_INPUT
+    plan, problem = loaded
     if plan.get("status") != "solved":
         print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
               "shown", file=sys.stderr)
@@ -226,18 +233,12 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from lgpforce.plan import load
     from lgpforce.verify import verify
 
-    try:
-        plan = load(args.plan)
-        problem = load_problem(args.problem or plan["problem"]["file"])
-    except ProblemError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    loaded = _load_plan(args)
+    if loaded is None:
         return EXIT_BAD_INPUT
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    plan, problem = loaded
     report = verify(plan, problem)
     print(report)
     return EXIT_OK if report.ok else EXIT_NO_PLAN
