@@ -62,7 +62,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from lgpforce.problem import Box, Problem, Vise, rpy_to_matrix, world_pose
+from lgpforce.problem import Box, Cylinder, Object, Problem, Vise, rpy_to_matrix, world_pose
 from lgpforce.robots import load_arm_with_geometry, robot_urdf
 
 __all__ = [
@@ -170,6 +170,15 @@ def resting_pairs(problem: Problem, supports: Mapping[str, str] | None = None
         if support:
             pairs.add(frozenset((f"object/{obj.name}", body_name(problem, support))))
     return pairs
+
+
+def jaw_width(obj: Object, rotation: np.ndarray, vise: Vise) -> float:
+    """Width of ``obj`` (world rotation ``rotation``) across the jaws of ``vise``: the gap at
+    which the closed vise clamps it."""
+    if isinstance(obj.shape, Cylinder):
+        return 2 * obj.shape.radius
+    y = rpy_to_matrix(0.0, 0.0, vise.yaw)[:, 1]
+    return float(np.abs(np.asarray(rotation, float).T @ y) @ np.array(obj.shape.size))
 
 
 def vise_boxes(problem: Problem, vise: Vise, opening: float
@@ -444,15 +453,8 @@ class SceneCollisionChecker:
         """Initial jaw gap: open, or closed on the object resting in it (0 if none)."""
         if not vise.closed:
             return vise.max_opening
-        y = rpy_to_matrix(0.0, 0.0, vise.yaw)[:, 1]
-        widths = []
-        for obj in self.problem.objects:
-            if obj.on == vise.name:
-                R = world_pose(self.problem, obj.name)[:3, :3]
-                if isinstance(obj.shape, Box):
-                    widths.append(float(np.abs(R.T @ y) @ np.array(obj.shape.size)))
-                else:
-                    widths.append(2 * obj.shape.radius)
+        widths = [jaw_width(obj, world_pose(self.problem, obj.name)[:3, :3], vise)
+                  for obj in self.problem.objects if obj.on == vise.name]
         return min(max(widths, default=0.0), vise.max_opening)
 
     # --- queries ------------------------------------------------------------------------

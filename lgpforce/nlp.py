@@ -233,14 +233,7 @@ class Compiler:
         lb = np.broadcast_to(np.asarray(lb, float).reshape(-1), (n,)).copy()
         ub = np.broadcast_to(np.asarray(ub, float).reshape(-1), (n,)).copy()
         if value is None:  # default report: the worst violation
-            viol = []
-            for i in range(n):
-                if np.isfinite(ub[i]):
-                    viol.append(expr[i] - ub[i])
-                if np.isfinite(lb[i]):
-                    viol.append(lb[i] - expr[i])
-            value = ca.mmax(ca.vertcat(*viol)) if viol else ca.SX(0)
-            limit = 0.0
+            value, limit = _excess(expr, lb, ub), 0.0
         self.groups.append(Group(label, self.k, str(self.action) if self.action else "initial",
                                  expr, lb, ub, value, limit, kind))
 
@@ -260,12 +253,6 @@ class Compiler:
                 self._x0[i] = np.broadcast_to(np.asarray(value, float), block.shape[0]).copy()
                 return
         raise KeyError("unknown variable block")
-
-    def hand_guess(self, robot: str) -> np.ndarray:
-        """Rotation of the robot's grasp frame at its configuration guess."""
-        kin = self.scene.robots[robot].kin
-        R, _ = kin.frame_pose(ca.DM(self.robots[robot].q_guess), GRASP_FRAME)
-        return np.array(R)
 
     def hand_turn(self, robot: str, R_target: np.ndarray, at: np.ndarray) -> float:
         """How unnatural a hand orientation is for ``robot`` reaching point ``at``: the
@@ -581,7 +568,7 @@ class Compiler:
     def vise_segments(self, ignore: set[str]) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Boxes (label, centre pose 4x4, size) of every vise's jaws at their current opening
         (closed on an object, or fully open) — the same geometry the coal check uses."""
-        from lgpforce.collision import vise_boxes
+        from lgpforce.collision import jaw_width, vise_boxes
 
         out = []
         for v in self.problem.vises:
@@ -590,8 +577,8 @@ class Compiler:
             held = self.vise_closed[v.name]
             opening = v.max_opening
             if held is not None:
-                shape = self.scene.object(held).shape
-                opening = 2 * shape.radius if shape.type == "cylinder" else shape.size[1]
+                R_held, _ = self._guess_pose(held)
+                opening = jaw_width(self.scene.object(held), R_held, v)
             for part, size, T in vise_boxes(self.problem, v, opening):
                 out.append((f"{v.name} {part}", T, size))
         return out
@@ -1119,7 +1106,7 @@ class _Elastic:
                                       ) if c._x else np.zeros(0)
         self.slack_k = np.array([g.keyframe for g in self.soft])
         self.residual = ca.Function("soft", [nlp["x"]], [ca.vertcat(
-            *[_group_excess(g) for g in self.soft]) if self.soft else ca.SX(0, 1)])
+            *[_excess(g.expr, g.lb, g.ub) for g in self.soft]) if self.soft else ca.SX(0, 1)])
         self.iterations = 0
         self.last = ""
 
@@ -1162,14 +1149,14 @@ class _Elastic:
         return out
 
 
-def _group_excess(grp: Group) -> Any:
-    """How far a group's rows exceed their bounds (the slack the group needs)."""
+def _excess(expr: Any, lb: np.ndarray, ub: np.ndarray) -> Any:
+    """How far the rows of ``lb <= expr <= ub`` exceed their bounds (max over rows)."""
     parts = []
-    for j in range(grp.expr.shape[0]):
-        if np.isfinite(grp.ub[j]):
-            parts.append(grp.expr[j] - grp.ub[j])
-        if np.isfinite(grp.lb[j]):
-            parts.append(grp.lb[j] - grp.expr[j])
+    for j in range(expr.shape[0]):
+        if np.isfinite(ub[j]):
+            parts.append(expr[j] - ub[j])
+        if np.isfinite(lb[j]):
+            parts.append(lb[j] - expr[j])
     return ca.mmax(ca.vertcat(*parts)) if parts else ca.SX(0)
 
 

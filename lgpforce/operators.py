@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from lgpforce import mechanics as mech
+from lgpforce.collision import jaw_width
 from lgpforce.nlp import CompileError, Compiler, ForcefulOperation, Held, Load, Resting
 from lgpforce.scene import Cylinder, footprint_discs, height
 from lgpforce.skeleton import Action, Signature
@@ -159,11 +160,6 @@ def _tool_on(c: Compiler, robot: str, tool: str, target: ca.SX, label: str) -> N
     c.equal(label, tip - target)
 
 
-def _top_point(c: Compiler, obj: str) -> ca.SX:
-    R, p = c.pose(obj)
-    return R @ ca.DM([0.0, 0.0, height(c.scene.object(obj))]) + p
-
-
 # --- kinematic operators --------------------------------------------------------------------
 
 
@@ -203,7 +199,7 @@ def _support_frame(c: Compiler, obj: str, support: str) -> tuple:
         if v.name == support:
             if c.vise_closed[v.name] is not None:
                 raise _fail(c, f"vise {v.name} is closed")
-            width = 2 * o.shape.radius if isinstance(o.shape, Cylinder) else o.shape.size[1]
+            width = jaw_width(o, rot_z(v.yaw), v)  # a box goes in aligned with the jaws
             if width > v.max_opening:
                 raise _fail(c, f"{obj} is {width * 100:.1f} cm wide; vise {v.name} opens "
                                f"{v.max_opening * 100:.1f} cm")
@@ -279,10 +275,8 @@ def close_vise(c: Compiler, a: Action) -> None:
     if c.vise_closed[vise] is not None:
         raise _fail(c, f"vise {vise} is already closed")
     v = next(x for x in c.problem.vises if x.name == vise)
-    floor = v.centre[2] - v.jaw_height / 2
     if height(c.scene.object(obj)) < v.jaw_height / 2:
         raise _fail(c, f"{obj} is too low for the jaws of {vise}")
-    del floor
     c.vise_closed[vise] = obj
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from lgpforce import mechanics as mech
-from lgpforce.collision import SceneCollisionChecker
+from lgpforce.collision import SceneCollisionChecker, jaw_width
 from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, root_object, shape_height
 from lgpforce.robots import load_arm
@@ -193,9 +193,7 @@ def _check_collisions(report: VerifyReport, problem: Problem, plan: dict,
         for v in problem.vises:
             held = kf["vises"][v.name]["closed_on"]
             if held is not None:
-                o = problem.object(held)
-                openings[v.name] = (2 * o.shape.radius if isinstance(o.shape, Cylinder)
-                                    else o.shape.size[1])
+                openings[v.name] = jaw_width(problem.object(held), poses[i][held][:3, :3], v)
         found = checker.check(qs[i], poses[i], allowed, openings or None)
         for col in found:
             report.failures.append(f"keyframe {i} ({kf['action']}): collision {col.a} - "

@@ -47,7 +47,7 @@ import numpy as np
 import pinocchio as pin
 from pinocchio.visualize import MeshcatVisualizer
 
-from lgpforce.collision import vise_boxes
+from lgpforce.collision import jaw_width, vise_boxes
 from lgpforce.problem import Box, Cylinder, Problem, Vise, load_problem, shape_height
 from lgpforce.robots import load_arm_with_geometry
 from lgpforce.spatial import homogeneous, list_to_pose, rot_x, rot_z
@@ -331,14 +331,8 @@ def _vise_opening(problem: Problem, vise: Vise, kf: dict[str, Any]) -> float:
     held = kf.get("vises", {}).get(vise.name, {}).get("closed_on")
     if held is None:
         return vise.max_opening
-    obj = problem.object(held)
-    if isinstance(obj.shape, Cylinder):
-        width = 2 * obj.shape.radius
-    else:
-        R = list_to_pose(kf["objects"][held]["pose"])[:3, :3]
-        y = rot_z(vise.yaw)[:, 1]
-        width = float(np.abs(R.T @ y) @ np.array(obj.shape.size))
-    return min(width, vise.max_opening)
+    R = list_to_pose(kf["objects"][held]["pose"])[:3, :3]
+    return min(jaw_width(problem.object(held), R, vise), vise.max_opening)
 
 
 def _robot_paths(plan: dict[str, Any]) -> dict[str, list[np.ndarray]]:
