@@ -374,22 +374,33 @@ def _cap_and_bottle(c: Compiler, cap: str, bottle: str) -> None:
         raise _fail(c, f"{cap} is not a closed cap on {bottle}")
 
 
+def _grasp_and_twist(c: Compiler, robot: str, obj: str, family: str, operation: str,
+                     verb: str, ignore: set[str], extra_down: bool = False,
+                     lateral: bool = False) -> None:
+    """Grasp ``obj`` and exert the task's ``operation`` wrench through the grasp (with an
+    extra downward push or a lateral force as decision variables), the object's root fixtured
+    by whatever holds it."""
+    c.move(robot)
+    c.new_grasp(robot, obj, family)
+    op, frame, w = c.operation(operation, obj)
+    extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 5.0) if extra_down else None
+    side = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0) if lateral else None
+    exerted = _exerted(c, op, frame, w, extra_down=extra, lateral=side)
+    c.grasp_joint(op, robot, exerted, obj)
+    c.robot_joints(op, robot, exerted, f"{robot} {verb} {obj}:")
+    op.decision["fixturing"] = c.fixture(op, obj)
+    c.hand_clear_of(robot, ignore, f"{robot} twisting {obj}")
+    c.twisted.add(obj)
+
+
 def grasp_twist(c: Compiler, a: Action) -> None:
     """Grasp the cap and push-twist it (extra downward push allowed)."""
     robot, cap, bottle = a.args[:3]
     _hand_empty(c, robot)
     _cap_and_bottle(c, cap, bottle)
     family = _family(c, cap, a.args[3] if len(a.args) > 3 else None)
-    c.move(robot)
-    c.new_grasp(robot, cap, family)
-    op, frame, w = c.operation("push_twist", cap)
-    extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 5.0)
-    exerted = _exerted(c, op, frame, w, extra_down=extra)
-    c.grasp_joint(op, robot, exerted, cap)
-    c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
-    op.decision["fixturing"] = c.fixture(op, cap)
-    c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
-    c.twisted.add(cap)
+    _grasp_and_twist(c, robot, cap, family, "push_twist", "push-twisting",
+                     set(c.assembly(c.scene.root(cap))), extra_down=True)
 
 
 def contact_twist(c: Compiler, a: Action) -> None:
@@ -469,17 +480,9 @@ def hand_twist(c: Compiler, a: Action) -> None:
     _hand_empty(c, robot)
     _nut_and_bolt(c, nut, bolt)
     family = _family(c, nut, a.args[3] if len(a.args) > 3 else None)
-    c.move(robot)
-    c.new_grasp(robot, nut, family)
-    op, frame, w = c.operation("twist", nut)
-    lateral = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0)
-    exerted = _exerted(c, op, frame, w, lateral=lateral)
-    c.grasp_joint(op, robot, exerted, nut)
-    c.robot_joints(op, robot, exerted, f"{robot} twisting {nut}:")
-    op.decision["fixturing"] = c.fixture(op, nut)
-    c.hand_clear_of(robot, set(c.assembly(c.scene.root(nut))) - {c.scene.root(nut)},
-                    f"{robot} twisting {nut}")
-    c.twisted.add(nut)
+    root = c.scene.root(nut)
+    _grasp_and_twist(c, robot, nut, family, "twist", "twisting",
+                     set(c.assembly(root)) - {root}, lateral=True)
 
 
 def tool_twist_nut(c: Compiler, a: Action) -> None:
