@@ -85,7 +85,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_solve(args: argparse.Namespace) -> int:
     from lgpforce.nlp import SolveOptions
     from lgpforce.plan import save
-    from lgpforce.planner import solve_skeleton
+    from lgpforce.search import solve_within
     from lgpforce.skeleton import SkeletonError
 
     try:
@@ -93,10 +93,15 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     except ProblemError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if not args.cost_threshold >= 0:
+        print(f"error: --cost-threshold: expected a number >= 0 (or inf), got "
+              f"{args.cost_threshold}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.skeleton is None:
         return _search_and_report(problem, args)
     try:
-        result = solve_skeleton(problem, args.skeleton, SolveOptions(seed=args.seed))
+        result = solve_within(problem, args.skeleton, SolveOptions(seed=args.seed),
+                              args.cost_threshold)
     except SkeletonError as exc:
         print(f"error: --skeleton: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -108,6 +113,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
         print(json.dumps({"status": result.plan["status"], "seconds": result.seconds,
                           "skeleton": result.plan.get("skeleton_text"),
+                          "cost": result.plan.get("cost"),
                           "reasons": result.reasons, "out": args.out}))
     elif not args.quiet:
         print(result.summary())
@@ -147,7 +153,8 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             print(message, file=sys.stderr, flush=True)
 
     try:
-        result = search(problem, args.max_length, args.time_limit, args.seed, progress)
+        result = search(problem, args.max_length, args.time_limit, args.seed, progress,
+                        cost_threshold=args.cost_threshold)
     except DomainError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -159,8 +166,10 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
         print(json.dumps({"status": "solved" if result.solved else "no plan",
                           "seconds": result.seconds, "candidates": result.candidates,
                           "bounds": result.counts(), "stop": result.stop,
+                          "cost": result.plan.get("cost") if result.plan else None,
                           "skeleton": result.plan["skeleton_text"] if result.plan else None,
-                          "tried": [a.__dict__ for a in result.attempts], "out": args.out}))
+                          "tried": [_attempt_json(a) for a in result.attempts],
+                          "out": args.out}))
     elif not args.quiet:
         if result.solved:
             plan = result.plan
@@ -169,6 +178,12 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             print(f"solved in {result.seconds:.1f} s, candidate {result.candidates} in search "
                   f"order: {plan['skeleton_text']}")
             print(f"  fixturing: {fix}; bounds used: {result.counts()}")
+            rob = plan.get("robustness")
+            if rob:
+                lo, hi = rob["cost_interval"]
+                print(f"  certified cost {_cost(rob['cost'])} (95% {_cost(lo)}-{_cost(hi)}), "
+                      f"P[success] {rob['success_probability']:.3f}"
+                      + (f", margin {rob['margin']:.2f}" if rob.get("margin") else ""))
             if args.out:
                 print(f"plan written to {args.out}")
         else:
@@ -176,6 +191,17 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             for a in result.attempts[:25]:
                 print(f"  [{a.bound}] {a.skeleton}: {a.reason}")
     return EXIT_OK if result.solved else EXIT_NO_PLAN
+
+
+def _attempt_json(a) -> dict:
+    out = dict(a.__dict__)
+    if out.get("cost") is not None and out["cost"] == float("inf"):
+        out["cost"] = "infinity"
+    return out
+
+
+def _cost(c) -> str:
+    return "infinity" if c == "infinity" else f"{float(c):.3f}"
 
 
 def _cmd_skeletons(args: argparse.Namespace) -> int:
@@ -244,6 +270,34 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_OK if report.ok else EXIT_NO_PLAN
 
 
+def _cmd_certify(args: argparse.Namespace) -> int:
+    from lgpforce.robust import certify, format_cost
+
+    loaded = _load_plan(args)
+    if loaded is None:
+        return EXIT_BAD_INPUT
+    plan, problem = loaded
+    if plan.get("status") != "solved":
+        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
+              "certified", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.samples is not None and args.samples < 1:
+        print(f"error: --samples: expected a positive count, got {args.samples}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    est = certify(plan, problem, samples=args.samples, seed=args.seed)
+    lo, hi = est.cost_interval
+    print(f"certified cost {format_cost(est.cost)} (95% {format_cost(lo)}-{format_cost(hi)}), "
+          f"P[success] {est.probability:.4f}; {est.samples} samples per operator, seed "
+          f"{args.seed}, {est.seconds * 1000:.0f} ms")
+    for op in est.operators:
+        a, b = op.interval
+        weak = f"; weakest {op.weakest}" if op.weakest else ""
+        print(f"  keyframe {op.keyframe} {op.action}: P {op.probability:.4f} "
+              f"({a:.4f}-{b:.4f}), cost {format_cost(op.cost)}{weak}")
+    return EXIT_OK
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -254,6 +308,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"error: --root {root}: expected the repository root (with problems/ and "
               "skeletons/)", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.suite == "robust":
+        from lgpforce.bench_robust import run
+
+        docs = Path(args.out).parent if args.out else None
+        say = (lambda _m: None) if args.quiet else (lambda m: print(m, flush=True))
+        run(root, docs, seeds=args.seeds, say=say)
+        print(f"figures in {docs / 'images'} and tables in {docs / 'robustness.md'}" if docs
+              else "(give --out docs/robustness.md to write the figures and tables)")
+        return EXIT_OK
     if args.suite == "search":
         rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
         table = search_table(rows, args.repeat, args.max_length)
@@ -294,7 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--time-limit", type=float, default=300.0, metavar="S",
                        help="stop searching after S seconds (default 300)")
     solve.add_argument("--out", metavar="PLAN.json", help="write the plan certificate here")
-    solve.add_argument("--seed", type=int, default=0, help="seed of the initial guesses")
+    solve.add_argument("--seed", type=int, default=0,
+                       help="seed of the initial guesses and of the Monte Carlo certification")
+    solve.add_argument("--cost-threshold", type=float, default=float("inf"), metavar="C",
+                       help="accept only plans whose certified cost -log P[success] is at "
+                            "most C (robust planning; default: no threshold)")
     solve.add_argument("--html", metavar="FILE.html",
                        help="write the plan's animation as a self-contained HTML page")
     solve.add_argument("--view", action="store_true",
@@ -320,10 +387,21 @@ def build_parser() -> argparse.ArgumentParser:
     ver.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
     ver.set_defaults(func=_cmd_verify)
 
+    cert = sub.add_parser("certify", help="Monte Carlo success probability of a saved plan")
+    cert.add_argument("plan", metavar="PLAN.json")
+    cert.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    cert.add_argument("--samples", type=int, default=None,
+                      help="samples per operator (default: the problem's uncertainty.samples)")
+    cert.add_argument("--seed", type=int, default=0)
+    cert.set_defaults(func=_cmd_certify)
+
     bench = sub.add_parser("bench", help="benchmarks (timings are reported, never asserted)")
-    bench.add_argument("suite", choices=["skeletons", "search"],
+    bench.add_argument("suite", choices=["skeletons", "search", "robust"],
                        help="skeletons: every hand-written paper strategy, median solve time; "
-                            "search: every problem file, the strategy found and the time")
+                            "search: every problem file, the strategy found and the time; "
+                            "robust: the paper's robustness experiments (figures + tables)")
+    bench.add_argument("--seeds", type=int, default=10,
+                       help="robust: seeds per cost threshold (default 10, as the paper)")
     bench.add_argument("--max-length", type=int, default=7, metavar="K")
     bench.add_argument("--repeat", type=int, default=3, help="runs per case (median)")
     bench.add_argument("--root", default=".", help="repository root (problems/, skeletons/)")

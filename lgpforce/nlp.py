@@ -13,6 +13,7 @@ the moment it grasps, places or exerts its wrench, recorded with the state after
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ import numpy as np
 
 from lgpforce import mechanics as mech
 from lgpforce.grasps import GraspFamily, grasp_family
+from lgpforce.robust import Perturbation, edge_distance
 from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
 from lgpforce.spatial import orientation_residual, rot_z, rotation_angle
@@ -31,6 +33,9 @@ Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 
 #: Penalty weight of the stability-margin term in the objective.
 MARGIN_WEIGHT = 1e-2
+#: Weight of the common margin-level slack in the objective (robust mode): pushes the plan
+#: toward larger certified success, well above the nominal margin term.
+ROBUST_WEIGHT = 1.0
 #: Keyframe objects must stay this far apart (m) beyond their footprint discs.
 CLEARANCE = 0.005
 #: Links whose fitted spheres join the hand spheres in keyframe collision avoidance.
@@ -184,8 +189,12 @@ class SolveOptions:
 class Compiler:
     """Builds the NLP of one skeleton; operator builders call its methods."""
 
-    def __init__(self, scene: Scene, skeleton: Skeleton):
+    def __init__(self, scene: Scene, skeleton: Skeleton, margin: float = 0.0):
         self.scene = scene
+        #: chance-constraint margin level kappa in [0, 1] (0: nominal constraints only)
+        self.margin = float(margin)
+        self.uncertainty = Perturbation.of(scene.problem)
+        self._robust_t: Any = None
         self.problem = scene.problem
         self.skeleton = skeleton
         self._x: list[Any] = []
@@ -214,15 +223,18 @@ class Compiler:
 
     # --- variables and constraints ------------------------------------------------------
 
-    def var(self, name: str, n: int, lb: Any, ub: Any, init: Any) -> Any:
-        """A decision-variable block of size ``n`` with bounds and an initial guess."""
+    def var(self, name: str, n: int, lb: Any, ub: Any, init: Any,
+            keyframe: int | None = None) -> Any:
+        """A decision-variable block of size ``n`` with bounds and an initial guess; it
+        belongs to the current keyframe (free in that stage of the warm start) unless
+        ``keyframe`` says otherwise (0: fixed at its guess until the whole program runs)."""
         x = ca.SX.sym(f"k{self.k}_{name}", n)
         self._x.append(x)
         self._lbx.append(np.broadcast_to(np.asarray(lb, float), (n,)).copy())
         self._ubx.append(np.broadcast_to(np.asarray(ub, float), (n,)).copy())
         self._x0.append(np.broadcast_to(np.asarray(init, float), (n,)).copy())
         self._xnames.append(name)
-        self._xk.append(self.k)
+        self._xk.append(self.k if keyframe is None else keyframe)
         return x
 
     def add(self, label: str, expr: Any, lb: Any, ub: Any, kind: str,
@@ -632,6 +644,84 @@ class Compiler:
 
     # --- chains -------------------------------------------------------------------------
 
+    # --- chance-constraint margins (robust mode) ---------------------------------------
+
+    def tightened(self, load: Load) -> Any:
+        """A load with every task wrench scaled to the margin level's harmful end
+        ``1 + kappa (hi - 1)`` (a grasp's shared part with it); weights and extra forces as
+        they are."""
+        s = 1.0 + self.margin * (self.uncertainty.wrench_scale[1] - 1.0)
+        total = ca.SX.zeros(6)
+        for _label, sign, w, meta in load.terms:
+            kind = meta.get("kind")
+            if kind == "exerted":
+                op = self.operations[meta["operation"]]
+                task = mech.transform_wrench_ca(op.task_frame[0], op.task_frame[1],
+                                                ca.DM(op.task_wrench))
+                total = total + sign * (w + (s - 1.0) * task)
+            elif kind == "shared":
+                total = total + sign * s * w
+            else:
+                total = total + sign * w
+        return total
+
+    def robust_slack(self) -> Any:
+        """The common margin ``t`` in [0, 1) every margin-level stability value must keep
+        below its limit (``value <= 1 - t``); robust mode maximises it, so the plan's weakest
+        joint is as far from its tightened limit as the skeleton allows."""
+        if self._robust_t is None:
+            # shared by every keyframe: held at 0 through the staged warm start, so one
+            # stage cannot spend the margin the later ones need
+            self._robust_t = self.var("robust_slack", 1, 0.0, 0.9, 0.0, keyframe=0)
+            self.cost = self.cost - ROBUST_WEIGHT * self._robust_t
+        return self._robust_t
+
+    def _guess_pose_h(self, pose: Pose) -> np.ndarray:
+        """A pose's 4x4 matrix at the initial guess."""
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(self.guess(pose[0]), float).reshape(3, 3)
+        T[:3, 3] = np.asarray(self.guess(pose[1]), float).reshape(3)
+        return T
+
+    def _tight_mu(self, mu: float) -> float:
+        return max(mu - self.margin * self.uncertainty.friction, 0.02)
+
+    def _tightened_circular(self, name: str, kind: mech.JointKind, frame: Pose,
+                            transmitted: Load, mu: float, radius: float,
+                            normal: float | None, body: str | None) -> None:
+        """The limit surface at the margin level: friction lowered, task wrench scaled, the
+        twist raised by the worst moment a frame offset of ``kappa a`` adds, and a contact
+        centred on a round body's axis shrunk by the offset."""
+        w = mech.inverse_transform_wrench_ca(frame[0], frame[1], self.tightened(transmitted))
+        a = self.margin * self.uncertainty.offset(kind.value)
+        eps = 1e-10
+        twist = (ca.sqrt(w[4] ** 2 + eps) + a * (ca.sqrt(w[0] ** 2 + eps)
+                                                 + ca.sqrt(w[2] ** 2 + eps)))
+        r = radius
+        if body is not None:
+            # the pad's room on the contacted face, at the initial guess (a constant here;
+            # the Monte Carlo estimate recomputes it at the solution)
+            edge = edge_distance(self.scene.object(body).shape, self._guess_pose_h(
+                self.pose(body)), self._guess_pose_h(frame))
+            r = min(radius, max(edge, radius) - a * math.sqrt(2.0))
+        r = max(r, 1e-3)
+        mu_t = self._tight_mu(mu)
+        pads = mech.PADS[kind]
+        w_t = ca.vertcat(w[0], w[1], w[2], 0, twist, 0)
+        N = w[1] if normal is None else normal
+        residual = mech.limit_surface_residual_ca(w_t, mu_t, N, r, pads)
+        value = mech.limit_surface_value_ca(w_t, mu_t, N, r, pads)
+        label = f"{name} limit surface robust margin"
+        t = self.robust_slack()
+        cap2 = (pads * mu_t * N) ** 2
+        if normal is None:
+            # value <= 1 - t, as the smooth squared cone: load - (1 - t) cap^2 <= 0
+            scaled = (residual + t * cap2) / (pads * mu_t * LOAD_SCALE) ** 2
+            self.add(f"{name} normal force robust margin", N, 0.0, np.inf, "stability")
+            self.add(label, scaled, -np.inf, 0.0, "stability", value, 1.0)
+        else:
+            self.add(label, residual / cap2 + 1.0 + t, -np.inf, 1.0, "stability", value, 1.0)
+
     def gravity(self, names: list[str]) -> Load:
         """The weight of ``names`` as a world wrench about the origin."""
         g = self.problem.gravity
@@ -652,8 +742,9 @@ class Compiler:
 
     def circular_joint(self, op: ForcefulOperation | None, name: str, kind: mech.JointKind,
                        frame: Pose, transmitted: Load, mu: float, radius: float,
-                       normal: float | None = None) -> ChainJoint:
-        """Limit-surface joint: ``transmitted`` (world) must lie in the ellipsoid at ``frame``."""
+                       normal: float | None = None, body: str | None = None) -> ChainJoint:
+        """Limit-surface joint: ``transmitted`` (world) must lie in the ellipsoid at ``frame``;
+        ``body`` is the object whose face the contact patch lies on."""
         w_local = mech.inverse_transform_wrench_ca(frame[0], frame[1], transmitted.expr())
         pads = mech.PADS[kind]
         N = w_local[1] if normal is None else normal
@@ -665,14 +756,21 @@ class Compiler:
             self.add(f"{name} normal force", N, 0.0, np.inf, "stability")
             scaled = residual / (pads * mu * LOAD_SCALE) ** 2
             self.add(f"{name} limit surface", scaled, -np.inf, 0.0, "stability", value, 1.0)
-            self.margin_terms.append(scaled)
+            # the objective's margin term: the ratio, kept finite as N -> 0 (a residual term
+            # would reward pushing ever harder until the arm's torques saturate)
+            cap2 = (pads * mu * N) ** 2
+            self.margin_terms.append((residual + cap2) / (cap2 + (pads * mu * LOAD_SCALE) ** 2))
         else:
             # a prescribed normal force: residual / capacity^2 + 1 is exactly the ratio
             ratio = residual / (pads * mu * N) ** 2 + 1.0
             self.add(f"{name} limit surface", ratio, -np.inf, 1.0, "stability", value, 1.0)
             self.margin_terms.append(ratio)
-        joint = ChainJoint(name, kind.value, frame, transmitted,
-                           {"mu": mu, "r": radius, "pads": pads, "N": N}, value, w_local)
+        if self.margin > 0:
+            self._tightened_circular(name, kind, frame, transmitted, mu, radius, normal, body)
+        params = {"mu": mu, "r": radius, "pads": pads, "N": N}
+        if body is not None:
+            params["body"] = body
+        joint = ChainJoint(name, kind.value, frame, transmitted, params, value, w_local)
         if op is not None:
             op.joints.append(joint)
         return joint
@@ -692,8 +790,18 @@ class Compiler:
         value = ca.norm_2(residual) / scale
         self.add(f"{name} patch equilibrium", residual / scale, 0.0, 0.0, "stability", value,
                  1e-6)
+        if self.margin > 0:
+            lam_t = self.var(f"lambda_robust_{body}", 16, 0.0, np.inf, 1.0)
+            w_t = -self.tightened(transmitted)
+            # equilibrium with friction further reduced by the common margin t
+            mu_t = self._tight_mu(mu) * (1.0 - self.robust_slack())
+            res_t = mech.patch_equilibrium_residual_ca(points, normals, mu_t, lam_t, w_t)
+            scale_t = 1.0 + ca.norm_2(w_t[:3])
+            self.add(f"{name} patch equilibrium robust margin", res_t / scale_t, 0.0, 0.0,
+                     "stability", ca.norm_2(res_t) / scale_t, 1e-6)
         joint = ChainJoint(name, mech.JointKind.PATCH.value, (R, p), transmitted,
-                           {"mu": mu, "corners": points, "normals": normals}, value,
+                           {"mu": mu, "corners": points, "normals": normals, "body": body},
+                           value,
                            mech.inverse_transform_wrench_ca(R, p, -w_ext),
                            extra={"lambda": lam})
         if op is not None:
@@ -714,6 +822,15 @@ class Compiler:
         self.add(f"{label} joint torques", tau / lim, -1.0, 1.0, "stability",
                  ca.mmax(ca.fabs(tau) / lim), 1.0)
         self.margin_terms.append(ca.sumsqr(tau / lim))
+        if self.margin > 0:
+            w_t = mech.inverse_transform_wrench_ca(ca.DM.eye(3), p_t, self.tightened(exerted))
+            tau_t = mech.joint_torques_ca(J, w_t, g)
+            t = self.robust_slack()
+            self.add(f"{label} joint torques robust margin",
+                     ca.vertcat(tau_t / lim + t, tau_t / lim - t), ca.vertcat(*[-np.inf] * 7,
+                                                                         *[-1.0] * 7),
+                     ca.vertcat(*[1.0] * 7, *[np.inf] * 7), "stability",
+                     ca.mmax(ca.fabs(tau_t) / lim), 1.0)
         self.loaded_robots.add(robot)
         joint = ChainJoint(f"{robot} joints", mech.JointKind.ROBOT_JOINTS.value, (R_t, p_t),
                            exerted, {"tau_limit": info.torque_limit.tolist(), "robot": robot},
@@ -728,7 +845,7 @@ class Compiler:
         grasp = next(r.grasp for r in self.problem.robots if r.name == robot)
         return self.circular_joint(op, f"{robot} grasp on {body}", mech.JointKind.GRASP,
                                    self.tcp(robot), transmitted, grasp.mu, grasp.pad_radius,
-                                   grasp.normal_force)
+                                   grasp.normal_force, body)
 
     def carry_chain(self, robot: str, obj: str) -> None:
         """A held object must stay in the hand under its weight, and the arm hold it."""
@@ -766,7 +883,8 @@ class Compiler:
             R_v = rot_z(vise.yaw)
             frame = (ca.DM(R_v), ca.DM(vise.centre))
             self.circular_joint(op, f"{root}-{vise.name} vise grasp", mech.JointKind.VISE, frame,
-                                -load, vise.jaw.mu, vise.jaw.pad_radius, vise.jaw.normal_force)
+                                -load, vise.jaw.mu, vise.jaw.pad_radius, vise.jaw.normal_force,
+                                root)
             return f"vise {vise.name}"
         if not isinstance(st, Resting):
             raise CompileError(f"action {self.k} ({self.action}): {root} is not fixtured")
@@ -783,7 +901,7 @@ class Compiler:
             frame = (R @ ca.DM([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), p)
             self.circular_joint(op, f"{root}-{st.support} limit surface"
                                 .replace(" limit surface", ""), mech.JointKind.SURFACE_ROUND,
-                                frame, -load, mu, shape.radius)
+                                frame, -load, mu, shape.radius, body=root)
         else:
             self.patch_joint(op, f"{root}-{st.support}", root, -load, mu)
         method = "weight" if on_top else ("pressed" if pushes else "surface")
@@ -916,10 +1034,10 @@ Builder = Callable[[Compiler, Action], None]
 
 
 def compile_skeleton(scene: Scene, skeleton: Skeleton,
-                     builder_of: Callable[[str], Builder]) -> Compiler:
+                     builder_of: Callable[[str], Builder], margin: float = 0.0) -> Compiler:
     """Run every action's builder in order; raises :class:`CompileError` on a broken
-    symbolic precondition."""
-    c = Compiler(scene, skeleton)
+    symbolic precondition. ``margin``: the chance-constraint level kappa (0 = nominal)."""
+    c = Compiler(scene, skeleton, margin)
     for action in skeleton.actions:
         c.begin(action)
         builder_of(action.name)(c, action)
@@ -1097,7 +1215,8 @@ class _Elastic:
         f = (ca.dot(ca.DM(self.weights), svec) if slacks else 0) + 1e-4 * nlp["f"]
         program = {"x": ca.vertcat(nlp["x"], svec), "f": f,
                    "g": ca.vertcat(*rows) if rows else ca.SX(0, 1)}
-        self.solver = _ipopt(program, options)
+        # the elastic program starts far from feasibility more often: twice the iterations
+        self.solver = _ipopt(program, options, max_iter=2 * options.max_iter)
         self.lbx, self.ubx = bounds["lbx"], bounds["ubx"]
         self.lbg, self.ubg = np.array(lb, float), np.array(ub, float)
         self.row_k = np.array(row_k)

@@ -262,6 +262,8 @@ def place(c: Compiler, a: Action) -> None:
     ignore = set(c.assembly(obj)) | {support}
     c.apart(obj, (R_o, p_o), ignore, f"{obj} placed on {support}")
     c.hand_clear_of(robot, ignore, f"{robot} placing {obj}")
+    # the grasp carried the object here: its weight in the hand, at the arrival pose
+    c.carry_chain(robot, obj)
     c.state[obj] = Resting(support, (R_o, p_o))
     c.robots[robot].holding = None
 
@@ -421,7 +423,7 @@ def contact_twist(c: Compiler, a: Action) -> None:
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
     exerted = _exerted(c, op, frame, w, extra_down=extra)
     c.circular_joint(op, f"{robot} {contact}-{cap}", mech.JointKind.ROBOT_CONTACT,
-                     (PRESS_FRAME, frame[1]), exerted, rc.mu, rc.radius)
+                     (PRESS_FRAME, frame[1]), exerted, rc.mu, rc.radius, body=cap)
     c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
     op.decision["fixturing"] = c.fixture(op, cap)
     c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
@@ -440,7 +442,7 @@ def tool_twist_bottle(c: Compiler, a: Action) -> None:
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 30.0)
     exerted = _exerted(c, op, frame, w, extra_down=extra)
     c.circular_joint(op, f"{tool}-{cap}", mech.JointKind.ROBOT_CONTACT,
-                     (PRESS_FRAME, frame[1]), exerted, t.tip.mu, t.tip.radius)
+                     (PRESS_FRAME, frame[1]), exerted, t.tip.mu, t.tip.radius, body=cap)
     through_hand = exerted - c.gravity([tool])
     c.grasp_joint(op, robot, through_hand, tool)
     c.robot_joints(op, robot, through_hand, f"{robot} push-twisting {cap}:")

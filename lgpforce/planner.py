@@ -20,6 +20,7 @@ from lgpforce.nlp import CompileError, Compiler, Held, SolveOptions, SolveResult
 from lgpforce.nlp import compile_skeleton as _compile
 from lgpforce.plan import certificate
 from lgpforce.problem import Problem
+from lgpforce.robust import PlanEstimate, attach, certify, format_cost
 from lgpforce.scene import Scene
 from lgpforce.skeleton import Skeleton, SkeletonError, check_skeleton, load_skeleton
 from lgpforce.verify import VerifyReport, verify
@@ -35,12 +36,19 @@ class PlanResult:
     solve: SolveResult | None = None
     verification: VerifyReport | None = None
     seconds: float = 0.0
+    estimate: PlanEstimate | None = None
 
     def summary(self) -> str:
         """A few lines for the terminal."""
         head = self.plan.get("skeleton_text", "")
         if self.solved:
             lines = [f"solved in {self.seconds:.2f} s: {head}"]
+            if self.estimate is not None:
+                lo, hi = self.estimate.cost_interval
+                lines.append(f"  certified cost {format_cost(self.estimate.cost)} "
+                             f"(95% {format_cost(lo)}-{format_cost(hi)}), P[success] "
+                             f"{self.estimate.probability:.3f} over "
+                             f"{self.estimate.samples} samples per operator")
             for op in self.plan["forceful_operations"]:
                 worst = max(op["chain"], key=lambda j: j["value"] / j["limit"])
                 lines.append(f"  {op['operation']} at keyframe {op['keyframe']}: fixturing "
@@ -105,8 +113,11 @@ def goal_reached(c: Compiler) -> list[str]:
 
 def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                    options: SolveOptions | None = None, require_goal: bool = True,
-                   check_collisions: bool = True) -> PlanResult:
-    """Solve exactly this skeleton; the plan is 'solved' only if it also passes verify.
+                   check_collisions: bool = True, margin: float = 0.0) -> PlanResult:
+    """Solve exactly this skeleton; the plan is 'solved' only if it also passes verify, and
+    a solved plan carries its Monte Carlo cost (:func:`lgpforce.robust.certify`, seeded with
+    ``options.seed``). ``margin`` in [0, 1] tightens every stability constraint to that
+    chance-constraint level (robust mode, docs/robustness.md).
 
     Raises :class:`SkeletonError` for a skeleton that does not fit the problem (unknown
     action, wrong arguments); a skeleton whose symbolic preconditions break or whose NLP is
@@ -115,7 +126,8 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     start = time.perf_counter()
     sk = check(problem, skeleton)
     try:
-        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder)
+        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
+                     margin)
     except CompileError as exc:
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
@@ -139,9 +151,12 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         plan["violations"] = [f"verification: {f}" for f in report.failures]
         return PlanResult(False, plan, plan["violations"][:8], result, report,
                           seconds=time.perf_counter() - start)
-    plan["timing"]["total_seconds"] = time.perf_counter() - start
     plan["verification"] = {"checks": report.checks, "passed": True}
-    return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start)
+    estimate = certify(plan, problem, seed=(options or SolveOptions()).seed)
+    attach(plan, estimate, margin)
+    plan["timing"]["total_seconds"] = time.perf_counter() - start
+    return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
+                      estimate=estimate)
 
 
 __all__ = ["PlanResult", "SkeletonError", "check", "compile_skeleton", "solve_skeleton"]

@@ -10,18 +10,27 @@ Bounds, in order, for each candidate skeleton:
 2. **pose bound**: the prefix up to and including the first forceful action, solved alone
    (its verdict is cached by the prefix; every longer skeleton contains its constraints);
 3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification.
+
+With a cost threshold (robust planning, docs/robustness.md) a candidate is solved at the
+chance-constraint margin the threshold asks for (:func:`lgpforce.robust.margin_for`), and at
+up to two more levels chosen by :class:`lgpforce.robust.MarginLadder` (lower when the
+tightened program is infeasible, higher when the Monte Carlo cost is still above the
+threshold); it is accepted only when its certified cost is at most the threshold. The pose
+bound also prunes on the prefix's certified cost.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import PlanResult, solve_skeleton
+from lgpforce.planner import PlanResult, as_skeleton, solve_skeleton
 from lgpforce.problem import Problem, root_object
+from lgpforce.robust import MarginLadder, format_cost, plan_cost
 from lgpforce.skeleton import Skeleton
 
 #: Actions that exert a task wrench (their keyframes carry forceful kinematic chains).
@@ -33,10 +42,12 @@ class Attempt:
     """What happened to one candidate skeleton."""
 
     skeleton: str
-    bound: str  # "cache", "pose", "sequence", "verified"
+    bound: str  # "cache", "pose", "sequence", "verified", "cost"
     solved: bool
     seconds: float
     reason: str = ""
+    cost: float | None = None  # certified cost of the best plan found for it
+    margin: float = 0.0
 
 
 @dataclass
@@ -49,6 +60,7 @@ class SearchResult:
     seconds: float = 0.0
     candidates: int = 0
     stop: str = ""
+    best_cost: float = math.inf  # lowest certified cost among solved candidates
 
     def counts(self) -> dict[str, int]:
         """How many candidates ended at each bound."""
@@ -91,22 +103,24 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
 
 
 def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, seed: int = 0,
-           progress: Callable[[str], None] | None = None) -> SearchResult:
-    """Find the first skeleton, in breadth-first order, whose plan passes verification."""
+           progress: Callable[[str], None] | None = None,
+           cost_threshold: float = math.inf) -> SearchResult:
+    """Find the first skeleton, in breadth-first order, whose plan passes verification and
+    whose certified cost (``-log P[success]``, Monte Carlo) is at most ``cost_threshold``."""
     start = time.perf_counter()
     say = progress or (lambda _msg: None)
     task = SymbolicTask.from_problem(problem)
     graph = state_graph(task, max_length)
     result = SearchResult(False, None)
+    robust = math.isfinite(cost_threshold)
     say(f"searching skeletons up to length {max_length} ({len(graph.edges)} symbolic states, "
-        f"{graph.dead_ends} dead ends pruned)")
+        f"{graph.dead_ends} dead ends pruned)"
+        + (f", cost threshold {cost_threshold:g}" if robust else ""))
     if graph.dist.get(graph.init) is None:
         result.stop = (f"no skeleton of length <= {max_length} reaches the goal symbolically")
         result.seconds = time.perf_counter() - start
         return result
-    infeasible_keys: dict[tuple, str] = {}
-    prefix_verdict: dict[str, tuple[bool, str]] = {}
-    options = SolveOptions(seed=seed)
+    evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
     n = 0
     for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):
         result.candidates = n
@@ -117,52 +131,120 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
             break
         t0 = time.perf_counter()
         forceful = [i for i, a in enumerate(sk.actions) if a.name in FORCEFUL]
-        keys = {i: subproblem_key(problem, sk, i) for i in forceful}
-        cached = next((infeasible_keys[k] for k in keys.values() if k in infeasible_keys), None)
-        if cached is not None:
-            result.attempts.append(Attempt(str(sk), "cache", False, 0.0, cached))
-            continue
-        verdict: PlanResult | None = None
-        if forceful and forceful[0] + 1 < len(sk):
-            prefix = Skeleton(sk.actions[: forceful[0] + 1])
-            key = str(prefix)
-            if key not in prefix_verdict:
-                pre = solve_skeleton(problem, prefix, options, require_goal=False)
-                prefix_verdict[key] = (pre.solved, pre.reasons[0] if pre.reasons else "")
-                if not pre.solved and _only_at(pre, forceful[0] + 1):
-                    infeasible_keys[keys[forceful[0]]] = pre.reasons[0]
-            ok, why = prefix_verdict[key]
-            if not ok:
-                result.attempts.append(Attempt(str(sk), "pose", False,
-                                               time.perf_counter() - t0, why))
-                say(f"[{n}] {sk}: pose bound infeasible: {why}")
-                continue
-        verdict = solve_skeleton(problem, sk, options)
-        dt = time.perf_counter() - t0
-        if verdict.solved:
-            result.attempts.append(Attempt(str(sk), "verified", True, dt))
-            result.solved, result.plan = True, verdict.plan
-            say(f"[{n}] {sk}: solved and verified ({dt:.1f} s)")
+        ladder = MarginLadder(cost_threshold, len(forceful)) if robust else None
+        margin: float | None = ladder.level if ladder else 0.0
+        outcome: Attempt | None = None
+        while margin is not None:
+            verdict, attempt = evaluate(sk, forceful, margin)
+            outcome = attempt if outcome is None or _better(attempt, outcome) else outcome
+            if attempt.cost is not None:
+                result.best_cost = min(result.best_cost, attempt.cost)
+            if verdict is not None and attempt.solved:
+                result.solved, result.plan = True, verdict.plan
+                break
+            margin = ladder.after(attempt.cost is not None) if ladder else None
+        assert outcome is not None
+        outcome.seconds = time.perf_counter() - t0
+        result.attempts.append(outcome)
+        say(f"[{n}] {sk}: {_describe(outcome)}")
+        if result.solved:
             break
-        why = verdict.reasons[0] if verdict.reasons else "infeasible"
-        bound = "verified" if why.startswith("verification") else "sequence"
-        result.attempts.append(Attempt(str(sk), bound, False, dt, why))
-        for i in forceful:
-            if _only_at(verdict, i + 1) and bound == "sequence":
-                infeasible_keys[keys[i]] = why
-        say(f"[{n}] {sk}: {bound} bound infeasible: {why}")
     else:
         if not result.solved:
             result.stop = f"all {n} candidates up to length {max_length} infeasible"
+            if robust:
+                result.stop = (f"no plan within cost threshold {cost_threshold:g} among {n} "
+                               f"candidates up to length {max_length}; best certified cost "
+                               f"{format_cost(result.best_cost)}")
+    if robust and not result.solved and result.stop.startswith("time limit"):
+        result.stop += f"; best certified cost {format_cost(result.best_cost)}"
     result.seconds = time.perf_counter() - start
     if result.plan is not None:
         result.plan["timing"]["total_seconds"] = result.seconds
         result.plan["timing"]["skeletons_tried"] = len(result.attempts)
         result.plan["timing"]["bounds"] = result.counts()
-        result.plan["search"] = {"candidates": result.candidates, "tried": [
-            {"skeleton": a.skeleton, "bound": a.bound, "solved": a.solved,
-             "seconds": round(a.seconds, 3), "reason": a.reason} for a in result.attempts]}
+        result.plan["search"] = {
+            "candidates": result.candidates,
+            "cost_threshold": cost_threshold if robust else None,
+            "tried": [{"skeleton": a.skeleton, "bound": a.bound, "solved": a.solved,
+                       "seconds": round(a.seconds, 3), "reason": a.reason,
+                       "cost": None if a.cost is None else
+                       (a.cost if math.isfinite(a.cost) else "infinity"),
+                       "margin": a.margin} for a in result.attempts]}
     return result
+
+
+def _better(a: Attempt, b: Attempt) -> bool:
+    """Which of two evaluations of one candidate to report: solved, then lower cost, then the
+    one that got further."""
+    order = ("cache", "pose", "sequence", "verified", "cost")
+    if a.solved != b.solved:
+        return a.solved
+    if a.cost is not None and b.cost is not None and a.cost != b.cost:
+        return a.cost < b.cost
+    return order.index(a.bound) >= order.index(b.bound)
+
+
+def _describe(a: Attempt) -> str:
+    if a.solved:
+        cost = "" if a.cost is None else f", certified cost {format_cost(a.cost)}"
+        return f"solved and verified ({a.seconds:.1f} s{cost})"
+    return f"{a.bound} bound: {a.reason}"
+
+
+class _Evaluator:
+    """Evaluates candidates bound by bound, caching infeasible sub-problems and prefix
+    verdicts per margin level."""
+
+    def __init__(self, problem: Problem, options: SolveOptions, threshold: float):
+        self.problem = problem
+        self.options = options
+        self.threshold = threshold
+        self.infeasible_keys: dict[tuple, str] = {}
+        self.prefix_verdict: dict[tuple[str, float], tuple[bool, str, float | None]] = {}
+
+    def __call__(self, sk: Skeleton, forceful: list[int], margin: float
+                 ) -> tuple[PlanResult | None, Attempt]:
+        text = str(sk)
+        keys = {i: (margin, subproblem_key(self.problem, sk, i)) for i in forceful}
+        cached = next((self.infeasible_keys[k] for k in keys.values()
+                       if k in self.infeasible_keys), None)
+        if cached is not None:
+            return None, Attempt(text, "cache", False, 0.0, cached, margin=margin)
+        if forceful and forceful[0] + 1 < len(sk):
+            prefix = Skeleton(sk.actions[: forceful[0] + 1])
+            key = (str(prefix), margin)
+            if key not in self.prefix_verdict:
+                pre = solve_skeleton(self.problem, prefix, self.options, require_goal=False,
+                                     margin=margin)
+                cost = plan_cost(pre.plan) if pre.solved else None
+                why = pre.reasons[0] if pre.reasons else ""
+                if pre.solved and cost is not None and cost > self.threshold:
+                    why = (f"certified cost {format_cost(cost)} of the prefix exceeds the "
+                           f"threshold {self.threshold:g} (weakest: "
+                           f"{pre.estimate.weakest if pre.estimate else '?'})")
+                ok = pre.solved and (cost is None or cost <= self.threshold)
+                self.prefix_verdict[key] = (ok, why, cost)
+                if not pre.solved and _only_at(pre, forceful[0] + 1):
+                    self.infeasible_keys[keys[forceful[0]]] = why
+            ok, why, cost = self.prefix_verdict[key]
+            if not ok:
+                return None, Attempt(text, "pose", False, 0.0, why, cost, margin)
+        verdict = solve_skeleton(self.problem, sk, self.options, margin=margin)
+        if verdict.solved:
+            cost = plan_cost(verdict.plan)
+            if cost <= self.threshold:
+                return verdict, Attempt(text, "verified", True, 0.0, "", cost, margin)
+            weakest = verdict.estimate.weakest if verdict.estimate else None
+            why = (f"certified cost {format_cost(cost)} > threshold {self.threshold:g} at "
+                   f"margin {margin:.2f} (weakest: {weakest})")
+            return verdict, Attempt(text, "cost", False, 0.0, why, cost, margin)
+        why = verdict.reasons[0] if verdict.reasons else "infeasible"
+        bound = "verified" if why.startswith("verification") else "sequence"
+        for i in forceful:
+            if _only_at(verdict, i + 1) and bound == "sequence":
+                self.infeasible_keys[keys[i]] = why
+        return None, Attempt(text, bound, False, 0.0, why, margin=margin)
 
 
 def _only_at(result: PlanResult, keyframe: int) -> bool:
@@ -174,3 +256,33 @@ def _only_at(result: PlanResult, keyframe: int) -> bool:
     hard = [v for v in solve.violations if v.kind != "binding"]
     return bool(hard) and all(v.keyframe == keyframe and v.kind in ("stability", "geometry")
                               for v in hard)
+
+
+def solve_within(problem: Problem, skeleton: Skeleton | str, options: SolveOptions | None,
+                 threshold: float) -> PlanResult:
+    """One skeleton under a cost threshold, at the margin levels the search uses; unsolved,
+    with the best certified cost as the reason, if no level gets the cost down."""
+    options = options or SolveOptions()
+    if not math.isfinite(threshold):
+        return solve_skeleton(problem, skeleton, options)
+    sk = as_skeleton(skeleton)
+    ladder = MarginLadder(threshold, sum(a.name in FORCEFUL for a in sk.actions))
+    margin: float | None = ladder.level
+    best: PlanResult | None = None
+    while margin is not None:
+        result = solve_skeleton(problem, sk, options, margin=margin)
+        if result.solved and plan_cost(result.plan) <= threshold:
+            return result
+        if best is None or (result.solved and (not best.solved or plan_cost(result.plan)
+                                               < plan_cost(best.plan))):
+            best = result
+        margin = ladder.after(result.solved)
+    assert best is not None
+    if best.solved:
+        cost = plan_cost(best.plan)
+        best.solved = False
+        best.plan["status"] = "infeasible"
+        best.reasons = [f"best certified cost {format_cost(cost)} > threshold {threshold:g}"
+                        f" (weakest: {best.estimate.weakest if best.estimate else '?'})"]
+        best.plan["violations"] = best.reasons
+    return best

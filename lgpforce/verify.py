@@ -61,7 +61,7 @@ def _close_wrench(a: Any, b: Any) -> bool:
     return bool(np.linalg.norm(a - b) <= WRENCH_TOL * (1.0 + np.linalg.norm(b)) + 1e-9)
 
 
-class _Robots:
+class PlanRobots:
     """Plain-Pinocchio models of the plan's robots."""
 
     def __init__(self, plan: dict[str, Any], problem: Problem):
@@ -93,7 +93,7 @@ def verify(plan: dict[str, Any], problem: Problem | None = None,
         report.expect(False, f"plan status is {plan.get('status')!r}, not 'solved'")
         return report
     problem = problem or load_problem(plan["problem"]["file"])
-    robots = _Robots(plan, problem)
+    robots = PlanRobots(plan, problem)
     keyframes = plan["keyframes"]
     poses = [{o: list_to_pose(e["pose"]) for o, e in kf["objects"].items()} for kf in keyframes]
     qs = [{r: np.array(q, float) for r, q in kf["q"].items()} for kf in keyframes]
@@ -115,7 +115,7 @@ def verify(plan: dict[str, Any], problem: Problem | None = None,
 # --- keyframes -------------------------------------------------------------------------------
 
 
-def _check_keyframe(report: VerifyReport, problem: Problem, robots: _Robots, kf: dict,
+def _check_keyframe(report: VerifyReport, problem: Problem, robots: PlanRobots, kf: dict,
                     q: dict[str, np.ndarray], poses: dict[str, np.ndarray],
                     prev: dict | None, prev_poses: dict[str, np.ndarray] | None) -> None:
     where = f"keyframe {kf['index']} ({kf['action']})"
@@ -254,7 +254,7 @@ def _allowed_contacts(problem: Problem, plan: dict, i: int) -> set[frozenset[str
 # --- forceful operations ---------------------------------------------------------------------
 
 
-def _check_operation(report: VerifyReport, problem: Problem, robots: _Robots, op: dict,
+def _check_operation(report: VerifyReport, problem: Problem, robots: PlanRobots, op: dict,
                      q: dict[str, np.ndarray], poses: dict[str, np.ndarray], kf: dict) -> None:
     where = f"keyframe {op['keyframe']} {op['operation']}"
     task = np.array(op["task_wrench"], float)
@@ -293,7 +293,7 @@ def _gravity(problem: Problem, name: str, T: np.ndarray) -> np.ndarray:
     return mech.gravity_wrench(obj.mass, com, problem.gravity)
 
 
-def _check_joint(report: VerifyReport, problem: Problem, robots: _Robots, joint: dict,
+def _check_joint(report: VerifyReport, problem: Problem, robots: PlanRobots, joint: dict,
                  op: dict | None, q: dict[str, np.ndarray], poses: dict[str, np.ndarray],
                  kf: dict, where: str) -> None:
     where = f"{where}, {joint['name']}"
@@ -378,7 +378,7 @@ def _prescribed_normal(problem: Problem, joint: dict) -> float:
     return problem.robot(robot).grasp.normal_force
 
 
-def _check_frame(report: VerifyReport, problem: Problem, robots: _Robots, joint: dict,
+def _check_frame(report: VerifyReport, problem: Problem, robots: PlanRobots, joint: dict,
                  F: np.ndarray, q: dict[str, np.ndarray], poses: dict[str, np.ndarray],
                  kf: dict, op: dict | None, where: str) -> None:
     """Each circular joint frame must sit where the scene says it is."""

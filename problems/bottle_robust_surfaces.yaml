@@ -23,19 +23,19 @@ surfaces:
     centre: [0.5, 0.0, 0.0]
     size: [1.4, 1.4]
     thickness: 0.05
-    mu: 0.25         # just feasible: 0.4 N*m needs 89 N of push (the arm manages ~110 N)
+    mu: 0.2          # just feasible: certified cost ~1.1 nominally, never below 0.5
   - name: blue_mat
     kind: mat
     centre: [0.45, 0.3, 0.005]
     size: [0.2, 0.2]
     thickness: 0.005
-    mu: 0.5          # medium: 44 N of push; robust to mu - 0.1 and a 1.5x twist only at high push
+    mu: 0.3          # medium: robust plans reach cost ~0.15, not below 0.1
   - name: red_mat
     kind: mat
     centre: [0.45, -0.3, 0.005]
     size: [0.2, 0.2]
     thickness: 0.005
-    mu: 0.8          # high: 28 N of push; robust to every perturbation of the model
+    mu: 0.8          # high: certified cost ~0 at every margin
 
 objects:
   - name: bottle

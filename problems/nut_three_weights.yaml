@@ -48,21 +48,21 @@ objects:
     kind: weight
     shape: {type: cylinder, radius: 0.035, height: 0.086}  # steel: 2.6 kg at 7850 kg/m^3
     mass: 2.6                            # fixtures the beam with little margin
-    pose: {xyz: [0.30, 0.35, 0.0]}
+    pose: {xyz: [0.30, 0.22, 0.0]}   # weights 20 cm apart: room for the hand
     on: table
     grasps: [side]
   - name: weight_medium
     kind: weight
     shape: {type: cylinder, radius: 0.035, height: 0.116}
     mass: 3.5                            # balances fixturing margin and grasp margin
-    pose: {xyz: [0.30, 0.45, 0.0]}
+    pose: {xyz: [0.30, 0.42, 0.0]}
     on: table
     grasps: [side]
   - name: weight_heavy
     kind: weight
     shape: {type: cylinder, radius: 0.035, height: 0.146}
     mass: 4.4                            # 43 N of weight against the grasp's 54 N of friction
-    pose: {xyz: [0.20, 0.40, 0.0]}
+    pose: {xyz: [0.30, 0.62, 0.0]}
     on: table
     grasps: [side]
   - name: stand

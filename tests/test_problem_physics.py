@@ -88,10 +88,12 @@ def test_low_friction_table_cannot_fixture_the_bottle_at_the_arms_largest_push()
 
 def test_robust_setting_table_is_feasible_but_brittle() -> None:
     f = "bottle_robust_surfaces.yaml"
-    # feasible on the table near the push limit, with little margin; the mats need far less
-    assert bottle_surface_value(f, "table", 90.0) < 1.0 < bottle_surface_value(f, "table", 70.0)
-    assert bottle_surface_value(f, "blue_mat", 40.0) < 1.0
-    assert bottle_surface_value(f, "red_mat", 25.0) < 1.0
+    # feasible on the table only near the arm's push limit (~100 N of its ~150 N); the blue
+    # mat needs two thirds of that, the red mat a fifth
+    assert bottle_surface_value(f, "table", 100.0) < 1.0 < bottle_surface_value(f, "table", 90.0)
+    assert bottle_surface_value(f, "blue_mat", 70.0) < 1.0 < bottle_surface_value(f, "blue_mat",
+                                                                                   60.0)
+    assert bottle_surface_value(f, "red_mat", 20.0) < 1.0
 
 
 def test_fingertips_need_four_times_the_push_of_the_palm() -> None:
