@@ -244,15 +244,21 @@ def _load_plan(args: argparse.Namespace) -> tuple[dict, Problem] | None:
     return None
 
 
-def _cmd_view(args: argparse.Namespace) -> int:
+def _load_solved_plan(args: argparse.Namespace, verb: str):
+    """The plan and its problem, or None (after a message) if unreadable or not solved."""
     loaded = _load_plan(args)
+    if loaded is not None and loaded[0].get("status") != "solved":
+        print(f"error: {args.plan}: the plan is {loaded[0].get('status')!r}; only solved plans "
+              f"are {verb}", file=sys.stderr)
+        return None
+    return loaded
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    loaded = _load_solved_plan(args, "shown")
     if loaded is None:
         return EXIT_BAD_INPUT
     plan, problem = loaded
-    if plan.get("status") != "solved":
-        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
-              "shown", file=sys.stderr)
-        return EXIT_BAD_INPUT
     args.view = not args.html
     _present(plan, problem, args)
     return EXIT_OK
@@ -273,14 +279,10 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 def _cmd_certify(args: argparse.Namespace) -> int:
     from lgpforce.robust import certify, format_cost
 
-    loaded = _load_plan(args)
+    loaded = _load_solved_plan(args, "certified")
     if loaded is None:
         return EXIT_BAD_INPUT
     plan, problem = loaded
-    if plan.get("status") != "solved":
-        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
-              "certified", file=sys.stderr)
-        return EXIT_BAD_INPUT
     if args.samples is not None and args.samples < 1:
         print(f"error: --samples: expected a positive count, got {args.samples}",
               file=sys.stderr)

@@ -712,7 +712,21 @@ def patch_feasible_batch(
     Nn = np.broadcast_to(_np(normals), P.shape)
     M = _np(mu)
     M = np.broadcast_to(M[:, None] if M.ndim == 1 else M, (B, P.shape[1]))
-    return np.array([patch_equilibrium(P[b], Nn[b], M[b], w[b], cone).feasible for b in range(B)])
+    if cone != "polyhedral":
+        return np.array([patch_equilibrium(P[b], Nn[b], M[b], w[b], cone).feasible
+                         for b in range(B)])
+    # the generator matrices of the whole batch at once; one exact NNLS per case
+    n = Nn / np.linalg.norm(Nn, axis=-1, keepdims=True)
+    t1, t2 = tangent_basis(n)
+    dirs = np.stack(_pyramid_directions(n, t1, t2, M[..., None]), axis=2)  # (B, k, 4, 3)
+    pts = np.broadcast_to(P[:, :, None, :], dirs.shape)
+    G = np.concatenate([dirs, np.cross(pts, dirs)], axis=-1).reshape(B, -1, 6)
+    G = np.swapaxes(G, 1, 2)  # (B, 6, 4k)
+    out = np.empty(B, bool)
+    for b in range(B):
+        lam, _ = nnls(G[b], -w[b], maxiter=50 * G.shape[2])
+        out[b] = np.linalg.norm(G[b] @ lam + w[b]) <= _feasible_tol(w[b], 1e-9)
+    return out
 
 
 # --------------------------------------------------------------------------------------

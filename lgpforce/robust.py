@@ -338,6 +338,8 @@ def operator_estimate(joints: list[tuple[dict[str, Any], int | None]],
         loads = sample_loads(joint, operations, scales, n, owner)
         stable = joint_stable(joint, loads, rng, ctx, keyframe, model)
         label = joint["name"]
+        if label in rates and owner is not None:  # the same joint in two stages
+            label = f"{label} ({operations[owner]['operation']})"
         while label in rates:
             label += "'"
         rates[label] = float(1.0 - stable.mean())
