@@ -195,3 +195,33 @@ def test_cli_threshold_errors_and_best_cost():
                           TABLE, "--cost-threshold", "0.2"], capture_output=True, text=True)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "best certified cost" in out.stdout or "infeasible" in out.stdout
+
+
+def test_nut_weight_trade_off_directions():
+    """Paper Fig. robustWeight: a heavier weight fixtures the beam more robustly but is harder
+    to carry robustly (same draws for every mass)."""
+    from pathlib import Path
+
+    from lgpforce.bench_robust import weights_tradeoff
+
+    t = weights_tradeoff(Path("."), masses=np.array([2.0, 5.5]), draws=8, samples=500)
+    fix, grasp = np.median(t.fixture, axis=1), np.median(t.grasp, axis=1)
+    assert fix[0] > fix[1] + 0.3
+    assert grasp[0] < 0.05 < 0.5 < grasp[1]
+
+
+def test_certify_command(tmp_path, surfaces):
+    from lgpforce.plan import save
+
+    result = solve_skeleton(surfaces, TABLE)
+    path = tmp_path / "table.json"
+    save(result.plan, path)
+    out = subprocess.run([sys.executable, "-m", "lgpforce", "certify", str(path), "--samples",
+                          "4000", "--seed", "3"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    printed = float(out.stdout.split("certified cost ")[1].split()[0])
+    lo, hi = (float(x) for x in result.plan["robustness"]["cost_interval"])
+    assert lo - 0.05 <= printed <= hi + 0.05
+    bad = subprocess.run([sys.executable, "-m", "lgpforce", "certify", str(path), "--samples",
+                          "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--samples" in bad.stderr
