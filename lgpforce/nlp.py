@@ -42,6 +42,9 @@ CLEARANCE = 0.005
 ARM_SPHERE_LINKS = ("panda_link7", "panda_link6", "panda_link5")
 #: Sphere pairs farther apart than this at the initial guess get no constraint (m).
 PAIR_CUTOFF = 0.15
+#: Sphere-object and sphere-vise pairs farther apart than this at the initial guess get no
+#: constraint (m): far pairs cost compile and solve time and never bind; coal catches a miss.
+OBJECT_CUTOFF = 0.25
 #: The first spheres of :meth:`Compiler.robot_spheres` (hand, fingers, link 7) used between
 #: two robots.
 ROBOT_PAIR_SPHERES = 12
@@ -546,8 +549,9 @@ class Compiler:
 
     def hand_clear_of(self, robot: str, ignore: set[str], label: str) -> None:
         """The hand and distal arm (spheres) stay off every object not in ``ignore``, the
-        vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF`` at
-        the initial guess are left out; the coal check of every plan catches a miss."""
+        vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF``
+        (robots) or ``OBJECT_CUTOFF`` (objects, vise jaws) at the initial guess are left out;
+        the coal check of every plan catches a miss."""
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         vise_parts = self.vise_segments(ignore)
         mine = self.robot_spheres(robot)
@@ -565,17 +569,39 @@ class Compiler:
                         continue
                     self.add(f"{label}: clear of {other} ({i},{j})",
                              ca.sumsqr(c1 - c2) - (r1 + r2) ** 2, 0.0, np.inf, "geometry")
+        centres = self.guess(ca.horzcat(*[c for c, _ in mine])).T  # (n, 3) at the guess
+        radii = np.array([r for _, r in mine])
+        near_obj = {}
+        for obj in self.state:
+            if obj in ignore or obj in self.removed:
+                continue
+            near_obj[obj] = self._numeric_object_gap(obj, centres, radii) <= OBJECT_CUTOFF
         for i, (c, r) in enumerate(mine):
             self.add(f"{label}: hand above the table ({i})", c[2] - table_top, r, np.inf,
                      "geometry")
-            for obj in self.state:
-                if obj in ignore or obj in self.removed:
-                    continue
-                self._sphere_off_object(c, r, obj, f"{label}: hand clear of {obj} ({i})")
+            for obj, near in near_obj.items():
+                if near[i]:
+                    self._sphere_off_object(c, r, obj, f"{label}: hand clear of {obj} ({i})")
             for part, T, size in vise_parts:
+                local_guess = T[:3, :3].T @ (centres[i] - T[:3, 3]) + [0, 0, size[2] / 2]
+                half = (size[0] / 2, size[1] / 2)
+                if _solid_gap(local_guess, r, size[2], half, None) > OBJECT_CUTOFF:
+                    continue
                 local = ca.DM(T[:3, :3]).T @ (c - ca.DM(T[:3, 3])) + ca.DM([0, 0, size[2] / 2])
-                gap = _solid_gap(local, r, size[2], (size[0] / 2, size[1] / 2), None)
+                gap = _solid_gap(local, r, size[2], half, None)
                 self.add(f"{label}: hand clear of {part} ({i})", gap, 0.0, np.inf, "geometry")
+
+    def _numeric_object_gap(self, obj: str, centres: np.ndarray, radii: np.ndarray
+                            ) -> np.ndarray:
+        """Gaps of spheres (numeric centres) to an object at its guessed pose."""
+        shape = self.scene.object(obj).shape
+        R_o, p_o = self._guess_pose(obj)
+        local = ((centres - p_o) @ R_o).T
+        if shape.type == "cylinder":
+            return _solid_gap(local, radii, height(self.scene.object(obj)), None,
+                              np.hypot(local[0], local[1]) - shape.radius)
+        return _solid_gap(local, radii, height(self.scene.object(obj)),
+                          (shape.size[0] / 2, shape.size[1] / 2), None)
 
     def vise_segments(self, ignore: set[str]) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Boxes (label, centre pose 4x4, size) of every vise's jaws at their current opening
