@@ -192,10 +192,12 @@ class SolveOptions:
 class Compiler:
     """Builds the NLP of one skeleton; operator builders call its methods."""
 
-    def __init__(self, scene: Scene, skeleton: Skeleton, margin: float = 0.0):
+    def __init__(self, scene: Scene, skeleton: Skeleton, robust: bool = False):
         self.scene = scene
-        #: chance-constraint margin level kappa in [0, 1] (0: nominal constraints only)
-        self.margin = float(margin)
+        #: robust mode: tightened stability constraints at the margin level ``kappa``, a
+        #: parameter of the program (set per solve) so one build serves every level
+        self.robust = bool(robust)
+        self.kappa: Any = ca.SX.sym("kappa") if self.robust else 0.0
         self.uncertainty = Perturbation.of(scene.problem)
         self._robust_t: Any = None
         self.problem = scene.problem
@@ -676,7 +678,7 @@ class Compiler:
         """A load with every task wrench scaled to the margin level's harmful end
         ``1 + kappa (hi - 1)`` (a grasp's shared part with it); weights and extra forces as
         they are."""
-        s = 1.0 + self.margin * (self.uncertainty.wrench_scale[1] - 1.0)
+        s = 1.0 + self.kappa * (self.uncertainty.wrench_scale[1] - 1.0)
         total = ca.SX.zeros(6)
         for _label, sign, w, meta in load.terms:
             kind = meta.get("kind")
@@ -709,8 +711,8 @@ class Compiler:
         T[:3, 3] = np.asarray(self.guess(pose[1]), float).reshape(3)
         return T
 
-    def _tight_mu(self, mu: float) -> float:
-        return max(mu - self.margin * self.uncertainty.friction, 0.02)
+    def _tight_mu(self, mu: float) -> Any:
+        return ca.fmax(mu - self.kappa * self.uncertainty.friction, 0.02)
 
     def _tightened_circular(self, name: str, kind: mech.JointKind, frame: Pose,
                             transmitted: Load, mu: float, radius: float,
@@ -719,7 +721,7 @@ class Compiler:
         twist raised by the worst moment a frame offset of ``kappa a`` adds, and a contact
         centred on a round body's axis shrunk by the offset."""
         w = mech.inverse_transform_wrench_ca(frame[0], frame[1], self.tightened(transmitted))
-        a = self.margin * self.uncertainty.offset(kind.value)
+        a = self.kappa * self.uncertainty.offset(kind.value)
         eps = 1e-10
         twist = (ca.sqrt(w[4] ** 2 + eps) + a * (ca.sqrt(w[0] ** 2 + eps)
                                                  + ca.sqrt(w[2] ** 2 + eps)))
@@ -729,8 +731,8 @@ class Compiler:
             # the Monte Carlo estimate recomputes it at the solution)
             edge = edge_distance(self.scene.object(body).shape, self._guess_pose_h(
                 self.pose(body)), self._guess_pose_h(frame))
-            r = min(radius, max(edge, radius) - a * math.sqrt(2.0))
-        r = max(r, 1e-3)
+            r = ca.fmin(radius, max(edge, radius) - a * math.sqrt(2.0))
+        r = ca.fmax(r, 1e-3)
         mu_t = self._tight_mu(mu)
         pads = mech.PADS[kind]
         w_t = ca.vertcat(w[0], w[1], w[2], 0, twist, 0)
@@ -791,7 +793,7 @@ class Compiler:
             ratio = residual / (pads * mu * N) ** 2 + 1.0
             self.add(f"{name} limit surface", ratio, -np.inf, 1.0, "stability", value, 1.0)
             self.margin_terms.append(ratio)
-        if self.margin > 0:
+        if self.robust:
             self._tightened_circular(name, kind, frame, transmitted, mu, radius, normal, body)
         params = {"mu": mu, "r": radius, "pads": pads, "N": N}
         if body is not None:
@@ -816,7 +818,7 @@ class Compiler:
         value = ca.norm_2(residual) / scale
         self.add(f"{name} patch equilibrium", residual / scale, 0.0, 0.0, "stability", value,
                  1e-6)
-        if self.margin > 0:
+        if self.robust:
             lam_t = self.var(f"lambda_robust_{body}", 16, 0.0, np.inf, 1.0)
             w_t = -self.tightened(transmitted)
             # equilibrium with friction further reduced by the common margin t
@@ -848,7 +850,7 @@ class Compiler:
         self.add(f"{label} joint torques", tau / lim, -1.0, 1.0, "stability",
                  ca.mmax(ca.fabs(tau) / lim), 1.0)
         self.margin_terms.append(ca.sumsqr(tau / lim))
-        if self.margin > 0:
+        if self.robust:
             w_t = mech.inverse_transform_wrench_ca(ca.DM.eye(3), p_t, self.tightened(exerted))
             tau_t = mech.joint_torques_ca(J, w_t, g)
             t = self.robust_slack()
@@ -983,6 +985,8 @@ class Compiler:
         g = ca.cse(g)
         f = ca.cse(f)
         nlp = {"x": x, "f": f, "g": g}
+        if self.robust:
+            nlp["p"] = self.kappa
         bounds = {
             "lbx": np.concatenate(self._lbx) if self._lbx else np.zeros(0),
             "ubx": np.concatenate(self._ubx) if self._ubx else np.zeros(0),
@@ -1060,10 +1064,11 @@ Builder = Callable[[Compiler, Action], None]
 
 
 def compile_skeleton(scene: Scene, skeleton: Skeleton,
-                     builder_of: Callable[[str], Builder], margin: float = 0.0) -> Compiler:
+                     builder_of: Callable[[str], Builder], robust: bool = False) -> Compiler:
     """Run every action's builder in order; raises :class:`CompileError` on a broken
-    symbolic precondition. ``margin``: the chance-constraint level kappa (0 = nominal)."""
-    c = Compiler(scene, skeleton, margin)
+    symbolic precondition. ``robust``: add the tightened constraints of robust mode, at a
+    margin level given per solve."""
+    c = Compiler(scene, skeleton, robust)
     for action in skeleton.actions:
         c.begin(action)
         builder_of(action.name)(c, action)
@@ -1071,7 +1076,52 @@ def compile_skeleton(scene: Scene, skeleton: Skeleton,
     return c
 
 
-def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveResult:
+@dataclass
+class Program:
+    """The solvers built from one compiled skeleton: the exact program, its report function
+    and the (lazily built) elastic twin. Building them costs as much as solving, so a
+    program is reused for every solve of the same skeleton (other seeds, repeated sweeps)."""
+
+    nlp: dict
+    bounds: dict
+    solver: Any
+    report: Any
+    lazy: _LazyElastic
+
+
+class _AtLevel:
+    """A CasADi function or solver called with the margin parameter fixed (robust mode);
+    a plain pass-through for nominal programs."""
+
+    def __init__(self, fn: Any, p: float | None):
+        self.fn, self.p = fn, p
+
+    def __call__(self, *args: Any, **kw: Any) -> Any:
+        if self.p is None:
+            return self.fn(*args, **kw)
+        return self.fn(*args, self.p) if args else self.fn(p=self.p, **kw)
+
+    def stats(self) -> dict:
+        return self.fn.stats()
+
+
+def build_program(c: Compiler, options: SolveOptions) -> Program:
+    """Transcribe ``c`` and build its exact solver (the elastic one is built on first use)."""
+    nlp, bounds = c.transcribe(options.margin_weight)
+    inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
+    report = ca.Function("report", inputs, [ca.vertcat(*[g.value for g in c.groups])
+                                            if c.groups else ca.SX(0, 1)])
+    return Program(nlp, bounds, _ipopt(nlp, options), report,
+                   _LazyElastic(c, nlp, bounds, options))
+
+
+def program_key(options: SolveOptions) -> tuple:
+    """The solve options a built program depends on (not the seed)."""
+    return (options.max_iter, options.tol, options.margin_weight, options.hessian)
+
+
+def solve_compiled(c: Compiler, options: SolveOptions | None = None,
+                   program: Program | None = None, margin: float = 0.0) -> SolveResult:
     """Solve the compiled NLP.
 
     1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
@@ -1086,11 +1136,13 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None) -> SolveRes
     """
     options = options or SolveOptions()
     start = time.perf_counter()
-    nlp, bounds = c.transcribe(options.margin_weight)
-    solver = _ipopt(nlp, options)
-    lazy = _LazyElastic(c, nlp, bounds, options)
-    report = ca.Function("report", [nlp["x"]], [ca.vertcat(*[g.value for g in c.groups])
-                                               if c.groups else ca.SX(0, 1)])
+    program = program or build_program(c, options)
+    level = float(margin) if c.robust else None
+    if not c.robust and margin:
+        raise ValueError("a margin level needs a program compiled in robust mode")
+    nlp, bounds, lazy = program.nlp, program.bounds, program.lazy
+    solver, report = _AtLevel(program.solver, level), _AtLevel(program.report, level)
+    lazy.reset(level)
     lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]
     x = np.clip(bounds["x0"], lbx, ubx)
     stats_log: list[str] = []
@@ -1194,9 +1246,18 @@ class _LazyElastic:
     def iterations(self) -> int:
         return self.program.iterations if self.program else 0
 
+    def reset(self, level: float | None = None) -> None:
+        """Before a new solve with the same program: zero the iteration count and set the
+        margin level (robust mode)."""
+        self.level = level
+        if self.program is not None:
+            self.program.iterations, self.program.last = 0, ""
+            self.program.level = level
+
     def get(self) -> _Elastic:
         if self.program is None:
             self.program = _Elastic(*self.args)
+            self.program.level = getattr(self, "level", None)
         return self.program
 
     def exact_slack(self, x: np.ndarray, report: Any) -> float:
@@ -1241,6 +1302,9 @@ class _Elastic:
         f = (ca.dot(ca.DM(self.weights), svec) if slacks else 0) + 1e-4 * nlp["f"]
         program = {"x": ca.vertcat(nlp["x"], svec), "f": f,
                    "g": ca.vertcat(*rows) if rows else ca.SX(0, 1)}
+        if "p" in nlp:
+            program["p"] = nlp["p"]
+        self.level: float | None = None  # the margin parameter's value (robust mode)
         # the elastic program starts far from feasibility more often: twice the iterations
         self.solver = _ipopt(program, options, max_iter=2 * options.max_iter)
         self.lbx, self.ubx = bounds["lbx"], bounds["ubx"]
@@ -1250,10 +1314,14 @@ class _Elastic:
                                        for b, k in zip(c._x, c._xk, strict=True)]
                                       ) if c._x else np.zeros(0)
         self.slack_k = np.array([g.keyframe for g in self.soft])
-        self.residual = ca.Function("soft", [nlp["x"]], [ca.vertcat(
+        inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
+        self._residual = ca.Function("soft", inputs, [ca.vertcat(
             *[_excess(g.expr, g.lb, g.ub) for g in self.soft]) if self.soft else ca.SX(0, 1)])
         self.iterations = 0
         self.last = ""
+
+    def residual(self, x: np.ndarray) -> Any:
+        return _AtLevel(self._residual, self.level)(x)
 
     def total_slack(self, x: np.ndarray) -> float:
         """Weighted slack the point ``x`` needs (0 iff every soft group holds)."""
@@ -1269,7 +1337,7 @@ class _Elastic:
         if not free.any():
             return x0, self.total_slack(x0)
         s0 = np.maximum(np.array(self.residual(x0)).reshape(-1), 0.0) if self.n else np.zeros(0)
-        sol = self.solver(
+        sol = _AtLevel(self.solver, self.level)(
             x0=np.concatenate([x0, s0 + 1e-3]),
             lbx=np.concatenate([np.where(free, self.lbx, x0), np.zeros(self.n)]),
             ubx=np.concatenate([np.where(free, self.ubx, x0), np.full(self.n, np.inf)]),

@@ -12,11 +12,22 @@ This is the Python entry point for users who write skeletons by hand::
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
 from lgpforce import operators as ops
-from lgpforce.nlp import CompileError, Compiler, Held, SolveOptions, SolveResult, solve_compiled
+from lgpforce.nlp import (
+    CompileError,
+    Compiler,
+    Held,
+    Program,
+    SolveOptions,
+    SolveResult,
+    build_program,
+    program_key,
+    solve_compiled,
+)
 from lgpforce.nlp import compile_skeleton as _compile
 from lgpforce.plan import certificate
 from lgpforce.problem import Problem
@@ -96,6 +107,30 @@ def compile_skeleton(problem: Problem, skeleton: Skeleton | str) -> Compiler:
     return _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder)
 
 
+_PROGRAMS: OrderedDict[tuple, tuple[Compiler, Program]] = OrderedDict()
+#: Compiled skeletons kept for reuse (least recently used dropped first).
+PROGRAM_CACHE = 16
+
+
+def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptions
+              ) -> tuple[Compiler, Program]:
+    """The compiled skeleton and its built solvers, from the cache when this problem,
+    skeleton, mode (nominal or robust: the margin level is a parameter) and build options
+    were seen before (raises CompileError)."""
+    robust = margin > 0
+    key = (problem.model_dump_json(), str(sk), robust, program_key(options))
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+        return _PROGRAMS[key]
+    c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
+                 robust)
+    entry = (c, build_program(c, options))
+    _PROGRAMS[key] = entry
+    while len(_PROGRAMS) > PROGRAM_CACHE:
+        _PROGRAMS.popitem(last=False)
+    return entry
+
+
 def goal_reached(c: Compiler) -> list[str]:
     """The goal facts of the problem that the compiled skeleton does not achieve."""
     missing = []
@@ -125,9 +160,9 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     """
     start = time.perf_counter()
     sk = check(problem, skeleton)
+    options = options or SolveOptions()
     try:
-        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
-                     margin)
+        c, program = _compiled(problem, sk, margin, options)
     except CompileError as exc:
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
@@ -140,7 +175,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                 "problem": {"name": problem.name, "file": problem.source},
                 "violations": [reason]}
         return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start)
-    result = solve_compiled(c, options)
+    result = solve_compiled(c, options, program, margin)
     plan = certificate(result)
     if not result.success:
         return PlanResult(False, plan, [str(v) for v in result.violations[:8]], result,
@@ -152,7 +187,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         return PlanResult(False, plan, plan["violations"][:8], result, report,
                           seconds=time.perf_counter() - start)
     plan["verification"] = {"checks": report.checks, "passed": True}
-    estimate = certify(plan, problem, seed=(options or SolveOptions()).seed)
+    estimate = certify(plan, problem, seed=options.seed)
     attach(plan, estimate, margin)
     plan["timing"]["total_seconds"] = time.perf_counter() - start
     return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,

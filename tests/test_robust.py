@@ -225,3 +225,25 @@ def test_certify_command(tmp_path, surfaces):
     bad = subprocess.run([sys.executable, "-m", "lgpforce", "certify", str(path), "--samples",
                           "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--samples" in bad.stderr
+
+
+def test_reused_program_gives_the_same_plans(surfaces):
+    """A compiled skeleton is built once and reused (other seeds, other margin levels); the
+    reuse must not leak state from one solve into the next."""
+    from lgpforce.planner import _PROGRAMS
+
+    sk = "pick left bottle side; place left bottle blue_mat; " + TABLE
+
+    def strip(plan: dict) -> dict:
+        rob = {k: v for k, v in plan["robustness"].items() if k != "seconds"}
+        return {"keyframes": plan["keyframes"], "ops": plan["forceful_operations"], "rob": rob}
+
+    _PROGRAMS.clear()
+    fresh = solve_skeleton(surfaces, sk, margin=0.5)
+    _PROGRAMS.clear()
+    solve_skeleton(surfaces, sk, margin=0.2)  # builds the robust program at another level
+    reused = solve_skeleton(surfaces, sk, margin=0.5)
+    assert fresh.solved and reused.solved
+    assert strip(fresh.plan) == strip(reused.plan)
+    assert fresh.plan["timing"]["nlp"]["iterations"] == reused.plan["timing"]["nlp"]["iterations"]
+    assert reused.plan["robustness"]["margin"] == 0.5
