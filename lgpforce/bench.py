@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import solve_skeleton
+from lgpforce.planner import _PROGRAMS, solve_skeleton
 from lgpforce.problem import load_problem
 
 #: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
@@ -45,12 +45,14 @@ class SkeletonRow:
     actions: int
     verdict: str
     expected: bool
-    median_s: float
+    median_s: float  # cold: a fresh compile and build (the program cache cleared)
     min_s: float
     variables: int
     constraints: int
     iterations: int
     reason: str
+    warm_s: float = 0.0  # the same skeleton again, its built program reused
+    phases: dict[str, float] | None = None  # of the last cold run
 
 
 def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[SkeletonRow]:
@@ -59,11 +61,16 @@ def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[
     for problem_file, skeleton_file, expected in SKELETON_CASES:
         problem = load_problem(root / "problems" / problem_file)
         skeleton = str(root / "skeletons" / skeleton_file)
-        times, result = [], None
+        times, warm, result = [], [], None
         for _ in range(repeat):
+            _PROGRAMS.clear()
             start = time.perf_counter()
             result = solve_skeleton(problem, skeleton, SolveOptions(seed=0))
             times.append(time.perf_counter() - start)
+            phases = dict(result.plan.get("timing", {}).get("phases", {}))
+            start = time.perf_counter()
+            solve_skeleton(problem, skeleton, SolveOptions(seed=0))
+            warm.append(time.perf_counter() - start)
         assert result is not None
         solve = result.solve
         row = SkeletonRow(
@@ -71,7 +78,8 @@ def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[
             len(result.plan.get("skeleton", [])) or skeleton_text_len(skeleton),
             "solved" if result.solved else "infeasible", expected, statistics.median(times),
             min(times), solve.n_variables if solve else 0, solve.n_constraints if solve else 0,
-            solve.iterations if solve else 0, "" if result.solved else result.reasons[0])
+            solve.iterations if solve else 0, "" if result.solved else result.reasons[0],
+            statistics.median(warm), phases)
         rows.append(row)
         if progress:
             mark = "" if (row.verdict == "solved") == expected else "  (UNEXPECTED)"
@@ -90,19 +98,32 @@ def skeleton_text_len(path: str) -> int:
 def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
     """Markdown table of :func:`bench_skeletons` rows."""
     lines = [f"Measured on {platform.machine()} / Python {platform.python_version()}, "
-             f"median of {repeat} runs of `solve_skeleton` (compile + warm start + Ipopt + "
-             "certificate + verification, seed 0).", "",
-             "| problem | skeleton | actions | verdict | median s | min s | variables | "
-             "constraints | Ipopt iterations |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"median of {repeat} runs of `solve_skeleton` (compile + build + warm start + "
+             "Ipopt + certificate + verification + Monte Carlo, seed 0). *Cold*: the program "
+             "cache cleared, everything built; *warm*: the same skeleton solved again, its "
+             "built program reused (another seed, another margin level, a repeated sweep). "
+             "The phase columns split the last cold run.", "",
+             "| problem | skeleton | actions | verdict | cold s | warm s | compile | build | "
+             "solve | verify + MC | variables | constraints | Ipopt iterations |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         expected = (r.verdict == "solved") == r.expected
         verdict = r.verdict if expected else f"**{r.verdict}** (unexpected)"
+        ph = r.phases or {}
+        check = ph.get("verify", 0.0) + ph.get("monte_carlo", 0.0) + ph.get("certificate", 0.0)
         lines.append(f"| {r.problem} | {r.skeleton} | {r.actions} | {verdict} | "
-                     f"{r.median_s:.2f} | {r.min_s:.2f} | {r.variables} | {r.constraints} | "
-                     f"{r.iterations} |")
+                     f"{r.median_s:.2f} | {r.warm_s:.2f} | {ph.get('compile', 0.0):.2f} | "
+                     f"{ph.get('build', 0.0):.2f} | {ph.get('solve', 0.0):.2f} | {check:.2f} | "
+                     f"{r.variables} | {r.constraints} | {r.iterations} |")
     solved = [r.median_s for r in rows if r.verdict == "solved"]
     failed = [r.median_s for r in rows if r.verdict != "solved"]
+    lines.append("")
+    total = {k: sum((r.phases or {}).get(k, 0.0) for r in rows)
+             for k in ("compile", "build", "solve", "certificate", "verify", "monte_carlo")}
+    whole = sum(total.values()) or 1.0
+    lines.append("Where the cold time goes, over all cases: " + ", ".join(
+        f"{k.replace('_', ' ')} {100 * v / whole:.0f}%" for k, v in total.items()) + ".")
+    lines.append(f"Warm median: {statistics.median(r.warm_s for r in rows):.2f} s.")
     lines.append("")
     if solved:
         lines.append(f"Median over solved skeletons: {statistics.median(solved):.2f} s; "
@@ -144,6 +165,7 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
         problem = load_problem(path)
         times, result = [], None
         for _ in range(repeat):
+            _PROGRAMS.clear()  # cold: every candidate compiled and built afresh
             start = time.perf_counter()
             result = search(problem, max_length, time_limit=600.0)
             times.append(time.perf_counter() - start)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -112,8 +113,18 @@ _PROGRAMS: OrderedDict[tuple, tuple[Compiler, Program]] = OrderedDict()
 PROGRAM_CACHE = 16
 
 
-def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptions
-              ) -> tuple[Compiler, Program]:
+@contextmanager
+def _phase(phases: dict[str, float], name: str):
+    """Add the wall time of the block to ``phases[name]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        phases[name] = phases.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptions,
+              phases: dict[str, float] | None = None) -> tuple[Compiler, Program]:
     """The compiled skeleton and its built solvers, from the cache when this problem,
     skeleton, mode (nominal or robust: the margin level is a parameter) and build options
     were seen before (raises CompileError)."""
@@ -122,9 +133,12 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     if key in _PROGRAMS:
         _PROGRAMS.move_to_end(key)
         return _PROGRAMS[key]
-    c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
-                 robust)
-    entry = (c, build_program(c, options))
+    phases = {} if phases is None else phases
+    with _phase(phases, "compile"):
+        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
+                     robust)
+    with _phase(phases, "build"):
+        entry = (c, build_program(c, options))
     _PROGRAMS[key] = entry
     while len(_PROGRAMS) > PROGRAM_CACHE:
         _PROGRAMS.popitem(last=False)
@@ -161,8 +175,9 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     start = time.perf_counter()
     sk = check(problem, skeleton)
     options = options or SolveOptions()
+    phases: dict[str, float] = {}
     try:
-        c, program = _compiled(problem, sk, margin, options)
+        c, program = _compiled(problem, sk, margin, options, phases)
     except CompileError as exc:
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
@@ -175,19 +190,24 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                 "problem": {"name": problem.name, "file": problem.source},
                 "violations": [reason]}
         return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start)
-    result = solve_compiled(c, options, program, margin)
-    plan = certificate(result)
+    with _phase(phases, "solve"):
+        result = solve_compiled(c, options, program, margin)
+    with _phase(phases, "certificate"):
+        plan = certificate(result)
+    plan["timing"]["phases"] = phases
     if not result.success:
         return PlanResult(False, plan, [str(v) for v in result.violations[:8]], result,
                           seconds=time.perf_counter() - start)
-    report = verify(plan, problem, collisions=check_collisions)
+    with _phase(phases, "verify"):
+        report = verify(plan, problem, collisions=check_collisions)
     if not report.ok:
         plan["status"] = "infeasible"
         plan["violations"] = [f"verification: {f}" for f in report.failures]
         return PlanResult(False, plan, plan["violations"][:8], result, report,
                           seconds=time.perf_counter() - start)
     plan["verification"] = {"checks": report.checks, "passed": True}
-    estimate = certify(plan, problem, seed=options.seed)
+    with _phase(phases, "monte_carlo"):
+        estimate = certify(plan, problem, seed=options.seed)
     attach(plan, estimate, margin)
     plan["timing"]["total_seconds"] = time.perf_counter() - start
     return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
