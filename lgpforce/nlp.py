@@ -553,45 +553,51 @@ class Compiler:
         """The hand and distal arm (spheres) stay off every object not in ``ignore``, the
         vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF``
         (robots) or ``OBJECT_CUTOFF`` (objects, vise jaws) at the initial guess are left out;
-        the coal check of every plan catches a miss."""
+        the coal check of every plan catches a miss. One vectorised group per obstacle."""
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         vise_parts = self.vise_segments(ignore)
         mine = self.robot_spheres(robot)
+        C = ca.horzcat(*[c for c, _ in mine])  # 3 x n sphere centres
+        radii = np.array([r for _, r in mine])
+        centres = np.array(self.guess(C)).T  # (n, 3) at the guess
         for other in self.robots:
             if other == robot:
                 continue
             theirs = self.robot_spheres(other)
             # robot against robot: the hands and wrists only (where arms meet in these tasks)
-            mine_near, theirs_near = mine[:ROBOT_PAIR_SPHERES], theirs[:ROBOT_PAIR_SPHERES]
-            guess_mine = self.guess(ca.horzcat(*[c1 for c1, _ in mine_near])).T
-            guess_theirs = self.guess(ca.horzcat(*[c2 for c2, _ in theirs_near])).T
-            for i, (c1, r1) in enumerate(mine_near):
-                for j, (c2, r2) in enumerate(theirs_near):
-                    if np.linalg.norm(guess_mine[i] - guess_theirs[j]) > r1 + r2 + PAIR_CUTOFF:
-                        continue
-                    self.add(f"{label}: clear of {other} ({i},{j})",
-                             ca.sumsqr(c1 - c2) - (r1 + r2) ** 2, 0.0, np.inf, "geometry")
-        centres = self.guess(ca.horzcat(*[c for c, _ in mine])).T  # (n, 3) at the guess
-        radii = np.array([r for _, r in mine])
-        near_obj = {}
+            k = ROBOT_PAIR_SPHERES
+            C2 = ca.horzcat(*[c2 for c2, _ in theirs[:k]])
+            r2 = np.array([r for _, r in theirs[:k]])
+            guess2 = np.array(self.guess(C2)).T
+            dist = np.linalg.norm(centres[:k, None, :] - guess2[None, :, :], axis=2)
+            ii, jj = np.nonzero(dist <= radii[:k, None] + r2[None, :] + PAIR_CUTOFF)
+            if ii.size:
+                D = C[:, ii.tolist()] - C2[:, jj.tolist()]
+                self.add(f"{label}: clear of {other}",
+                         ca.sum1(D ** 2).T - (radii[ii] + r2[jj]) ** 2, 0.0, np.inf, "geometry")
+        self.add(f"{label}: hand above the table", C[2, :].T - table_top, radii, np.inf,
+                 "geometry")
         for obj in self.state:
             if obj in ignore or obj in self.removed:
                 continue
-            near_obj[obj] = self._numeric_object_gap(obj, centres, radii) <= OBJECT_CUTOFF
-        for i, (c, r) in enumerate(mine):
-            self.add(f"{label}: hand above the table ({i})", c[2] - table_top, r, np.inf,
-                     "geometry")
-            for obj, near in near_obj.items():
-                if near[i]:
-                    self._sphere_off_object(c, r, obj, f"{label}: hand clear of {obj} ({i})")
-            for part, T, size in vise_parts:
-                local_guess = T[:3, :3].T @ (centres[i] - T[:3, 3]) + [0, 0, size[2] / 2]
-                half = (size[0] / 2, size[1] / 2)
-                if _solid_gap(local_guess, r, size[2], half, None) > OBJECT_CUTOFF:
-                    continue
-                local = ca.DM(T[:3, :3]).T @ (c - ca.DM(T[:3, 3])) + ca.DM([0, 0, size[2] / 2])
-                gap = _solid_gap(local, r, size[2], half, None)
-                self.add(f"{label}: hand clear of {part} ({i})", gap, 0.0, np.inf, "geometry")
+            near = np.flatnonzero(self._numeric_object_gap(obj, centres, radii)
+                                  <= OBJECT_CUTOFF)
+            if near.size:
+                self._spheres_off_object(C[:, near.tolist()], radii[near], obj,
+                                         f"{label}: hand clear of {obj}")
+        for part, T, size in vise_parts:
+            half = (size[0] / 2, size[1] / 2)
+            shift = np.array([0.0, 0.0, size[2] / 2])
+            local_guess = ((centres - T[:3, 3]) @ T[:3, :3] + shift).T
+            near = np.flatnonzero(_solid_gap(local_guess, radii, size[2], half, None)
+                                  <= OBJECT_CUTOFF)
+            if not near.size:
+                continue
+            Ck = C[:, near.tolist()]
+            local = (ca.DM(T[:3, :3]).T @ (Ck - ca.repmat(ca.DM(T[:3, 3]), 1, near.size))
+                     + ca.repmat(ca.DM(shift), 1, near.size))
+            gap = _solid_gap(local, radii[near], size[2], half, None)
+            self.add(f"{label}: hand clear of {part}", gap.T, 0.0, np.inf, "geometry")
 
     def _numeric_object_gap(self, obj: str, centres: np.ndarray, radii: np.ndarray
                             ) -> np.ndarray:
@@ -623,19 +629,21 @@ class Compiler:
                 out.append((f"{v.name} {part}", T, size))
         return out
 
-    def _sphere_off_object(self, c: Any, r: float, obj: str, label: str) -> None:
+    def _spheres_off_object(self, C: Any, r: np.ndarray, obj: str, label: str) -> None:
+        """Spheres (centres: the columns of ``C``, radii ``r``) stay off object ``obj``."""
         obj_info = self.scene.object(obj)
         R_o, p_o = self.pose(obj)
-        local = R_o.T @ (c - p_o)
+        k = C.shape[1]
+        local = ca.SX(R_o).T @ (C - ca.repmat(ca.SX(p_o), 1, k))
         shape = obj_info.shape
         if shape.type == "cylinder":
             half = None
-            radial = ca.sqrt(local[0] ** 2 + local[1] ** 2 + 1e-12) - shape.radius
+            radial = ca.sqrt(local[0, :] ** 2 + local[1, :] ** 2 + 1e-12) - shape.radius
         else:
             half = (shape.size[0] / 2, shape.size[1] / 2)
             radial = None
         gap = _solid_gap(local, r, height(obj_info), half, radial)
-        self.add(label, gap, 0.0, np.inf, "geometry")
+        self.add(label, gap.T, 0.0, np.inf, "geometry")
 
     def apart(self, obj: str, pose: Pose, ignore: set[str], label: str) -> None:
         """Footprint discs of ``obj`` at ``pose`` stay off every other object they overlap
@@ -1001,21 +1009,26 @@ class Compiler:
         return ca.vertcat(*self._x)
 
 
-def _solid_gap(local: Any, r: float, h: float, half: tuple[float, float] | None,
+def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,
                radial: Any) -> Any:
-    """Separation of a sphere (centre ``local`` in a solid's bottom-centre frame, radius r)
-    from an upright box (``half`` extents) or cylinder (``radial`` = distance from the axis
-    minus the radius): the largest face-plane gap, ``>= 0`` implies apart (conservative at
-    edges and corners, exact on faces)."""
+    """Separation of spheres (centres: the columns of ``local``, 3 x k, in a solid's
+    bottom-centre frame; radii ``r``) from an upright box (``half`` extents) or cylinder
+    (``radial`` = distance from the axis minus the radius), one entry per sphere: the
+    largest face-plane gap, ``>= 0`` implies apart (conservative at edges and corners,
+    exact on faces). A 3-vector is one sphere."""
     numeric = isinstance(local, np.ndarray)
+    if numeric and local.ndim == 1:
+        local = local.reshape(3, 1)
     fmax, fabs = (np.maximum, np.abs) if numeric else (ca.fmax, ca.fabs)
-    above = local[2] - h - r
-    below = -local[2] - r
+    r = np.asarray(r, float).reshape(1, -1) if numeric else ca.DM(np.asarray(r, float)).T
+    above = local[2, :] - h - r
+    below = -local[2, :] - r
     if half is not None:
-        side = fmax(fabs(local[0]) - half[0], fabs(local[1]) - half[1]) - r
+        side = fmax(fabs(local[0, :]) - half[0], fabs(local[1, :]) - half[1]) - r
     else:
         side = radial - r
-    return fmax(side, fmax(above, below))
+    out = fmax(side, fmax(above, below))
+    return out.reshape(-1) if numeric else out
 
 
 # --- solving ------------------------------------------------------------------------------
@@ -1266,38 +1279,43 @@ class _LazyElastic:
 
 
 class _Elastic:
-    """The elastic twin of the NLP: every geometry and stability group gets one slack
-    (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
+    """The elastic twin of the NLP: every row of the geometry and stability groups gets a
+    slack (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
         self.c = c
         self.soft = [g for g in c.groups if g.kind != "kinematics"]
         rows, lb, ub, row_k = [], [], [], []
-        slacks = [ca.SX.sym(f"s{i}") for i in range(len(self.soft))]
-        soft_index = {id(g): i for i, g in enumerate(self.soft)}
+        slacks: list[Any] = []  # one per soft row (a group of spheres gives way sphere by sphere)
+        weights: list[float] = []
+        excess: list[Any] = []
         for grp in c.groups:
-            i = soft_index.get(id(grp))
+            soft = grp.kind != "kinematics"
             for j in range(grp.expr.shape[0]):
                 lo, hi = grp.lb[j], grp.ub[j]
                 e = grp.expr[j]
-                if i is None:
+                if not soft:
                     rows.append(e)
                     lb.append(lo)
                     ub.append(hi)
                     row_k.append(grp.keyframe)
                     continue
+                sj = ca.SX.sym(f"s{len(slacks)}")
+                slacks.append(sj)
+                weights.append(ELASTIC_WEIGHT[grp.kind])
+                excess.append(_excess(e, lb=np.array([lo]), ub=np.array([hi])))
                 if np.isfinite(hi):
-                    rows.append(e - slacks[i])
+                    rows.append(e - sj)
                     lb.append(-np.inf)
                     ub.append(hi)
                     row_k.append(grp.keyframe)
                 if np.isfinite(lo):
-                    rows.append(e + slacks[i])
+                    rows.append(e + sj)
                     lb.append(lo)
                     ub.append(np.inf)
                     row_k.append(grp.keyframe)
         self.n = len(slacks)
-        self.weights = np.array([ELASTIC_WEIGHT[g.kind] for g in self.soft])
+        self.weights = np.array(weights)
         svec = ca.vertcat(*slacks) if slacks else ca.SX(0, 1)
         f = (ca.dot(ca.DM(self.weights), svec) if slacks else 0) + 1e-4 * nlp["f"]
         program = {"x": ca.vertcat(nlp["x"], svec), "f": f,
@@ -1313,10 +1331,9 @@ class _Elastic:
         self.block_k = np.concatenate([np.full(b.shape[0], k)
                                        for b, k in zip(c._x, c._xk, strict=True)]
                                       ) if c._x else np.zeros(0)
-        self.slack_k = np.array([g.keyframe for g in self.soft])
         inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
-        self._residual = ca.Function("soft", inputs, [ca.vertcat(
-            *[_excess(g.expr, g.lb, g.ub) for g in self.soft]) if self.soft else ca.SX(0, 1)])
+        self._residual = ca.Function("soft", inputs, [ca.vertcat(*excess) if excess
+                                                      else ca.SX(0, 1)])
         self.iterations = 0
         self.last = ""
 
