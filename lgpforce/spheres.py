@@ -51,9 +51,11 @@ returns a fresh list.
 from __future__ import annotations
 
 import functools
+import hashlib
 import itertools
 import math
 import os
+import pathlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -63,7 +65,7 @@ import pinocchio as pin
 from scipy.optimize import minimize
 from scipy.spatial import ConvexHull, QhullError
 
-from lgpforce.robots import load_arm_with_geometry
+from lgpforce.robots import load_arm_with_geometry, robot_urdf
 
 __all__ = [
     "LinkSpheres",
@@ -439,9 +441,58 @@ def _fit_points(points: np.ndarray, k: int, margin: float) -> tuple[np.ndarray, 
     return centres, radii
 
 
+#: Bump when the fitting changes: it names the on-disk cache entries.
+FIT_VERSION = 1
+
+
+def _cache_file(model: str, finger_opening: float, per_link: int, margin: float,
+                links: tuple[str, ...] | None) -> pathlib.Path | None:
+    """Where a fit is kept between runs (``$LGPFORCE_CACHE`` or ``~/.cache/lgpforce``),
+    named by the URDF (path, size, mtime) and the fit's arguments; None to not cache."""
+    root = os.environ.get("LGPFORCE_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                         "lgpforce"))
+    if root.lower() in ("", "0", "off", "none"):
+        return None
+    try:
+        urdf = robot_urdf(model)
+        st = urdf.stat()
+    except (OSError, ValueError):
+        return None
+    text = repr((FIT_VERSION, str(urdf.resolve()), st.st_size, st.st_mtime_ns,
+                 float(finger_opening), per_link, float(margin), links))
+    digest = hashlib.sha256(text.encode()).hexdigest()[:24]
+    return pathlib.Path(root) / f"spheres-{digest}.npz"
+
+
 @functools.lru_cache(maxsize=32)
 def _fit_cached(model: str, finger_opening: float, per_link: int, margin: float,
                 links: tuple[str, ...] | None) -> tuple[LinkSpheres, ...]:
+    path = _cache_file(model, finger_opening, per_link, margin, links)
+    if path is not None and path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                names = [str(n) for n in data["names"]]
+                return tuple(LinkSpheres(n, _readonly(data[f"c_{i}"]), _readonly(data[f"r_{i}"]))
+                             for i, n in enumerate(names))
+        except (OSError, KeyError, ValueError):
+            pass  # unreadable: fit again and overwrite
+    out = _fit(model, finger_opening, per_link, margin, links)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            arrays = {"names": np.array([s.frame for s in out])}
+            for i, sph in enumerate(out):
+                arrays[f"c_{i}"], arrays[f"r_{i}"] = sph.centres, sph.radii
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, **arrays)
+            os.replace(tmp, path)
+        except OSError:
+            pass  # a read-only home: fit every run
+    return out
+
+
+def _fit(model: str, finger_opening: float, per_link: int, margin: float,
+         links: tuple[str, ...] | None) -> tuple[LinkSpheres, ...]:
     entries = _link_points(model, finger_opening)
     known = {name: (pts, moves) for name, pts, moves in entries}
     if links is None:

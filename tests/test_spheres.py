@@ -233,3 +233,23 @@ def test_volume_ratios_are_moderate(spheres: dict[str, LinkSpheres]) -> None:
         ratio = ls.volume() / link_hull_volume(link=name)
         assert ratio >= 1.0
         assert ratio <= (4.0 if "finger" not in name else 8.0), (name, ratio)
+
+
+def test_fits_are_cached_on_disk_and_survive_a_corrupt_file(tmp_path, monkeypatch):
+    import lgpforce.spheres as sp
+
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+    sp._fit_cached.cache_clear()
+    fresh = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
+    files = list(tmp_path.glob("spheres-*.npz"))
+    assert len(files) == 1
+    sp._fit_cached.cache_clear()
+    again = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
+    for a, b in zip(fresh, again, strict=True):
+        assert a.frame == b.frame and np.array_equal(a.centres, b.centres)
+        assert np.array_equal(a.radii, b.radii)
+    files[0].write_bytes(b"not an npz")
+    sp._fit_cached.cache_clear()
+    refit = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
+    assert all(np.allclose(a.radii, b.radii) for a, b in zip(fresh, refit, strict=True))
+    sp._fit_cached.cache_clear()
