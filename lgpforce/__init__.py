@@ -4,8 +4,8 @@ The Python API in one place::
 
     import lgpforce
     problem = lgpforce.load_problem("problems/bottle_fixturing_two_arms.yaml")
-    result = lgpforce.solve_skeleton(problem, "pick right bottle; grasp_twist left cap bottle;"
-                                              " remove_cap left cap bottle")
+    result = lgpforce.solve_skeleton(problem, "pick left bottle; grasp_twist right cap bottle;"
+                                              " remove_cap right cap bottle")
     lgpforce.save_plan(result.plan, "plan.json")
 """
 

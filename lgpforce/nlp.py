@@ -33,6 +33,9 @@ Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 
 #: Penalty weight of the stability-margin term in the objective.
 MARGIN_WEIGHT = 1e-2
+#: How far the hand turns in a twist operation (rad): the keyframe NLP checks the turned
+#: configuration, the path level follows the turn.
+TWIST_ANGLE = math.radians(30.0)
 #: Weight of the common margin-level slack in the objective (robust mode): pushes the plan
 #: toward larger certified success, well above the nominal margin term.
 ROBUST_WEIGHT = 1.0
@@ -436,6 +439,48 @@ class Compiler:
         R_t, p_t = target
         self.equal(f"{label} position", p - p_t)
         self.equal(f"{label} orientation", orientation_residual(R, R_t))
+
+    def turn(self, op: ForcefulOperation, robot: str, load: Load, ignore: set[str],
+             label: str, tool: str | None = None) -> None:
+        """A twist must be performable, not only started: a second configuration of
+        ``robot`` at this keyframe with its grasp frame turned by ``TWIST_ANGLE`` about the
+        task axis (in the sense of the twist), within joint limits, with the same load
+        within the torque limits and the hand clear of obstacles; a held ``tool`` sweeps
+        clear of the other objects (halfway and at the end). The path level follows the
+        same motion (docs/path.md)."""
+        rs = self.robots[robot]
+        info = self.scene.robots[robot]
+        q0 = rs.q
+        R_t, p_t = self.tcp(robot)
+        F_R, F_p = op.task_frame
+        sense = 1.0 if op.task_wrench[5] >= 0 else -1.0
+        axis = F_R[:, 2]
+        K = ca.skew(axis)
+
+        def about_axis(angle: float) -> Any:
+            return ca.SX.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+
+        Rz = about_axis(sense * TWIST_ANGLE)
+        target = (Rz @ R_t, Rz @ (p_t - F_p) + F_p)
+        guess = np.asarray(self.guess(self._q_sx(robot)), float).reshape(-1)
+        q_end = self.var(f"q_{robot}_turned", info.kin.nq, info.kin.lower + 1e-3,
+                         info.kin.upper - 1e-3, guess)
+        self.minimize(ca.sumsqr(q_end - self._q_sx(robot)))
+        rs.q = q_end
+        try:
+            self.reach(robot, target, f"{label} turned {math.degrees(TWIST_ANGLE):.0f} deg")
+            self.robot_joints(None, robot, load, f"{label} turned:")
+            self.hand_clear_of(robot, ignore, f"{label} turned")
+        finally:
+            rs.q = q0
+        if tool is not None:
+            R_o, p_o = self.pose(tool)
+            root = self.scene.root(op_object(op, self))
+            for frac in (0.5, 1.0):
+                Rf = about_axis(sense * TWIST_ANGLE * frac)
+                self.apart(tool, (Rf @ R_o, Rf @ (p_o - F_p) + F_p),
+                           set(self.assembly(root)) | {root, tool},
+                           f"{tool} sweeping {frac:.0%} of the twist")
 
     def new_grasp(self, robot: str, obj: str, family: str) -> tuple[GraspFamily, Any]:
         """Grasp parameters on ``obj`` and the constraint that the hand is there now."""
@@ -1009,6 +1054,11 @@ class Compiler:
         return ca.vertcat(*self._x)
 
 
+def op_object(op: ForcefulOperation, c: Compiler) -> str:
+    """The object a forceful operation acts on (from the task spec)."""
+    return c.problem.task.operations[op.name].object
+
+
 def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,
                radial: Any) -> Any:
     """Separation of spheres (centres: the columns of ``local``, 3 x k, in a solid's
@@ -1199,8 +1249,9 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             stats_log.append(f"elastic attempt {attempt}: {elastic.last}, slack {total:.3g}")
         if best is None or total < best[1]:
             best = (x0, total)
-        if total > SLACK_TOL:
+        if total > POLISH_SLACK:
             continue
+        # feasible, or so nearly that the exact program is worth a try from here
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         exact_iterations += int(stats.get("iter_count", 0))
@@ -1241,6 +1292,9 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any
 ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0}
 #: Total weighted slack below which an elastic solution counts as feasible.
 SLACK_TOL = 1e-6
+#: Below this total slack the exact program is still tried from the elastic point (a
+#: nearly feasible elastic optimum is often an elastic solve that stopped short).
+POLISH_SLACK = 1e-2
 
 
 class _LazyElastic:

@@ -392,6 +392,7 @@ def _grasp_and_twist(c: Compiler, robot: str, obj: str, family: str, operation: 
     c.robot_joints(op, robot, exerted, f"{robot} {verb} {obj}:")
     op.decision["fixturing"] = c.fixture(op, obj)
     c.hand_clear_of(robot, ignore, f"{robot} twisting {obj}")
+    c.turn(op, robot, exerted, ignore, f"{robot} twisting {obj}")
     c.twisted.add(obj)
 
 
@@ -427,6 +428,7 @@ def contact_twist(c: Compiler, a: Action) -> None:
     c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
     op.decision["fixturing"] = c.fixture(op, cap)
     c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
+    c.turn(op, robot, exerted, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
     c.twisted.add(cap)
 
 
@@ -447,7 +449,9 @@ def tool_twist_bottle(c: Compiler, a: Action) -> None:
     c.grasp_joint(op, robot, through_hand, tool)
     c.robot_joints(op, robot, through_hand, f"{robot} push-twisting {cap}:")
     op.decision["fixturing"] = c.fixture(op, cap)
-    c.hand_clear_of(robot, {tool, *c.assembly(c.scene.root(cap))}, f"{robot} twisting {cap}")
+    ignore = {tool, *c.assembly(c.scene.root(cap))}
+    c.hand_clear_of(robot, ignore, f"{robot} twisting {cap}")
+    c.turn(op, robot, through_hand, ignore, f"{robot} twisting {cap}", tool=tool)
     c.twisted.add(cap)
 
 
@@ -507,6 +511,8 @@ def tool_twist_nut(c: Compiler, a: Action) -> None:
     root = c.scene.root(nut)
     c.apart(tool, (R_t, p_t), set(c.assembly(root)) | {root}, f"{tool} on {nut}")
     c.hand_clear_of(robot, {tool, *c.assembly(root)} - {root}, f"{robot} twisting {nut}")
+    c.turn(op, robot, through_hand, {tool, *c.assembly(root)} - {root},
+           f"{robot} twisting {nut}", tool=tool)
     c.twisted.add(nut)
 
 

@@ -4,8 +4,8 @@ This is the Python entry point for users who write skeletons by hand::
 
     from lgpforce import load_problem, solve_skeleton
     problem = load_problem("problems/bottle_fixturing_two_arms.yaml")
-    result = solve_skeleton(problem, "pick right bottle; grasp_twist left cap bottle; "
-                                     "remove_cap left cap bottle")
+    result = solve_skeleton(problem, "pick left bottle; grasp_twist right cap bottle; "
+                                     "remove_cap right cap bottle")
     result.solved, result.plan["forceful_operations"][0]["decision"]["fixturing"]
 """
 
@@ -162,11 +162,14 @@ def goal_reached(c: Compiler) -> list[str]:
 
 def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                    options: SolveOptions | None = None, require_goal: bool = True,
-                   check_collisions: bool = True, margin: float = 0.0) -> PlanResult:
+                   check_collisions: bool = True, margin: float = 0.0,
+                   paths: bool | None = None) -> PlanResult:
     """Solve exactly this skeleton; the plan is 'solved' only if it also passes verify, and
     a solved plan carries its Monte Carlo cost (:func:`lgpforce.robust.certify`, seeded with
     ``options.seed``). ``margin`` in [0, 1] tightens every stability constraint to that
-    chance-constraint level (robust mode, docs/robustness.md).
+    chance-constraint level (robust mode, docs/robustness.md). With ``paths`` (default: when
+    the goal is required, i.e. not for the search's prefixes) the plan must also pass the
+    path bound (:func:`add_paths`).
 
     Raises :class:`SkeletonError` for a skeleton that does not fit the problem (unknown
     action, wrong arguments); a skeleton whose symbolic preconditions break or whose NLP is
@@ -210,8 +213,33 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         estimate = certify(plan, problem, seed=options.seed)
     attach(plan, estimate, margin)
     plan["timing"]["total_seconds"] = time.perf_counter() - start
-    return PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
-                      estimate=estimate)
+    out = PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
+                     estimate=estimate)
+    return add_paths(out, problem) if (require_goal if paths is None else paths) else out
 
 
-__all__ = ["PlanResult", "SkeletonError", "check", "compile_skeleton", "solve_skeleton"]
+def add_paths(result: PlanResult, problem: Problem) -> PlanResult:
+    """The path bound: collision-free joint trajectories between the keyframes of a solved
+    plan and along its forceful motions (:func:`lgpforce.path.plan_paths`), checked with coal
+    on a dense interpolation; the plan stays solved only if they exist."""
+    from lgpforce.path import plan_paths
+
+    if not result.solved:
+        return result
+    plan = result.plan
+    t0 = time.perf_counter()
+    paths = plan_paths(plan, problem)
+    plan["trajectory"] = paths.trajectory
+    plan["timing"].setdefault("phases", {})["paths"] = time.perf_counter() - t0
+    plan["timing"]["total_seconds"] = plan["timing"].get("total_seconds", 0.0) + paths.seconds
+    result.seconds += time.perf_counter() - t0
+    if not paths.ok:
+        result.solved = False
+        plan["status"] = "infeasible"
+        plan["violations"] = [f"path: {r}" for r in paths.reasons]
+        result.reasons = plan["violations"][:8]
+    return result
+
+
+__all__ = ["PlanResult", "SkeletonError", "add_paths", "check", "compile_skeleton",
+           "solve_skeleton"]

@@ -32,7 +32,7 @@ def fixturing(result) -> list[str]:
 
 @pytest.mark.parametrize(("problem_file", "skeleton", "fixture"), [
     ("bottle_fixturing_one_arm.yaml", "bottle_vise.txt", "vise vise"),
-    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", "held by right on table"),
+    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", "held by left on table"),
     ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", "surface on red_mat"),
     ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", "weight on table"),
     ("cutting_vise_block.yaml", "cutting_vise_side.txt", "vise vise"),
@@ -55,11 +55,11 @@ def test_second_arm_and_table_share_the_load_in_static_equilibrium() -> None:
     _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
     op = result.plan["forceful_operations"][0]
     names = [j["name"] for j in op["chain"]]
-    assert names == ["left grasp on cap", "left joints", "right grasp on bottle", "right joints",
+    assert names == ["right grasp on cap", "right joints", "left grasp on bottle", "left joints",
                      "bottle-table"]
     # the bottle (with its cap) is in equilibrium: what the grasp and the table transmit to it
     # balances the exerted push-twist and its weight
-    held = next(j for j in op["chain"] if j["name"] == "right grasp on bottle")
+    held = next(j for j in op["chain"] if j["name"] == "left grasp on bottle")
     table = next(j for j in op["chain"] if j["name"] == "bottle-table")
     weight = np.array([0.0, 0.0, -0.21 * 9.81])
     exerted = np.array(op["exerted_wrench_world"])

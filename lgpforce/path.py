@@ -1,0 +1,1573 @@
+"""Path level: collision-free joint trajectories between the keyframes of a solved plan.
+
+:func:`plan_paths` takes a plan certificate (``docs/plan-format.md``) and its problem and returns
+a :class:`PathResult`; its ``trajectory`` replaces the certificate's keyframes-only
+``trajectory`` field. The layout, the method and measured timings are in ``docs/path.md``.
+
+Segments
+    Action ``k`` gives a *transit* from where the robots are (keyframe ``k - 1``, or where an
+    operation left a robot) to keyframe ``k``. A keyframe with forceful operations then adds one
+    *operation* segment per operation, in order, which **starts at the keyframe
+    configuration** (the one the certificate's chains were checked at) and moves the acting
+    robot's grasp frame along the operation while it exerts the operation's wrench: a twist
+    rotates it by :attr:`PathOptions.twist_angle` about the task frame's z axis through the task
+    point, in the sense of the task torque; a press moves it :attr:`PathOptions.press_depth`
+    along the pressing force; a slice draws it :attr:`PathOptions.slice_length` along the
+    slicing force's horizontal part. The next transit starts where the operation ended.
+
+    Where a transit starts or ends in contact (the robot's last action, or the keyframe's,
+    touches objects, or it carries something) its first / last ``approach`` fraction is a
+    *contact zone*: the hand leaves along -z of its grasp frame and arrives along +z, over
+    :data:`APPROACH_DISTANCE` (straight up / down when it carries something), a prescribed
+    grasp-frame path. A zone that turns out blocked (a collision in it) is freed on retry.
+
+Optimisation (one CasADi ``nlpsol`` per arm model and waypoint count, built once)
+    Waypoints ``q_0 .. q_n`` of one robot, ``q_0`` (and in a transit ``q_n``) fixed; minimise
+    ``sum |q_i+1 - q_i|^2`` subject to the joint limits (bounds); ``|J^T w + g| <= tau_lim`` at
+    every waypoint, ``w`` the weight of what the hand carries and, in an operation, the exerted
+    wrench at a point fixed in the hand; the grasp-frame targets of an operation or a zone
+    (position and orientation); and, for every sphere of links 3 to the fingers
+    (:func:`lgpforce.spheres.fit_link_spheres`) and the spheres covering carried objects, a
+    clearance from the floor (the half-space above the surface the robot stands on), from its
+    ``slots`` nearest obstacles among the other surfaces, vise jaws and pedestal, the objects
+    it does not carry (boxes and cylinders), the other robots' link spheres and (links 5 to
+    the fingers) its own base link. Base pose, obstacles, carried-object spheres, load,
+    targets and bounds are parameters, so one program serves every segment and robot.
+
+    Per sphere and waypoint the slots and the floor are merged by a soft minimum
+    ``-tau log sum exp(-(gap - lb - sweep) / tau) >= 0`` (conservative by at most
+    ``tau log(slots + 1)``); ``gap`` is the Euclidean distance to the primitive minus the radii,
+    ``sweep`` half the sphere's chord to its neighbouring waypoints (so the straight chords
+    between waypoints stay clear too; free waypoints only), ``lb`` the required gap: the
+    clearance; along a prescribed path no closer than along its IK guess, ramping back to the
+    clearance next to a zone; near a free end ramping from the endpoint's own gap. Slots are
+    filled at the initial guess and re-filled at the solution while some pair ends up closer
+    than its bound (:data:`ACTIVATION_ROUNDS`). Ipopt runs with the objective's (constant)
+    Hessian as a Gauss-Newton Hessian and stops at a feasible point whose objective has
+    settled (:data:`IPOPT_OPTIONS`).
+
+Certification (independent of the optimiser)
+    Every segment is re-checked on a dense linear interpolation of its waypoints (``dense``
+    samples per interval) with coal (:class:`lgpforce.collision.SceneCollisionChecker`, as in
+    ``lgpforce.verify``), carried objects at ``FK(q, grasp frame) * relative_pose``. Allowed
+    contacts: the segment's support / attachment / holding relations; in the first and last
+    ``approach`` fraction of a transit also what ``verify`` allows at the keyframe at that end
+    (and, at the start, at the robot's own last action); throughout an operation what it allows
+    at the operation's keyframe. Joint limits and torques (plain Pinocchio) are checked at every
+    waypoint, the operation's grasp-frame path to 0.1 mm. A failed transit is retried: a deep
+    collision restarts through the home configuration with a larger clearance, a shallow one
+    refines with twice the waypoints; the reason of a final failure names the colliding pair
+    or the limit.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+
+from lgpforce.collision import NEUTRAL_Q, SceneCollisionChecker, jaw_width, vise_boxes
+from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_gravity
+from lgpforce.nlp import TWIST_ANGLE
+from lgpforce.problem import Box, Cylinder, Problem, load_problem, rpy_to_matrix, shape_height
+from lgpforce.robots import load_arm
+from lgpforce.spatial import homogeneous, inverse, list_to_pose, pose_to_list
+from lgpforce.spheres import fit_link_spheres
+
+__all__ = ["PathOptions", "PathResult", "plan_paths"]
+
+#: Links whose spheres take part in the path NLP. ``panda_link1`` and ``panda_link2`` (the
+#: shoulder, at most 0.2 m from the base axis) are left out: nothing in these scenes comes
+#: that close to a base; the coal check covers them.
+NLP_LINKS = ("panda_link3", "panda_link4", "panda_link5", "panda_link6", "panda_link7",
+             "panda_hand", "panda_leftfinger", "panda_rightfinger")
+#: Links (and carried objects) kept clear of the robot's own base link ``panda_link0``: the
+#: links the SRDF lets collide with it.
+SELF_LINKS = ("panda_link5", "panda_link6", "panda_link7", "panda_hand", "panda_leftfinger",
+              "panda_rightfinger")
+#: The robot's static base link, an obstacle for its own distal links.
+BASE_LINK = "panda_link0"
+#: Spheres reserved for carried objects (in the grasp frame).
+HELD_SPHERES = 8
+#: Extra radius of the spheres covering carried objects [m].
+HELD_MARGIN = 0.003
+#: Soft-minimum temperature [m] merging a sphere's obstacle slots.
+SOFTMIN_TAU = 0.004
+#: Obstacles farther than this from a sphere (at the guess) fill no slot [m].
+SLOT_CUTOFF = 0.35
+#: How much closer than along the initial IK guess a sphere may come to an obstacle during
+#: an operation [m].
+OP_SLACK = 0.01
+#: A failed attempt whose deepest collision exceeds this [m] is retried from a guess through
+#: the home configuration rather than from its own path.
+DEEP = 0.01
+#: Solves per attempt while the solution comes closer than its bound to an obstacle that held
+#: no slot (slots re-selected at the solution), and the tolerance of that test [m].
+ACTIVATION_ROUNDS = 3
+ACTIVATION_TOL = 2e-3
+#: How far the hand leaves and arrives along its approach axis in a transit's contact zones
+#: [m].
+APPROACH_DISTANCE = 0.08
+#: Weight of the swept margin (half of a sphere's chord to its neighbouring waypoints) added
+#: to the clearance of free waypoints; 0 turns it off.
+SWEEP = 1.0
+#: Relative tolerance on the joint-torque limits along a path.
+TORQUE_TOL = 1e-6
+#: Joint-limit tolerance [rad] (as verify).
+JOINT_TOL = 1e-6
+#: Configurations that differ by less than this do not move [rad].
+STILL = 1e-9
+#: Slot value of a disabled constraint (``gap - lb`` is at least this) [m].
+_OFF = 100.0
+#: The grasp frame.
+GRASP_FRAME = "panda_hand_tcp"
+_ROUND = 9  # decimals of configurations written to the trajectory
+_IPOPT_PRINT_LEVEL = 0  # raise to debug
+#: Ipopt options of the path NLP. Ipopt stops at a feasible point whose objective has
+#: settled (``acceptable_*``: any optimality error, constraints to 1e-6, the objective changing
+#: by < 1 % for 3 iterations): the coal check judges the path, and smoothness need not be
+#: optimal to many digits.
+IPOPT_OPTIONS: dict[str, Any] = {
+    "tol": 1e-3, "acceptable_tol": 1e20, "acceptable_dual_inf_tol": 1e20,
+    "acceptable_obj_change_tol": 1e-2, "acceptable_iter": 3, "constr_viol_tol": 1e-6,
+    "acceptable_constr_viol_tol": 1e-6, "mu_strategy": "monotone", "mu_init": 1e-3,
+    "bound_push": 1e-6, "bound_frac": 1e-6, "mumps_permuting_scaling": 0, "mumps_scaling": 0,
+    "min_refinement_steps": 0}
+
+
+@dataclass(frozen=True)
+class PathOptions:
+    """Numerical options of :func:`plan_paths` (see ``docs/path.md``).
+
+    ``waypoints``: intervals per segment (a retry may double them); ``dense``: coal samples per
+    interval; ``clearance`` / ``retry_clearance`` [m]: sphere clearance of the first attempt
+    and of a retry after a deep collision; ``slots``: obstacles per sphere and waypoint;
+    ``approach``: fraction of a transit at each end where contacts of that end are allowed (and
+    the contact zones lie); ``twist_angle`` [rad], ``press_depth`` [m], ``slice_length`` [m]:
+    the operation motions; ``max_iter``: Ipopt iterations per solve; ``attempts`` per transit.
+    """
+
+    waypoints: int = 10
+    dense: int = 5
+    clearance: float = 0.01
+    retry_clearance: float = 0.02
+    slots: int = 2
+    approach: float = 0.2
+    twist_angle: float = TWIST_ANGLE  # the turn the keyframe NLP checks too
+    press_depth: float = 0.005
+    slice_length: float = 0.03
+    max_iter: int = 60
+    attempts: int = 3
+
+
+@dataclass
+class PathResult:
+    """Outcome of :func:`plan_paths`: ``trajectory`` replaces the certificate's field."""
+
+    ok: bool
+    reasons: list[str]
+    trajectory: dict[str, Any]
+    seconds: float
+    timing: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def segments(self) -> list[dict[str, Any]]:
+        return self.trajectory.get("segments", [])
+
+
+# --- obstacles ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Obstacles:
+    """Primitives: boxes, upright-in-their-frame cylinders, spheres (all arrays of length K).
+
+    ``R`` (K, 3, 3) and ``c`` (K, 3) place the primitive's centre; ``half`` (K, 3) are the box
+    half extents (a cylinder uses only the z one, a sphere none); ``ro`` the cylinder radius;
+    ``box`` 1 for boxes and spheres, 0 for cylinders; ``rnd`` a rounding radius (a sphere is a
+    point rounded by its radius). ``names`` are coal body names.
+    """
+
+    names: list[str]
+    R: np.ndarray
+    c: np.ndarray
+    half: np.ndarray
+    ro: np.ndarray
+    box: np.ndarray
+    rnd: np.ndarray
+
+    @classmethod
+    def empty(cls) -> _Obstacles:
+        return cls([], np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+                   np.zeros(0), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @staticmethod
+    def join(parts: Sequence[_Obstacles]) -> _Obstacles:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return _Obstacles.empty()
+        return _Obstacles(sum((p.names for p in parts), []),
+                          *(np.concatenate([getattr(p, a) for p in parts])
+                            for a in ("R", "c", "half", "ro", "box", "rnd")))
+
+    def params(self) -> np.ndarray:
+        """(K, 18) rows: R columns (9), centre (3), half (3), ro, box, rnd."""
+        Rcols = self.R.transpose(0, 2, 1).reshape(-1, 9)
+        return np.column_stack([Rcols, self.c, self.half, self.ro, self.box, self.rnd])
+
+
+def _primitive(name: str, T: np.ndarray, shape: Box | Cylinder) -> _Obstacles:
+    """An object (frame at the centre of its bottom face) as a primitive."""
+    h = shape_height(shape)
+    centre = T[:3, :3] @ np.array([0.0, 0.0, h / 2]) + T[:3, 3]
+    if isinstance(shape, Cylinder):
+        half, ro, box = np.array([0.0, 0.0, h / 2]), shape.radius, 0.0
+    else:
+        half, ro, box = np.array(shape.size, float) / 2, 0.0, 1.0
+    return _Obstacles([name], T[None, :3, :3].copy(), centre[None], half[None],
+                      np.array([ro]), np.array([box]), np.zeros(1))
+
+
+def _box(name: str, T: np.ndarray, size: np.ndarray) -> _Obstacles:
+    return _Obstacles([name], T[None, :3, :3].copy(), T[None, :3, 3].copy(),
+                      np.asarray(size, float)[None] / 2, np.zeros(1), np.ones(1), np.zeros(1))
+
+
+def _spheres_as_obstacles(name: str, centres: np.ndarray, radii: np.ndarray) -> _Obstacles:
+    k = len(radii)
+    return _Obstacles([name] * k, np.tile(np.eye(3), (k, 1, 1)), np.asarray(centres, float),
+                      np.zeros((k, 3)), np.zeros(k), np.ones(k), np.asarray(radii, float))
+
+
+def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray:
+    """(S, K) sphere-obstacle gaps, the same formula as the NLP (numpy)."""
+    if not len(obs):
+        return np.zeros((len(radii), 0))
+    d = centres[:, None, :] - obs.c[None]  # S, K, 3
+    local = np.einsum("kab,ska->skb", obs.R, d)
+    lx, ly, lz = local[..., 0], local[..., 1], local[..., 2]
+    cyl = np.sqrt(lx**2 + ly**2 + 1e-12) - obs.ro
+    c1 = obs.box * (np.abs(lx) - obs.half[:, 0]) + (1 - obs.box) * cyl
+    c2 = obs.box * (np.abs(ly) - obs.half[:, 1]) - (1 - obs.box)
+    c3 = np.abs(lz) - obs.half[:, 2]
+    out = np.sqrt(np.maximum(c1, 0) ** 2 + np.maximum(c2, 0) ** 2 + np.maximum(c3, 0) ** 2)
+    inside = np.minimum(np.maximum(c1, np.maximum(c2, c3)), 0.0)
+    return out + inside - obs.rnd - radii[:, None]
+
+
+# --- the NLP -------------------------------------------------------------------------------
+
+
+class _Solver:
+    """The path NLP of one arm model for ``n`` waypoint intervals (see the module docstring)."""
+
+    def __init__(self, model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
+                 n: int, slots: int, options: PathOptions):
+        start = time.perf_counter()
+        kin = ArmKinematics(model)
+        self.n, self.m = n, slots
+        nq = model.nq
+        q = ca.SX.sym("q", nq)
+        Rb, pb, gl = ca.SX.sym("Rb", 3, 3), ca.SX.sym("pb", 3), ca.SX.sym("gl", 3)
+        Hc, Hr = ca.SX.sym("Hc", 3, HELD_SPHERES), ca.SX.sym("Hr", HELD_SPHERES)
+        L = ca.SX.sym("L", 21)
+        cents, radii = [], []
+        for frame, centres, rs in link_spheres:
+            R, p = kin.frame_pose(q, frame)
+            for c, r in zip(centres, rs, strict=True):
+                cents.append(R @ ca.DM(c) + p)
+                radii.append(float(r))
+        Rt, pt = kin.frame_pose(q, GRASP_FRAME)
+        held = Rt @ Hc + ca.repmat(pt, 1, HELD_SPHERES)
+        C = ca.horzcat(*cents, held)
+        self.s = s = C.shape[1]
+        Cw = Rb @ C + ca.repmat(pb, 1, s)
+        Rtw, ptw = Rb @ Rt, Rb @ pt + pb
+        # joint torques: J^T w + g, w at the grasp-frame origin (world axes, here rotated into
+        # the base axes of the Jacobian)
+        Wc, f_ex, t_ex, a_ex, f_g, com = (L[6 * 0:6], L[6:9], L[9:12], L[12:15], L[15:18],
+                                          L[18:21])
+        force = Wc[:3] + f_ex + f_g
+        moment = (Wc[3:] - ca.cross(ptw, Wc[:3]) + t_ex + ca.cross(Rtw @ a_ex, f_ex)
+                  + ca.cross(Rtw @ com, f_g))
+        J = kin.frame_jacobian(q, GRASP_FRAME)
+        tau = J.T @ ca.vertcat(Rb.T @ force, Rb.T @ moment)
+        for jid in range(1, model.njoints):
+            inertia = model.inertias[jid]
+            if float(inertia.mass) == 0.0:
+                continue
+            Jc = kin.point_jacobian(q, model.names[jid], np.asarray(inertia.lever))
+            tau = tau - float(inertia.mass) * (Jc.T @ gl)
+        fk = ca.Function("path_fk", [q, Rb, pb, gl, Hc, L], [ca.cse(ca.vertcat(
+            ca.vec(Cw), ca.vec(Rtw), ptw, tau))])
+        self.radii = np.array(radii)
+
+        Q = ca.SX.sym("Q", nq, n + 1)
+        P = ca.SX.sym("P", 18, n * s * slots)
+        Off = ca.SX.sym("Off", s, n * slots)
+        T = ca.SX.sym("T", 12, n)
+        lim = ca.SX.sym("lim", nq)
+        zt = ca.SX.sym("zt")
+        Offz = ca.SX.sym("Offz", s, n)
+        rad = ca.vertcat(ca.DM(self.radii), Hr)
+        rrep = ca.repmat(rad.T, 1, slots)
+        sw = ca.SX.sym("sw", n)
+        gaps, taus, tracks = [], [], []
+        outs = [fk(Q[:, i], Rb, pb, gl, Hc, L) for i in range(n + 1)]
+        cs_ = [ca.reshape(out[:3 * s], 3, s) for out in outs]
+
+        def step2(a: ca.SX, b: ca.SX) -> ca.SX:  # per sphere: its squared move (1 x s)
+            return ca.sum1((b - a) ** 2)
+
+        for i in range(1, n + 1):
+            out = outs[i]
+            Ci = cs_[i]
+            # swept margin: a sphere's chord to a neighbouring waypoint stays clear when both
+            # ends keep half its length (distance functions are 1-Lipschitz); the root of the
+            # sum of both squared chords bounds the larger one, smoothly
+            moves = step2(cs_[i - 1], Ci)
+            if i < n:
+                moves = moves + step2(Ci, cs_[i + 1])
+            sweep = 0.5 * sw[i - 1] * ca.sqrt(moves + 1e-12).T
+            Ri = ca.reshape(out[3 * s:3 * s + 9], 3, 3)
+            pi = out[3 * s + 9:3 * s + 12]
+            taui = out[3 * s + 12:]
+            Pi = P[:, (i - 1) * s * slots:i * s * slots]
+            d = ca.repmat(Ci, 1, slots) - Pi[9:12, :]
+            lx = Pi[0, :] * d[0, :] + Pi[1, :] * d[1, :] + Pi[2, :] * d[2, :]
+            ly = Pi[3, :] * d[0, :] + Pi[4, :] * d[1, :] + Pi[5, :] * d[2, :]
+            lz = Pi[6, :] * d[0, :] + Pi[7, :] * d[1, :] + Pi[8, :] * d[2, :]
+            hx, hy, hz, ro, box, rnd = (Pi[12 + k, :] for k in range(6))
+            cyl = ca.sqrt(lx**2 + ly**2 + 1e-12) - ro
+            c1 = box * (ca.fabs(lx) - hx) + (1 - box) * cyl
+            c2 = box * (ca.fabs(ly) - hy) - (1 - box)
+            c3 = ca.fabs(lz) - hz
+            dist = ca.sqrt(ca.fmax(c1, 0) ** 2 + ca.fmax(c2, 0) ** 2 + ca.fmax(c3, 0) ** 2
+                           + 1e-10) - 1e-5
+            inside = ca.fmin(ca.fmax(c1, ca.fmax(c2, c3)), 0)
+            gap = dist + inside - rnd - rrep
+            # the slots and the floor (half-space above the standing surface's top), merged
+            E = ca.horzcat(ca.reshape(gap, s, slots) - Off[:, (i - 1) * slots:i * slots],
+                           Ci[2, :].T - rad - zt - Offz[:, i - 1]) - ca.repmat(sweep, 1,
+                                                                                 slots + 1)
+            low = E[:, 0]
+            for k in range(1, slots + 1):
+                low = ca.fmin(low, E[:, k])
+            acc = 0
+            for k in range(slots + 1):
+                acc = acc + ca.exp(-(E[:, k] - low) / SOFTMIN_TAU)
+            gaps.append(low - SOFTMIN_TAU * ca.log(acc))
+            taus.append(taui / lim)
+            Rg = ca.reshape(T[:9, i - 1], 3, 3)
+            Er = Rg.T @ Ri
+            tracks.append(ca.vertcat(pi - T[9:12, i - 1],
+                                     0.5 * ca.vertcat(Er[2, 1] - Er[1, 2], Er[0, 2] - Er[2, 0],
+                                                      Er[1, 0] - Er[0, 1])))
+        g = ca.vertcat(*gaps, *taus, *tracks)
+        x = ca.vec(Q)
+        f = ca.sumsqr(Q[:, 1:] - Q[:, :-1])
+        p = ca.vertcat(ca.vec(Rb), pb, gl, ca.vec(Hc), Hr, L, lim, zt, sw, ca.vec(P),
+                       ca.vec(Off), ca.vec(Offz), ca.vec(T))
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+        hess = ca.Function("path_gn_hessian", [x, p, lam_f, lam_g],
+                           [ca.triu(lam_f * ca.hessian(f, x)[0])],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
+                 "max_iter": options.max_iter} | IPOPT_OPTIONS
+        self.solver = ca.nlpsol("path", "ipopt", {"x": x, "p": p, "f": f, "g": g},
+                                {"ipopt": ipopt, "print_time": False, "error_on_fail": False,
+                                 "hess_lag": hess})
+        self.ng = (s * n, nq * n, 6 * n)
+        self.nq = nq
+        self.build_seconds = time.perf_counter() - start
+
+    def solve(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
+              lbg: np.ndarray, ubg: np.ndarray) -> tuple[np.ndarray, str, int]:
+        sol = self.solver(x0=x0, lbx=lbx, ubx=ubx, p=p, lbg=lbg, ubg=ubg)
+        stats = self.solver.stats()
+        x = np.array(sol["x"]).reshape(self.n + 1, self.nq)  # column-major vec of (nq, n+1)
+        return x, str(stats.get("return_status", "")), int(stats.get("iter_count", 0))
+
+
+_SOLVERS: dict[tuple, _Solver] = {}
+
+
+def _solver(model_name: str, finger_opening: float, n: int, options: PathOptions) -> _Solver:
+    key = (model_name, float(finger_opening), n, options.slots, options.max_iter)
+    if key not in _SOLVERS:
+        model = load_arm(model_name, finger_opening)
+        _SOLVERS[key] = _Solver(model, _link_spheres(model_name, finger_opening), n,
+                                options.slots, options)
+    return _SOLVERS[key]
+
+
+@functools.lru_cache(maxsize=8)
+def _link_spheres(model_name: str, finger_opening: float
+                  ) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    return [(ls.frame, np.asarray(ls.centres), np.asarray(ls.radii))
+            for ls in fit_link_spheres(model_name, finger_opening, links=NLP_LINKS)]
+
+
+@functools.lru_cache(maxsize=8)
+def _all_link_spheres(model_name: str, finger_opening: float
+                      ) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    return [(ls.frame, np.asarray(ls.centres), np.asarray(ls.radii))
+            for ls in fit_link_spheres(model_name, finger_opening)]
+
+
+_CHECKERS: dict[str, SceneCollisionChecker] = {}
+
+
+def _checker(problem: Problem) -> SceneCollisionChecker:
+    key = problem.model_dump_json()
+    if key not in _CHECKERS:
+        if len(_CHECKERS) > 8:
+            _CHECKERS.clear()
+        _CHECKERS[key] = SceneCollisionChecker(problem)
+    return _CHECKERS[key]
+
+
+# --- robots (numeric) ---------------------------------------------------------------------
+
+
+class _Arm:
+    """Plain-Pinocchio model of one plan robot: FK, spheres, torques."""
+
+    def __init__(self, entry: dict[str, Any], problem: Problem):
+        self.name = entry["name"]
+        self.model_name = problem.robot(self.name).model
+        self.opening = float(entry["finger_opening"])
+        self.model = load_arm(self.model_name, self.opening)
+        self.data = self.model.createData()
+        self.base = list_to_pose(entry["base"])
+        self.base_se3 = pin.SE3(self.base[:3, :3].copy(), self.base[:3, 3].copy())
+        self.frame = entry.get("grasp_frame", GRASP_FRAME)
+        self.tcp_id = self.model.getFrameId(self.frame)
+        self.lower = np.array(self.model.lowerPositionLimit, float)
+        self.upper = np.array(self.model.upperPositionLimit, float)
+        self.tau_limit = np.array(entry["torque_limits"], float)
+        self.nlp_spheres = [(self.model.getFrameId(f), c, r)
+                            for f, c, r in _link_spheres(self.model_name, self.opening)]
+        self.all_spheres = [(self.model.getFrameId(f), c, r)
+                            for f, c, r in _all_link_spheres(self.model_name, self.opening)]
+        self.nlp_radii = np.concatenate([r for _, _, r in self.nlp_spheres])
+        self.all_radii = np.concatenate([r for _, _, r in self.all_spheres])
+        self.self_mask = np.concatenate(
+            [np.full(len(r), self.model.frames[fid].name in SELF_LINKS)
+             for fid, _, r in self.nlp_spheres] + [np.ones(HELD_SPHERES, bool)])
+        home = problem.robot(self.name).home
+        self.home = np.array(home if home is not None else NEUTRAL_Q, float)
+        base_link = fit_link_spheres(self.model_name, self.opening, links=[BASE_LINK])[0]
+        self._fk(self.home)
+        M = self.base @ self.data.oMf[self.model.getFrameId(BASE_LINK)].homogeneous
+        self.base_obstacles = _spheres_as_obstacles(
+            f"{self.name}/{BASE_LINK}", np.asarray(base_link.centres) @ M[:3, :3].T + M[:3, 3],
+            np.asarray(base_link.radii))
+
+    def _fk(self, q: np.ndarray) -> None:
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
+
+    def tcp(self, q: np.ndarray) -> np.ndarray:
+        self._fk(q)
+        return self.base @ self.data.oMf[self.tcp_id].homogeneous
+
+    def centres(self, q: np.ndarray, which: str = "nlp") -> np.ndarray:
+        self._fk(q)
+        out = []
+        for fid, c, _r in (self.nlp_spheres if which == "nlp" else self.all_spheres):
+            M = self.data.oMf[fid]
+            out.append(c @ M.rotation.T + M.translation)
+        C = np.vstack(out)
+        return C @ self.base[:3, :3].T + self.base[:3, 3]
+
+    def torques(self, q: np.ndarray, load: _Load) -> np.ndarray:
+        """``J^T w + g`` with plain Pinocchio (LOCAL_WORLD_ALIGNED, the arm's own gravity)."""
+        T = self.tcp(q)
+        w = load.at_tcp(T)
+        J = numeric_frame_jacobian(self.model, q, self.frame, self.base_se3)
+        g = numeric_gravity(self.model, q, self.base_se3)
+        return J.T @ w + g
+
+
+@dataclass
+class _Load:
+    """The wrench a robot exerts on the world along a segment (see the module docstring).
+
+    ``Wc``: constant world wrench about the origin; ``f_ex``/``t_ex``: the exerted force and
+    its moment about the application point (world axes), the point ``a_ex`` fixed in the grasp
+    frame; ``f_g``: the force on the carried objects' combined centre ``com`` (grasp frame).
+    """
+
+    Wc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    f_ex: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_ex: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    a_ex: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    f_g: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    com: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([self.Wc, self.f_ex, self.t_ex, self.a_ex, self.f_g, self.com])
+
+    def at_tcp(self, T: np.ndarray) -> np.ndarray:
+        """The wrench at the grasp-frame origin (world axes) with the hand at ``T``."""
+        R, p = T[:3, :3], T[:3, 3]
+        force = self.Wc[:3] + self.f_ex + self.f_g
+        moment = (self.Wc[3:] - np.cross(p, self.Wc[:3]) + self.t_ex
+                  + np.cross(R @ self.a_ex, self.f_ex) + np.cross(R @ self.com, self.f_g))
+        return np.concatenate([force, moment])
+
+
+# --- the plan's state ---------------------------------------------------------------------
+
+
+@dataclass
+class _Segment:
+    index: int
+    kind: str  # "transit" or "operation"
+    action: int  # keyframe / action index k
+    text: str
+    start: dict[str, np.ndarray]
+    end: dict[str, np.ndarray] | None  # transit: the keyframe; operation: found by the NLP
+    moving: list[str]
+    state_kf: int  # keyframe whose attachments hold during the motion
+    operation: dict[str, Any] | None = None
+    op_index: int | None = None
+    motion: dict[str, Any] | None = None
+
+
+class _Scene:
+    """Poses, carried objects and allowed contacts of a plan, per keyframe."""
+
+    def __init__(self, plan: dict[str, Any], problem: Problem):
+        self.plan, self.problem = plan, problem
+        self.keyframes = plan["keyframes"]
+        self.poses = [{o: list_to_pose(e["pose"]) for o, e in kf["objects"].items()}
+                      for kf in self.keyframes]
+        self.objects = {o.name: o for o in problem.objects}
+
+    def openings(self, k: int) -> dict[str, float]:
+        out = {}
+        for v in self.problem.vises:
+            held = self.keyframes[k].get("vises", {}).get(v.name, {}).get("closed_on")
+            out[v.name] = (v.max_opening if held is None else
+                           min(jaw_width(self.problem.object(held), self.poses[k][held][:3, :3],
+                                         v), v.max_opening))
+        return out
+
+    def rules(self, k: int, moving: Iterable[str]) -> dict[str, tuple]:
+        """How each object moves while keyframe ``k``'s attachments hold: ``("held", robot,
+        rel)``, ``("attached", parent, rel)`` or ``("fixed", pose)``."""
+        kf = self.keyframes[k]
+        rules: dict[str, tuple] = {}
+        for name, entry in kf["objects"].items():
+            att = entry["attached"]
+            if att["kind"] == "held":
+                rules[name] = ("held", att["robot"], list_to_pose(att["relative_pose"]))
+            elif att["kind"] == "attached":
+                rules[name] = ("attached", att["to"], list_to_pose(att["relative_pose"]))
+        carried = set(rules)
+        moving = set(moving)
+
+        def moves(name: str, depth: int = 0) -> bool:
+            rule = rules.get(name)
+            if rule is None or depth > 32:
+                return False
+            if rule[0] == "held":
+                return rule[1] in moving
+            return rule[0] == "attached" and moves(rule[1], depth + 1)
+
+        for name, entry in kf["objects"].items():
+            if name in carried:
+                continue
+            att = entry["attached"]
+            support = att.get("on")
+            if att["kind"] == "resting" and support in self.objects and moves(support):
+                rel = inverse(self.poses[k][support]) @ self.poses[k][name]
+                rules[name] = ("attached", support, rel)
+            else:
+                rules[name] = ("fixed", self.poses[k][name])
+        return rules
+
+    @staticmethod
+    def place(rules: dict[str, tuple], tcps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """World poses of every object for grasp frames ``tcps``."""
+        out: dict[str, np.ndarray] = {}
+
+        def pose(name: str, depth: int = 0) -> np.ndarray:
+            if name not in out:
+                rule = rules[name]
+                if rule[0] == "held":
+                    out[name] = tcps[rule[1]] @ rule[2]
+                elif rule[0] == "attached" and depth < 32:
+                    out[name] = pose(rule[1], depth + 1) @ rule[2]
+                else:
+                    out[name] = rule[1] if rule[0] == "fixed" else np.eye(4)
+            return out[name]
+
+        for name in rules:
+            pose(name)
+        return out
+
+    @staticmethod
+    def carried_by(rules: dict[str, tuple], robot: str) -> list[str]:
+        """Objects that move with ``robot``'s hand (held, or attached to something held)."""
+
+        def root(name: str, depth: int = 0) -> str | None:
+            rule = rules[name]
+            if rule[0] == "held":
+                return rule[1]
+            if rule[0] == "attached" and depth < 32:
+                return root(rule[1], depth + 1)
+            return None
+
+        return [n for n in rules if root(n) == robot]
+
+    def relations(self, k: int, moving: Iterable[str]) -> set[frozenset[str]]:
+        """Contacts that hold during a motion under keyframe ``k``'s attachments: carried
+        objects with their robot, resting objects with their support, attachments; a held
+        object with the support it was picked from while its robot keeps still."""
+        moving = set(moving)
+        kf = self.keyframes[k]
+        pairs: set[frozenset[str]] = set()
+        rules = self.rules(k, moving)
+        for robot in {r["name"] for r in self.plan["robots"]}:
+            for name in self.carried_by(rules, robot):
+                pairs.add(frozenset((f"object/{name}", f"robot/{robot}")))
+        for name, entry in kf["objects"].items():
+            att = entry["attached"]
+            if att["kind"] == "held":
+                support = att.get("resting_on")
+                if support and att["robot"] not in moving:
+                    pairs.add(frozenset((f"object/{name}", self._body(support))))
+            elif att["kind"] == "attached":
+                pairs.add(frozenset((f"object/{name}", f"object/{att['to']}")))
+            else:
+                support = att.get("on") or att.get("vise")
+                if support:
+                    pairs.add(frozenset((f"object/{name}", self._body(support))))
+        return pairs
+
+    def _body(self, name: str) -> str:
+        if any(s.name == name for s in self.problem.surfaces):
+            return f"surface/{name}"
+        if any(v.name == name for v in self.problem.vises):
+            return f"vise/{name}"
+        return f"object/{name}"
+
+
+def _allowed_at(problem: Problem, plan: dict[str, Any], k: int) -> set[frozenset[str]]:
+    """The contacts ``lgpforce.verify`` allows at keyframe ``k``."""
+    from lgpforce.verify import _allowed_contacts
+
+    return _allowed_contacts(problem, plan, k)
+
+
+# --- held-object spheres ------------------------------------------------------------------
+
+
+def _cover(shape: Box | Cylinder, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` spheres (object frame) covering a box or cylinder: slabs along its longest
+    axis (a cylinder's own axis), each covered by its circumscribed sphere."""
+    h = shape_height(shape)
+    if isinstance(shape, Cylinder):
+        dims, axis = np.array([2 * shape.radius, 2 * shape.radius, h]), 2
+    else:
+        dims = np.array(shape.size, float)
+        axis = int(np.argmax(dims))
+    length = dims[axis] / count
+    centres = np.zeros((count, 3))
+    centres[:, 2] = h / 2
+    centres[:, axis] += -dims[axis] / 2 + length * (np.arange(count) + 0.5)
+    if isinstance(shape, Cylinder):
+        r = math.hypot(shape.radius, length / 2)
+    else:
+        other = [dims[i] / 2 for i in range(3) if i != axis]
+        r = math.sqrt(other[0] ** 2 + other[1] ** 2 + (length / 2) ** 2)
+    return centres, np.full(count, r + HELD_MARGIN)
+
+
+def _sphere_counts(shapes: list[Box | Cylinder], budget: int) -> list[int]:
+    counts = []
+    for shape in shapes:
+        if isinstance(shape, Cylinder):
+            ratio = 1.5 * shape.height / (2 * shape.radius)
+        else:
+            dims = sorted(shape.size)
+            ratio = dims[2] / max(dims[1], 1e-6)
+        counts.append(int(np.clip(math.ceil(ratio - 1e-9), 1, 6)))
+    while sum(counts) > budget and max(counts) > 1:
+        counts[int(np.argmax(counts))] -= 1
+    return counts
+
+
+# --- segments ---------------------------------------------------------------------------------
+
+
+def _robot_args(problem: Problem, action: dict[str, Any]) -> list[str]:
+    names = {r.name for r in problem.robots}
+    return [a for a in action.get("args", {}).values() if a in names]
+
+
+def _motion(op: dict[str, Any], options: PathOptions) -> dict[str, Any] | None:
+    """How the grasp frame moves during an operation (world), or None (it holds still)."""
+    F = list_to_pose(op["task_frame"])
+    local = np.asarray(op["exerted_wrench_local"], float)
+    name = op["operation"]
+    if name in ("twist", "push_twist"):
+        sense = 1.0 if local[5] >= 0 else -1.0
+        return {"type": "rotation", "axis": F[:3, 2].tolist(), "point": F[:3, 3].tolist(),
+                "angle": sense * options.twist_angle}
+    if name == "press":
+        f = F[:3, :3] @ local[:3]
+        if np.linalg.norm(f) < 1e-9:
+            return None
+        return {"type": "translation", "direction": (f / np.linalg.norm(f)).tolist(),
+                "distance": options.press_depth}
+    if name == "slice":
+        t = F[:3, :3] @ np.array([local[0], local[1], 0.0])
+        if np.linalg.norm(t) < 1e-9:
+            return None
+        return {"type": "translation", "direction": (t / np.linalg.norm(t)).tolist(),
+                "distance": options.slice_length}
+    return None
+
+
+def _motion_at(motion: dict[str, Any], s: float) -> np.ndarray:
+    """World rigid motion (4x4) at fraction ``s`` of an operation."""
+    if motion["type"] == "rotation":
+        axis = np.asarray(motion["axis"], float)
+        point = np.asarray(motion["point"], float)
+        R = pin.exp3(axis * motion["angle"] * s)
+        return homogeneous(R, point - R @ point)
+    return homogeneous(np.eye(3), s * motion["distance"] * np.asarray(motion["direction"]))
+
+
+# --- the planner --------------------------------------------------------------------------
+
+
+class _PathPlanner:
+    def __init__(self, plan: dict[str, Any], problem: Problem, options: PathOptions):
+        self.plan, self.problem, self.options = plan, problem, options
+        self.scene = _Scene(plan, problem)
+        self.arms = {r["name"]: _Arm(r, problem) for r in plan["robots"]}
+        self.checker = _checker(problem)
+        self.gravity = np.array([0.0, 0.0, -float(problem.gravity)])
+        self.timing = {"nlp": 0.0, "coal": 0.0, "build": 0.0}
+        self.static_obstacles: dict[tuple, _Obstacles] = {}
+        # the surface a robot stands on is the half-space z >= its top for that robot's spheres
+        self.floors = {r: self.checker.standing_surface(r) for r in self.arms}
+        self.floor_top = {r: (next(s.centre[2] for s in problem.surfaces if s.name == f)
+                              if f is not None else None) for r, f in self.floors.items()}
+
+    # --- obstacles ---------------------------------------------------------------------
+
+    def _static(self, openings: dict[str, float], floor: str | None) -> _Obstacles:
+        """Surfaces (but ``floor``, a half-space of its own in the NLP) and vise boxes."""
+        key = (tuple(sorted(openings.items())), floor)
+        if key not in self.static_obstacles:
+            parts = []
+            for s in self.problem.surfaces:
+                if s.name == floor:
+                    continue
+                T = homogeneous(rpy_to_matrix(0.0, 0.0, s.yaw),
+                                np.array(s.centre) - [0.0, 0.0, s.thickness / 2])
+                parts.append(_box(f"surface/{s.name}", T, np.array([*s.size, s.thickness])))
+            for v in self.problem.vises:
+                for _part, size, T in vise_boxes(self.problem, v, openings[v.name]):
+                    parts.append(_box(f"vise/{v.name}", T, size))
+            self.static_obstacles[key] = _Obstacles.join(parts)
+        return self.static_obstacles[key]
+
+    def _obstacles(self, robot: str, rules: dict[str, tuple], qs: dict[str, np.ndarray],
+                   openings: dict[str, float]) -> _Obstacles:
+        """Everything ``robot`` must stay clear of, with the others at ``qs``."""
+        tcps = {r: self.arms[r].tcp(q) for r, q in qs.items()}
+        poses = _Scene.place(rules, tcps)
+        mine = set(_Scene.carried_by(rules, robot))
+        parts = [self._static(openings, self.floors[robot]), self.arms[robot].base_obstacles]
+        for name, T in poses.items():
+            if name not in mine:
+                parts.append(_primitive(f"object/{name}", T, self.scene.objects[name].shape))
+        for other, q in qs.items():
+            if other != robot:
+                arm = self.arms[other]
+                parts.append(_spheres_as_obstacles(f"robot/{other}", arm.centres(q, "all"),
+                                                   arm.all_radii))
+        return _Obstacles.join(parts)
+
+    def _held(self, robot: str, rules: dict[str, tuple], tcps: dict[str, np.ndarray]
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Spheres (grasp frame) covering what ``robot`` carries: centres (3, H), radii (H)."""
+        names = _Scene.carried_by(rules, robot)
+        poses = _Scene.place(rules, tcps)
+        shapes = [self.scene.objects[n].shape for n in names]
+        counts = _sphere_counts(shapes, HELD_SPHERES)
+        centres, radii = [], []
+        inv = inverse(tcps[robot])
+        for name, shape, count in zip(names, shapes, counts, strict=True):
+            c, r = _cover(shape, count)
+            T = inv @ poses[name]
+            centres.append(c @ T[:3, :3].T + T[:3, 3])
+            radii.append(r)
+        Hc = np.zeros((3, HELD_SPHERES))
+        Hr = np.zeros(HELD_SPHERES)
+        if centres:
+            C = np.vstack(centres)[:HELD_SPHERES]
+            Rr = np.concatenate(radii)[:HELD_SPHERES]
+            Hc[:, :len(Rr)] = C.T
+            Hr[:len(Rr)] = Rr
+        return Hc, Hr
+
+    def _carry_load(self, robot: str, rules: dict[str, tuple], tcps: dict[str, np.ndarray]
+                    ) -> _Load:
+        """The weight of what ``robot`` carries, held up by the hand."""
+        names = _Scene.carried_by(rules, robot)
+        poses = _Scene.place(rules, tcps)
+        load = _Load()
+        mass = sum(self.scene.objects[n].mass for n in names)
+        if mass > 0:
+            inv = inverse(tcps[robot])
+            moment = np.zeros(3)
+            for name in names:
+                obj = self.scene.objects[name]
+                c = poses[name][:3, :3] @ obj.centre_of_mass() + poses[name][:3, 3]
+                moment += obj.mass * (inv @ np.append(c, 1.0))[:3]
+            load.f_g = -mass * self.gravity
+            load.com = moment / mass
+        return load
+
+    def _load(self, seg: _Segment, robot: str, rules: dict[str, tuple]) -> _Load:
+        if seg.kind == "operation":
+            return self._operation_load(robot, seg.operation, rules)
+        tcps = {r: self.arms[r].tcp(q) for r, q in seg.start.items()}
+        return self._carry_load(robot, rules, tcps)
+
+    def _operation_load(self, robot: str, op: dict[str, Any], rules: dict[str, tuple]
+                        ) -> _Load:
+        """The certificate's load on ``robot``'s joints in ``op``, split into the parts that
+        move with the hand (the exerted wrench at its point, the weight of carried objects:
+        both fixed in the grasp frame, so taken at the keyframe) and the constant rest."""
+        k = op["keyframe"]
+        tcps = {r: self.arms[r].tcp(np.asarray(q, float))
+                for r, q in self.plan["keyframes"][k]["q"].items()}
+        tcp = tcps[robot]
+        chain = [j for j in op["chain"] if j["type"] == "robot_joints"
+                 and j["parameters"].get("robot") == robot]
+        if not chain:
+            return self._carry_load(robot, rules, tcps)
+        carried = set(_Scene.carried_by(rules, robot))
+        inv = inverse(tcp)
+        load = _Load()
+        signed_mass, moment_arm = 0.0, np.zeros(3)
+        F = list_to_pose(op["task_frame"])
+        for term in chain[0]["load_terms"]:
+            w = np.asarray(term["wrench_world"], float) * term["sign"]
+            if term["kind"] == "exerted":
+                p = F[:3, 3]
+                load.f_ex = load.f_ex + w[:3]
+                load.t_ex = load.t_ex + w[3:] - np.cross(p, w[:3])
+                load.a_ex = (inv @ np.append(p, 1.0))[:3]
+            elif term["kind"] == "gravity" and term["object"] in carried:
+                obj = self.scene.objects[term["object"]]
+                T = self.scene.poses[op["keyframe"]][term["object"]]
+                c = T[:3, :3] @ obj.centre_of_mass() + T[:3, 3]
+                m = term["sign"] * obj.mass
+                signed_mass += m
+                moment_arm += m * (inv @ np.append(c, 1.0))[:3]
+            else:
+                load.Wc = load.Wc + w
+        if abs(signed_mass) > 1e-12:
+            load.f_g = signed_mass * self.gravity
+            load.com = moment_arm / signed_mass
+        return load
+
+    # --- one segment -------------------------------------------------------------------
+
+    def run(self) -> PathResult:
+        start = time.perf_counter()
+        o = self.options
+        current = {r: np.asarray(q, float) for r, q in self.plan["keyframes"][0]["q"].items()}
+        timeline = {r: [current[r].copy()] for r in self.arms}
+        segments: list[dict[str, Any]] = []
+        reasons: list[str] = []
+        keyframe_samples = [0]
+        for k in range(1, len(self.plan["keyframes"])):
+            kf = self.plan["keyframes"][k]
+            target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
+            moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
+            seg = _Segment(len(segments), "transit", k, kf["action"], dict(current), target,
+                           moving, k - 1)
+            record, path = self._segment(seg)
+            self._append(timeline, segments, record, path, current)
+            reasons += record.pop("_reasons")
+            keyframe_samples.append(record["samples"][-1])
+            current = {r: timeline[r][-1].copy() for r in self.arms}
+            ops = [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
+                   if op["keyframe"] == k]
+            acting = _robot_args(self.problem, self.plan["skeleton"][k - 1])
+            for i, op in ops:
+                robot = acting[0] if acting else None
+                motion = _motion(op, o) if robot is not None else None
+                seg = _Segment(len(segments), "operation", k, kf["action"], dict(current), None,
+                               [robot] if motion is not None else [], k, op, i, motion)
+                record, path = self._segment(seg)
+                self._append(timeline, segments, record, path, current)
+                reasons += record.pop("_reasons")
+                current = {r: timeline[r][-1].copy() for r in self.arms}
+        seconds = time.perf_counter() - start
+        trajectory = {
+            "method": "optimised",
+            "waypoints_per_segment": o.waypoints,
+            "dense_samples": o.dense,
+            "interpolation": "linear in joint space between consecutive samples",
+            "robots": {r: [[round(float(v), _ROUND) for v in q] for q in path]
+                       for r, path in timeline.items()},
+            "keyframe_samples": keyframe_samples,
+            "segments": segments,
+            "ok": not reasons,
+            "reasons": reasons,
+            "seconds": seconds,
+        }
+        timing = dict(self.timing, total=seconds)
+        return PathResult(not reasons, reasons, trajectory, seconds, timing)
+
+    @staticmethod
+    def _append(timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],
+                record: dict[str, Any], path: dict[str, np.ndarray],
+                current: dict[str, np.ndarray]) -> None:
+        first = len(next(iter(timeline.values()))) - 1
+        n = record["waypoints"]
+        for r, samples in timeline.items():
+            Q = path.get(r)
+            for i in range(1, n + 1):
+                samples.append(Q[i].copy() if Q is not None else current[r].copy())
+        record["samples"] = list(range(first, first + n + 1))
+        segments.append(record)
+
+    def _segment(self, seg: _Segment) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        o = self.options
+        where = f"segment {seg.index} ({seg.text}" + (
+            f", {seg.operation['operation']}" if seg.operation else "") + ")"
+        rules = self.scene.rules(seg.state_kf, seg.moving)
+        record: dict[str, Any] = {
+            "index": seg.index, "from": seg.action - 1 if seg.kind == "transit" else seg.action,
+            "to": seg.action, "kind": seg.kind, "action": seg.text,
+            "forceful": seg.kind == "operation", "robots": list(seg.moving),
+            "operation": seg.operation["operation"] if seg.operation else None,
+            "motion": seg.motion, "waypoints": o.waypoints,
+            "objects": self._object_record(rules),
+        }
+        if seg.kind == "transit":
+            open_a, open_b = self.scene.openings(seg.action - 1), self.scene.openings(seg.action)
+        else:
+            open_a = open_b = self.scene.openings(seg.action)
+        record["vise_openings"] = {v: [open_a[v], open_b[v]] for v in open_a}
+        reasons: list[str] = []
+        n = o.waypoints
+        if not seg.moving:
+            path = {r: np.tile(seg.start[r], (n + 1, 1)) for r in self.arms}
+            record.update(_public(self._finish(seg, path, rules, open_a, open_b, n,
+                                               ends_only=True)))
+            record["clearance"] = None
+            record["attempts"] = 0
+            record["ipopt_status"] = None
+            if record["collisions"]:
+                reasons.append(f"{where}: {record['collisions'][0]}")
+            record["_reasons"] = reasons
+            return record, path
+        # the endpoints themselves must be admissible: no re-optimisation can repair them
+        ends = {r: np.tile(seg.start[r], (2, 1)) for r in self.arms}
+        if seg.end is not None:
+            for r in self.arms:
+                ends[r][1] = seg.end[r]
+        end_check = _public(self._finish(seg, ends, rules, open_a, open_b, 1, ends_only=True))
+        if end_check["collisions"]:
+            record.update(end_check, clearance=None, attempts=0, ipopt_status=None)
+            record["ok"] = False
+            reasons.append(f"{where}: {end_check['collisions'][0]}, a keyframe configuration "
+                           "(no path can repair it)")
+            # the straight line, so that the timeline still meets the keyframes
+            path = {r: np.linspace(ends[r][0], ends[r][1], n + 1) for r in self.arms}
+            record["_reasons"] = reasons
+            return record, path
+        attempts = []
+        guess: dict[str, np.ndarray] | None = None
+        plan_n = n
+        result = None
+        tried_home = False
+        drop: set[str] = set()
+        for attempt in range(o.attempts if seg.kind == "transit" else 1):
+            # attempt 0: n waypoints from the straight line (with the contact zones' IK);
+            # then a deep collision restarts through the home configuration with a larger
+            # clearance, a shallow one (typically cut between two waypoints) refines the
+            # previous path with twice the waypoints; the last attempt has both
+            deep = result is not None and result[1]["_deepest"] > DEEP
+            via_home = deep and not tried_home
+            clearance = o.clearance if attempt == 0 or not deep else o.retry_clearance
+            if attempt > 0 and (not deep or attempt == o.attempts - 1):
+                plan_n = 2 * n
+            if via_home:
+                tried_home = True
+                guess = None
+            elif guess is not None and len(next(iter(guess.values()))) != plan_n + 1:
+                guess = {r: _resample(Q, plan_n) for r, Q in guess.items()}
+            path, status = self._optimise(seg, rules, open_a, plan_n, clearance, guess,
+                                          via_home, drop)
+            check = self._finish(seg, path, rules, open_a, open_b, plan_n)
+            if not check["ok"]:
+                # a zone that collides is blocked (e.g. by the other arm): free it, and start
+                # again rather than refine the blocked path
+                blocked = set(check["_zone_hits"]) - drop
+                if blocked:
+                    drop |= blocked
+                    check["_deepest"] = max(check["_deepest"], 2 * DEEP)
+            if seg.kind == "operation" and not check["ok"]:
+                # a diverged solve says less than the motion itself: judge the IK path
+                follow = {r: (self._follow(seg, r, plan_n) if r in seg.moving else Q)
+                          for r, Q in path.items()}
+                alt = self._finish(seg, follow, rules, open_a, open_b, plan_n)
+                if len(alt["limits"]) < len(check["limits"]) or alt["ok"]:
+                    path, check, status = follow, alt, status + " (IK path kept)"
+            attempts.append(status)
+            result = (path, check, clearance, plan_n)
+            if check["ok"]:
+                break
+            guess = path
+        path, check, clearance, plan_n = result
+        check = _public(check)
+        record.update(check, waypoints=plan_n, clearance=clearance, attempts=len(attempts),
+                      ipopt_status=attempts[-1])
+        if not check["ok"]:
+            again = " after re-optimisation" if len(attempts) > 1 else ""
+            for problem_text in (check["collisions"][:1] + check["limits"][:1]):
+                reasons.append(f"{where}: {problem_text}{again}")
+        record["_reasons"] = reasons
+        return record, path
+
+    def _object_record(self, rules: dict[str, tuple]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name, rule in rules.items():
+            if rule[0] == "held":
+                out[name] = {"held_by": rule[1], "frame": self.arms[rule[1]].frame,
+                             "relative_pose": pose_to_list(rule[2])}
+            elif rule[0] == "attached":
+                out[name] = {"attached_to": rule[1], "relative_pose": pose_to_list(rule[2])}
+            else:
+                out[name] = {"fixed": pose_to_list(rule[1])}
+        return out
+
+    # --- optimisation --------------------------------------------------------------------
+
+    def _optimise(self, seg: _Segment, rules: dict[str, tuple], openings: dict[str, float],
+                  n: int, clearance: float, guess: dict[str, np.ndarray] | None,
+                  via_home: bool = False, drop: set[str] = frozenset()
+                  ) -> tuple[dict[str, np.ndarray], str]:
+        """Optimise every moving robot in turn (the others follow their current paths)."""
+        paths: dict[str, np.ndarray] = {}
+        targets: dict[str, dict[int, np.ndarray]] = {}
+        for r in self.arms:
+            if r not in seg.moving:
+                paths[r] = np.tile(seg.start[r], (n + 1, 1))
+                continue
+            if seg.end is None:
+                paths[r] = self._follow(seg, r, n)
+                tcp0 = self.arms[r].tcp(seg.start[r])
+                targets[r] = {i: _motion_at(seg.motion, i / n) @ tcp0 for i in range(1, n + 1)}
+                continue
+            targets[r], zone_path = self._zones(seg, r, rules, n, drop)
+            if guess is not None and r in guess and len(guess[r]) == n + 1:
+                paths[r] = guess[r]
+            elif via_home:
+                paths[r] = _blend(seg.start[r], seg.end[r], zone_path, n, self.arms[r].home)
+            else:
+                # the straight line, or through the home configuration when that starts
+                # less deep in the obstacles (Ipopt leaves a deep start slowly)
+                options = [_blend(seg.start[r], seg.end[r], zone_path, n, via)
+                           for via in (None, self.arms[r].home)]
+                paths[r] = min(options, key=lambda Q, r=r: self._violation(
+                    seg, r, Q, rules, openings, clearance))
+        statuses = []
+        for r in seg.moving:
+            Q, status = self._optimise_robot(seg, r, paths, rules, openings, n, clearance,
+                                             targets[r])
+            paths[r] = Q
+            statuses.append(status)
+        return paths, ", ".join(statuses)
+
+    def _violation(self, seg: _Segment, robot: str, Q: np.ndarray, rules: dict[str, tuple],
+                   openings: dict[str, float], clearance: float) -> float:
+        """How deep a candidate path of ``robot`` (the others still) is in the obstacles: the
+        summed shortfall of every sphere's gap below the clearance at the inner waypoints,
+        beyond what the endpoints themselves have."""
+        arm = self.arms[robot]
+        still = {r: seg.start[r] for r in self.arms}
+        tcps = {r: self.arms[r].tcp(q) for r, q in still.items()}
+        Hc, Hr = self._held(robot, rules, tcps)
+        radii = np.concatenate([arm.nlp_radii, Hr])
+        total, ends = 0.0, []
+        n = len(Q) - 1
+        for i in (0, n, *range(1, n)):
+            obs = self._obstacles(robot, rules, still | {robot: Q[i]}, openings)
+            T = arm.tcp(Q[i])
+            C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
+            g = _gaps(C, radii, obs)
+            g[radii <= 0] = np.inf
+            own_base = np.array([nm == f"{robot}/{BASE_LINK}" for nm in obs.names], bool)
+            g[np.ix_(~arm.self_mask, own_base)] = np.inf
+            low = np.min(g, axis=1, initial=np.inf)
+            if i in (0, n):
+                ends.append(low)
+                continue
+            total += float(np.sum(np.maximum(0.0, np.minimum(clearance, np.minimum(*ends))
+                                              - low)))
+        return total
+
+    def _zones(self, seg: _Segment, robot: str, rules: dict[str, tuple], n: int,
+               drop: set[str] = frozenset()
+               ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """Grasp-frame targets of a transit's first and last ``approach`` fraction where the
+        robot is in contact at that end: it leaves along its grasp frame's -z (lifting
+        straight up when it carries something) and arrives along +z (from straight above when
+        it carries something), over ``APPROACH_DISTANCE``. Returns the targets and their IK
+        configurations; a zone whose IK fails within the joint limits, or whose configurations
+        collide (coal) with what may not be touched there, is left free."""
+        o = self.options
+        arm = self.arms[robot]
+        A = max(1, int(round(o.approach * n)))
+        carried = bool(_Scene.carried_by(rules, robot))
+        me = f"robot/{robot}"
+
+        def touching(k: int) -> bool:
+            return carried or any(me in pair and any(x.startswith("object/") for x in pair)
+                                  for pair in _allowed_at(self.problem, self.plan, k))
+
+        targets: dict[int, np.ndarray] = {}
+        configs: dict[int, np.ndarray] = {}
+        ends = []
+        relations = self.scene.relations(seg.state_kf, seg.moving)
+        if "start" not in drop and touching(self._last_action(robot, seg.action)):
+            T0 = arm.tcp(seg.start[robot])
+            up = np.array([0.0, 0.0, 1.0]) if carried else -T0[:3, 2]
+            ends.append((seg.start[robot], [(i, homogeneous(np.eye(3), i / A * APPROACH_DISTANCE
+                                                            * up) @ T0)
+                                            for i in range(1, A + 1)],
+                         relations | self._start_contacts(seg, robot),
+                         self.scene.openings(seg.action - 1)))
+        if "end" not in drop and touching(seg.action):
+            T1 = arm.tcp(seg.end[robot])
+            down = np.array([0.0, 0.0, -1.0]) if carried else T1[:3, 2]
+            ends.append((seg.end[robot], [(n - i, homogeneous(
+                np.eye(3), -i / A * APPROACH_DISTANCE * down) @ T1) for i in range(1, A + 1)],
+                relations | _allowed_at(self.problem, self.plan, seg.action),
+                self.scene.openings(seg.action - 1)))
+        for q_end, zone, allowed, openings in ends:
+            qs = _ik_path(arm, q_end, [T for _i, T in zone])
+            if qs is None:
+                continue  # out of reach within the joint limits: a free end
+            blocked = False
+            for q in qs:  # a zone through something it may not touch is no use
+                config = dict(seg.start) | {robot: q}
+                tcps = {r: self.arms[r].tcp(c) for r, c in config.items()}
+                if self.checker.check(config, _Scene.place(rules, tcps), allowed, openings):
+                    blocked = True
+                    break
+            if blocked:
+                continue
+            for (i, T), q in zip(zone, qs, strict=True):
+                targets[i] = T
+                configs[i] = q
+        return targets, configs
+
+    def _start_contacts(self, seg: _Segment, robot: str) -> set[frozenset[str]]:
+        """What ``robot`` may touch at the start of transit ``seg``: the contacts of the
+        keyframe before it and those of the robot's own last action (it is still there)."""
+        pairs = set(_allowed_at(self.problem, self.plan, seg.action - 1))
+        pairs |= {pair for pair in _allowed_at(self.problem, self.plan,
+                                               self._last_action(robot, seg.action))
+                  if f"robot/{robot}" in pair}
+        return pairs
+
+    def _last_action(self, robot: str, k: int) -> int:
+        """The keyframe of ``robot``'s last action before keyframe ``k`` (0: none): where it
+        still is at the start of transit ``k``, with that action's contacts."""
+        for j in range(k - 1, 0, -1):
+            if robot in _robot_args(self.problem, self.plan["skeleton"][j - 1]):
+                return j
+        return 0
+
+    def _follow(self, seg: _Segment, robot: str, n: int) -> np.ndarray:
+        """Initial guess of an operation: IK along the grasp-frame path."""
+        arm = self.arms[robot]
+        tcp0 = arm.tcp(seg.start[robot])
+        targets = [_motion_at(seg.motion, i / n) @ tcp0 for i in range(1, n + 1)]
+        qs = _ik_path(arm, seg.start[robot], targets, strict=False)
+        return np.array([seg.start[robot], *qs])
+
+    def _optimise_robot(self, seg: _Segment, robot: str, paths: dict[str, np.ndarray],
+                        rules: dict[str, tuple], openings: dict[str, float], n: int,
+                        clearance: float, targets: dict[int, np.ndarray]
+                        ) -> tuple[np.ndarray, str]:
+        """One robot's waypoints (the others along ``paths``): select the obstacle slots at the
+        current path, solve, and again from the solution while a sphere is found too close to
+        an obstacle that held no slot (at most ``ACTIVATION_ROUNDS`` solves)."""
+        o = self.options
+        arm = self.arms[robot]
+        t0 = time.perf_counter()
+        key_before = len(_SOLVERS)
+        solver = _solver(arm.model_name, arm.opening, n, o)
+        if len(_SOLVERS) > key_before:
+            self.timing["build"] += solver.build_seconds
+        m, s = solver.m, solver.s
+        guess = np.clip(paths[robot], arm.lower, arm.upper)
+        q0 = seg.start[robot]
+        Hc, Hr = self._held(robot, rules, {r: self.arms[r].tcp(q) for r, q in seg.start.items()})
+        load = self._load(seg, robot, rules)
+        obstacles = [self._obstacles(robot, rules, {r: paths[r][i] for r in self.arms},
+                                     openings) for i in range(n + 1)]
+        radii = np.concatenate([arm.nlp_radii, Hr])
+
+        def all_gaps(Q: np.ndarray) -> list[np.ndarray]:
+            out = []
+            for i in range(n + 1):
+                T = arm.tcp(Q[i])
+                C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
+                out.append(_gaps(C, radii, obstacles[i]))
+            return out
+
+        top = self.floor_top[robot]
+
+        def plane_gaps(Q: np.ndarray) -> np.ndarray:
+            out = []
+            for i in range(n + 1):
+                T = arm.tcp(Q[i])
+                C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
+                out.append(C[:, 2] - radii - (top if top is not None else -1e3))
+            return np.array(out)  # (n + 1, s)
+
+        gaps0 = all_gaps(guess)
+        plane0 = plane_gaps(guess)
+        A = max(1, int(round(o.approach * n)))
+        zones = (seg.kind == "transit" and 1 in targets, seg.kind == "transit"
+                 and (n - 1) in targets)
+        carried = set(_Scene.carried_by(rules, robot))
+        names = obstacles[0].names
+
+        def required(g: list[np.ndarray], i: int) -> np.ndarray:
+            """The gap a pair must keep at waypoint ``i`` (``g``: gaps along the guess).
+
+            Along a prescribed grasp-frame path (an operation, a transit's contact zone) no
+            closer than along the guess (which follows it; whether that is free is the coal
+            check's verdict), next to a zone ramping from there to the clearance over ``A``
+            waypoints; near a free end ramping from the endpoint's own gap; elsewhere the
+            clearance."""
+            if seg.kind == "operation":
+                return np.minimum(clearance, g[i] - OP_SLACK)
+            lb = np.full(g[i].shape, clearance)
+            for zone, j, toward in ((zones[0], i, 0), (zones[1], n - i, n)):
+                # j: waypoints from this end; toward: the end's index
+                if zone:
+                    edge = g[A if toward == 0 else n - A] - OP_SLACK
+                    if j <= A:
+                        lb = np.minimum(lb, g[i] - OP_SLACK)
+                    elif j < 2 * A:
+                        lb = np.minimum(lb, edge + (clearance - edge) * (j - A) / A)
+                elif j < A:
+                    lb = np.minimum(lb, g[toward] + (clearance - g[toward]) * j / A)
+            return lb
+
+        plane_lb = np.array([required(list(plane0), i) for i in range(n + 1)])
+        plane_lb[:, radii <= 0] = -np.inf
+        if top is None:
+            plane_lb[:] = -np.inf
+        allowed = (_allowed_at(self.problem, self.plan, seg.action)
+                   if seg.kind == "operation" else set())
+        free_names = self._allowed_obstacles(robot, allowed, names, carried)
+        # the required gap of every (sphere, obstacle) pair at every waypoint, and the pairs
+        # that may never bind
+        bounds, masks = [], []
+        for i in range(n + 1):
+            obs = obstacles[i]
+            lb = required(gaps0, i)
+            if seg.kind == "operation":
+                lb[:, free_names] = -np.inf  # the objects the operation touches are free
+            skip = np.zeros(lb.shape, bool)
+            skip[radii <= 0] = True
+            own_base = np.array([nm == f"{robot}/{BASE_LINK}" for nm in obs.names], bool)
+            skip[np.ix_(~arm.self_mask, own_base)] = True
+            skip |= ~np.isfinite(lb)
+            bounds.append(lb)
+            masks.append(skip)
+        far = np.zeros(18)
+        far[[0, 4, 8]] = 1.0
+        far[9:12] = 1e3
+        far[16] = 1.0
+        T = np.zeros((12, n))
+        tracked = np.zeros(n, bool)
+        for i, Ti in targets.items():
+            T[:9, i - 1] = Ti[:3, :3].reshape(-1, order="F")
+            T[9:12, i - 1] = Ti[:3, 3]
+            tracked[i - 1] = True
+        Rb = arm.base[:3, :3]
+        # the swept margin applies where the motion is free (not along a prescribed path)
+        sweep_w = np.array([0.0 if i in targets else SWEEP for i in range(1, n + 1)])
+        head = np.concatenate([Rb.reshape(-1, order="F"), arm.base[:3, 3], Rb.T @ self.gravity,
+                               Hc.reshape(-1, order="F"), Hr, load.vector(), arm.tau_limit,
+                               [top if top is not None else -1e3], sweep_w])
+        lbx = np.tile(arm.lower, n + 1)
+        ubx = np.tile(arm.upper, n + 1)
+        lbx[:7] = ubx[:7] = q0
+        ng_gap, ng_tau, ng_track = solver.ng
+        tau0 = ng_gap
+        lbg = np.concatenate([np.zeros(ng_gap), -np.ones(ng_tau), np.zeros(ng_track)])
+        ubg = np.concatenate([np.full(ng_gap, np.inf), np.ones(ng_tau), np.zeros(ng_track)])
+        offz = np.where(np.isfinite(plane_lb[1:]), plane_lb[1:], -_OFF).T  # (s, n)
+        if seg.kind == "transit":
+            lbx[-7:] = ubx[-7:] = seg.end[robot]
+            lbg[(n - 1) * s:n * s] = -np.inf  # the fixed end waypoint
+            lbg[tau0 + (n - 1) * 7:tau0 + n * 7] = -np.inf
+            ubg[tau0 + (n - 1) * 7:tau0 + n * 7] = np.inf
+        free_rows = np.repeat(~tracked, 6)
+        lbg[tau0 + ng_tau:][free_rows] = -np.inf
+        ubg[tau0 + ng_tau:][free_rows] = np.inf
+        Q, gaps, statuses = guess, gaps0, []
+        for _round in range(ACTIVATION_ROUNDS):
+            P = np.tile(far[:, None], (1, n * s * m))
+            Off = np.full((s, n * m), -_OFF)
+            for i in range(1, n + 1):
+                if not len(obstacles[i]):
+                    continue
+                margin = gaps[i] - bounds[i]
+                margin[masks[i] | (gaps[i] > SLOT_CUTOFF)] = np.inf
+                order = np.argsort(margin, axis=1)[:, :m]
+                params = obstacles[i].params()
+                rows = np.arange(s)
+                for slot in range(m):
+                    idx = order[:, slot]
+                    ok = np.isfinite(margin[rows, idx])
+                    cols = (i - 1) * s * m + slot * s + rows
+                    P[:, cols[ok]] = params[idx[ok]].T
+                    Off[ok, (i - 1) * m + slot] = bounds[i][rows[ok], idx[ok]]
+            p = np.concatenate([head, P.reshape(-1, order="F"),
+                                np.maximum(Off, -_OFF).reshape(-1, order="F"),
+                                np.maximum(offz, -_OFF).reshape(-1, order="F"),
+                                T.reshape(-1, order="F")])
+            X, status, _iters = solver.solve(Q.reshape(-1), lbx, ubx, p, lbg, ubg)
+            X = np.clip(X, arm.lower, arm.upper)
+            X[0] = q0
+            if seg.kind == "transit":
+                X[n] = seg.end[robot]
+            statuses.append(status)
+            Q = X
+            if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                break  # no better selection repairs a failed solve
+            gaps = all_gaps(Q)
+            worst = min(float(np.min(np.where(masks[i], np.inf, gaps[i] - bounds[i]),
+                                     initial=np.inf)) for i in range(1, n))
+            worst = min(worst, float(np.min(plane_gaps(Q)[1:n] - plane_lb[1:n], initial=np.inf)))
+            if worst > -ACTIVATION_TOL:
+                break
+        self.timing["nlp"] += time.perf_counter() - t0
+        return Q, statuses[-1] + (f" ({len(statuses)} solves)" if len(statuses) > 1 else "")
+
+    @staticmethod
+    def _allowed_obstacles(robot: str, allowed: set[frozenset[str]], names: list[str],
+                           carried: set[str]) -> np.ndarray:
+        """Obstacles (a mask) the robot or what it carries may touch throughout an operation."""
+        mine = {f"robot/{robot}"} | {f"object/{c}" for c in carried}
+        free = set()
+        for pair in allowed:
+            items = list(pair)
+            if len(items) == 2:
+                for a, b in (items, items[::-1]):
+                    if a in mine:
+                        free.add(b)
+        return np.array([nm in free for nm in names], bool)
+
+    # --- certification -------------------------------------------------------------------
+
+    def _finish(self, seg: _Segment, path: dict[str, np.ndarray], rules: dict[str, tuple],
+                open_a: dict[str, float], open_b: dict[str, float], n: int,
+                ends_only: bool = False) -> dict[str, Any]:
+        """Dense coal check, joint limits and torques of a segment's path."""
+        o = self.options
+        t0 = time.perf_counter()
+        A = max(1, int(round(o.approach * n)))
+        base_pairs = self.scene.relations(seg.state_kf, seg.moving)
+        if seg.kind == "operation":
+            start_pairs = end_pairs = mid_pairs = base_pairs | _allowed_at(
+                self.problem, self.plan, seg.action)
+        else:
+            start_pairs = base_pairs | _allowed_at(self.problem, self.plan, seg.action - 1)
+            for r in seg.moving:  # a robot still where its last action left it
+                start_pairs |= self._start_contacts(seg, r)
+            end_pairs = base_pairs | _allowed_at(self.problem, self.plan, seg.action)
+            mid_pairs = base_pairs
+        ts = [0.0, float(n)] if ends_only else [i / o.dense for i in range(n * o.dense + 1)]
+        collisions: dict[tuple[str, str], tuple[float, float]] = {}
+        for t in ts:
+            i = min(int(math.floor(t)), n - 1) if n > 0 else 0
+            u = t - i
+            qs = {r: (1 - u) * Q[i] + u * Q[min(i + 1, len(Q) - 1)] for r, Q in path.items()}
+            tcps = {r: self.arms[r].tcp(q) for r, q in qs.items()}
+            poses = _Scene.place(rules, tcps)
+            if t <= A + 1e-9 and t >= n - A - 1e-9:
+                allowed = start_pairs | end_pairs
+            elif t <= A + 1e-9:
+                allowed = start_pairs
+            elif t >= n - A - 1e-9:
+                allowed = end_pairs
+            else:
+                allowed = mid_pairs
+            s = t / n if n else 1.0
+            openings = {v: (1 - s) * open_a[v] + s * open_b[v] for v in open_a}
+            if ends_only and t == 0.0:
+                openings = dict(open_a)
+            elif ends_only:
+                openings = dict(open_b)
+            for c in self.checker.check(qs, poses, allowed, openings):
+                key = (c.a, c.b)
+                if key not in collisions or c.depth > collisions[key][0]:
+                    collisions[key] = (c.depth, t)
+        self.timing["coal"] += time.perf_counter() - t0
+
+        def at(t: float) -> str:
+            if ends_only:
+                return "at its start" if t == 0.0 else "at its end"
+            return f"at sample {t:.1f} of {n}"
+
+        texts = [f"collision {a} - {b}, {1000 * d:.1f} mm deep {at(t)}"
+                 for (a, b), (d, t) in sorted(collisions.items(), key=lambda kv: -kv[1][0])]
+        limits: list[str] = []
+        torque: dict[str, float] = {}
+        for r in seg.moving:
+            arm = self.arms[r]
+            Q = path[r]
+            if np.any(Q < arm.lower - JOINT_TOL) or np.any(Q > arm.upper + JOINT_TOL):
+                limits.append(f"{r} outside its joint limits")
+            tcp0 = arm.tcp(Q[0])
+            load = self._load(seg, r, rules)
+            values = [float(np.max(np.abs(arm.torques(q, load)) / arm.tau_limit)) for q in Q]
+            torque[r] = max(values)
+            inner = values[1:] if seg.kind == "operation" else values[1:-1]
+            worst = 1 + int(np.argmax(inner)) if inner else 0
+            if inner and values[worst] > 1.0 + TORQUE_TOL:
+                limits.append(f"{r} joint torques exceed their limits at waypoint {worst} "
+                              f"(value {values[worst]:.3f})")
+            if seg.kind == "operation" and seg.motion is not None:
+                err = max(float(np.linalg.norm(arm.tcp(Q[i])[:3, 3]
+                                               - (_motion_at(seg.motion, i / n) @ tcp0)[:3, 3]))
+                          for i in range(len(Q)))
+                if err > 1e-4:
+                    names = list(arm.model.names)[1:]
+                    stuck = [names[j] for j in range(arm.model.nq)
+                             if np.any(Q[:, j] <= arm.lower[j] + 1e-3)
+                             or np.any(Q[:, j] >= arm.upper[j] - 1e-3)]
+                    at = f"; at their limits: {', '.join(stuck)}" if stuck else ""
+                    limits.append(f"{r} cannot follow the {seg.operation['operation']} motion "
+                                  f"(grasp frame {1000 * err:.1f} mm off{at})")
+        hits = set()  # collisions in a contact zone or its ramp
+        for _d, t in collisions.values():
+            if t <= 2 * A + 1e-9:
+                hits.add("start")
+            if t >= n - 2 * A - 1e-9:
+                hits.add("end")
+        return {"ok": not texts and not limits, "collisions": texts, "limits": limits,
+                "checked_samples": len(ts), "max_torque_value": torque,
+                "_deepest": max((d for d, _t in collisions.values()), default=0.0),
+                "_zone_hits": sorted(hits)}
+
+
+def _public(check: dict[str, Any]) -> dict[str, Any]:
+    """A check without its private (``_``) entries, for the segment record."""
+    return {k: v for k, v in check.items() if not k.startswith("_")}
+
+
+def _blend(a: np.ndarray, b: np.ndarray, fixed: dict[int, np.ndarray], n: int,
+           via: np.ndarray | None = None) -> np.ndarray:
+    """``n + 1`` waypoints from ``a`` to ``b``: the ``fixed`` ones (zone IK), the others on
+    the joint-space polyline through the known ones (and ``via`` halfway, if given)."""
+    known = {0: a, n: b, **fixed}
+    if via is not None:
+        lo = max(i for i in known if i <= n // 2)
+        hi = min(i for i in known if i > n // 2)
+        if hi - lo >= 2:
+            known[(lo + hi) // 2] = via
+    keys = sorted(known)
+    out = np.empty((n + 1, len(a)))
+    for i0, i1 in zip(keys[:-1], keys[1:], strict=True):
+        for i in range(i0, i1 + 1):
+            u = (i - i0) / (i1 - i0)
+            out[i] = (1 - u) * known[i0] + u * known[i1]
+    return out
+
+
+def _ik_path(arm: _Arm, q: np.ndarray, targets: list[np.ndarray], strict: bool = True
+             ) -> list[np.ndarray] | None:
+    """Damped least-squares IK through grasp-frame ``targets`` in turn, each from the previous
+    solution, within the joint limits; None (``strict``) when a target is missed by > 0.1 mm."""
+    q = np.asarray(q, float).copy()
+    out = []
+    for target in targets:
+        err = np.full(6, np.inf)
+        for _ in range(40):
+            T = arm.tcp(q)
+            err = np.concatenate([target[:3, 3] - T[:3, 3],
+                                  pin.log3(target[:3, :3] @ T[:3, :3].T)])
+            if np.linalg.norm(err) < 1e-10:
+                break
+            J = numeric_frame_jacobian(arm.model, q, arm.frame, arm.base_se3)
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), err)
+            q = np.clip(q + dq, arm.lower, arm.upper)
+        if strict and np.linalg.norm(err[:3]) > 1e-4:
+            return None
+        out.append(q.copy())
+    return out
+
+
+def _resample(Q: np.ndarray, n: int) -> np.ndarray:
+    """``n + 1`` samples of the piecewise-linear path through ``Q``."""
+    m = len(Q) - 1
+    t = np.linspace(0.0, m, n + 1)
+    i = np.minimum(np.floor(t).astype(int), m - 1)
+    u = (t - i)[:, None]
+    return (1 - u) * Q[i] + u * Q[i + 1]
+
+
+def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
+               waypoints: int = PathOptions.waypoints, dense: int = PathOptions.dense,
+               options: PathOptions | None = None) -> PathResult:
+    """Collision-free joint trajectories between every pair of consecutive keyframes.
+
+    ``problem`` defaults to the plan's problem file; ``waypoints`` is the number of waypoint
+    intervals per segment, ``dense`` the number of coal samples per interval (``options``
+    overrides both). Returns a :class:`PathResult`; ``result.trajectory`` is the certificate's
+    new ``trajectory`` field (``docs/path.md``).
+    """
+    if options is None:
+        options = PathOptions(waypoints=waypoints, dense=dense)
+    if options.waypoints < 2 or options.dense < 1:
+        raise ValueError(f"waypoints must be >= 2 and dense >= 1, got {options.waypoints}, "
+                         f"{options.dense}")
+    start = time.perf_counter()
+    if plan.get("status") != "solved" or not plan.get("keyframes"):
+        reason = f"plan status is {plan.get('status')!r}, not 'solved': no keyframes to connect"
+        return PathResult(False, [reason], {"method": "optimised", "ok": False,
+                                            "reasons": [reason], "robots": {}, "segments": []},
+                          time.perf_counter() - start)
+    if problem is None:
+        problem = load_problem(plan["problem"]["file"])
+    result = _PathPlanner(plan, problem, options).run()
+    result.seconds = time.perf_counter() - start
+    result.trajectory["seconds"] = result.seconds
+    result.timing["total"] = result.seconds
+    return result

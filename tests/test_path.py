@@ -1,0 +1,405 @@
+"""Path level: joint trajectories between keyframes, re-checked independently of the optimiser
+(coal on the real meshes, Pinocchio forward kinematics, Jacobians and gravity)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from lgpforce import load_problem, solve_skeleton
+from lgpforce.collision import SceneCollisionChecker, jaw_width
+from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
+from lgpforce.path import PathOptions, plan_paths
+from lgpforce.problem import Box, Object, Pose, world_pose
+from lgpforce.robots import load_arm
+from lgpforce.spatial import inverse, list_to_pose, pose_to_list
+from lgpforce.verify import _allowed_contacts
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+SKELETONS = ROOT / "skeletons"
+DENSE = 5
+APPROACH = PathOptions().approach
+
+
+def _solved(problem_file: str, skeleton: str):
+    problem = load_problem(PROBLEMS / problem_file)
+    result = solve_skeleton(problem, str(SKELETONS / skeleton))
+    assert result.solved, result.summary()
+    plan = json.loads(json.dumps(result.plan))
+    paths = plan_paths(plan, problem, dense=DENSE)
+    return problem, plan, paths
+
+
+@pytest.fixture(scope="module")
+def cutting():
+    """Close the vise on the cucumber, pick the knife, press and slice: a carried tool and two
+    forceful operations that move it."""
+    return _solved("cutting_knife_top_soft.yaml", "cutting_top.txt")
+
+
+@pytest.fixture(scope="module")
+def second_arm():
+    """The right arm holds the bottle, the left push-twists the cap: two robots."""
+    return _solved("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
+
+
+class _Robots:
+    """Plain-Pinocchio models of a plan's robots (nothing from lgpforce.path)."""
+
+    def __init__(self, plan: dict):
+        self.entries = {r["name"]: r for r in plan["robots"]}
+        self.models = {n: load_arm("panda", r["finger_opening"]) for n, r in self.entries.items()}
+        self.bases = {}
+        for n, r in self.entries.items():
+            T = list_to_pose(r["base"])
+            self.bases[n] = pin.SE3(T[:3, :3], T[:3, 3])
+
+    def tcp(self, robot: str, q) -> np.ndarray:
+        return numeric_frame_pose(self.models[robot], np.asarray(q, float),
+                                  self.entries[robot]["grasp_frame"],
+                                  self.bases[robot]).homogeneous
+
+
+def _dense(path: np.ndarray, dense: int) -> list[tuple[float, np.ndarray]]:
+    """(sample time in waypoint units, configuration) of the linear interpolation."""
+    out = []
+    n = len(path) - 1
+    for j in range(n * dense + 1):
+        t = j / dense
+        i = min(int(math.floor(t)), n - 1)
+        u = t - i
+        out.append((t, (1 - u) * path[i] + u * path[i + 1]))
+    return out
+
+
+def _object_poses(robots: _Robots, rules: dict, qs: dict) -> dict[str, np.ndarray]:
+    """World poses from a segment's object rules: held objects at FK(q) * relative pose."""
+    out: dict[str, np.ndarray] = {}
+
+    def pose(name: str) -> np.ndarray:
+        if name not in out:
+            rule = rules[name]
+            if "held_by" in rule:
+                out[name] = robots.tcp(rule["held_by"], qs[rule["held_by"]]) @ list_to_pose(
+                    rule["relative_pose"])
+            elif "attached_to" in rule:
+                out[name] = pose(rule["attached_to"]) @ list_to_pose(rule["relative_pose"])
+            else:
+                out[name] = list_to_pose(rule["fixed"])
+        return out[name]
+
+    for name in rules:
+        pose(name)
+    return out
+
+
+def _relations(problem, kf: dict, moving: set[str]) -> set[frozenset[str]]:
+    """Support, attachment and holding contacts of a keyframe's state (docs/path.md)."""
+    kinds = {s.name: "surface" for s in problem.surfaces} | {v.name: "vise" for v in
+                                                             problem.vises}
+    pairs = set()
+    for name, entry in kf["objects"].items():
+        att = entry["attached"]
+        if att["kind"] == "held":
+            pairs.add(frozenset((f"object/{name}", f"robot/{att['robot']}")))
+            if att.get("resting_on") and att["robot"] not in moving:
+                support = att["resting_on"]
+                pairs.add(frozenset((f"object/{name}",
+                                     f"{kinds.get(support, 'object')}/{support}")))
+        elif att["kind"] == "attached":
+            pairs.add(frozenset((f"object/{name}", f"object/{att['to']}")))
+            holder = kf["objects"][att["to"]]["attached"]
+            if holder["kind"] == "held":
+                pairs.add(frozenset((f"object/{name}", f"robot/{holder['robot']}")))
+        else:
+            support = att.get("on") or att.get("vise")
+            pairs.add(frozenset((f"object/{name}", f"{kinds.get(support, 'object')}/{support}")))
+    return pairs
+
+
+def _openings(problem, plan: dict, k: int) -> dict[str, float]:
+    kf = plan["keyframes"][k]
+    out = {}
+    for v in problem.vises:
+        held = kf["vises"][v.name]["closed_on"]
+        out[v.name] = (v.max_opening if held is None else
+                       jaw_width(problem.object(held),
+                                 list_to_pose(kf["objects"][held]["pose"])[:3, :3], v))
+    return out
+
+
+def _check_dense(problem, plan: dict, trajectory: dict) -> list[str]:
+    """Every dense sample of every segment, with coal; the allowed contacts as docs/path.md
+    states them. Returns the collisions found."""
+    checker = SceneCollisionChecker(problem)
+    robots = _Robots(plan)
+    traj = {r: np.array(p) for r, p in trajectory["robots"].items()}
+    found = []
+    for seg in trajectory["segments"]:
+        idx = seg["samples"]
+        n = len(idx) - 1
+        moving = set(seg["robots"])
+        k = seg["to"]
+        if seg["kind"] == "operation":
+            state = plan["keyframes"][k]
+            start = end = mid = _relations(problem, state, moving) | _allowed_contacts(
+                problem, plan, k)
+            openings = _openings(problem, plan, k)
+        else:
+            state = plan["keyframes"][k - 1]
+            mid = _relations(problem, state, moving)
+            start = mid | _allowed_contacts(problem, plan, k - 1)
+            end = mid | _allowed_contacts(problem, plan, k)
+            openings = _openings(problem, plan, k - 1)
+            if not moving:  # nothing moves: the two keyframes, each with its own jaws
+                continue
+        A = max(1, round(APPROACH * n))
+        dense = {r: _dense(traj[r][idx[0]:idx[-1] + 1], DENSE) for r in traj}
+        for j in range(len(dense[next(iter(dense))])):
+            t = dense[next(iter(dense))][j][0]
+            qs = {r: dense[r][j][1] for r in dense}
+            poses = _object_poses(robots, seg["objects"], qs)
+            allowed = set(mid)
+            if t <= A + 1e-9:
+                allowed |= start
+            if t >= n - A - 1e-9:
+                allowed |= end
+            for c in checker.check(qs, poses, allowed, openings):
+                found.append(f"segment {seg['index']} sample {t}: {c}")
+    return found
+
+
+@pytest.mark.parametrize("case", ["cutting", "second_arm"])
+def test_paths_are_collision_free_within_limits_and_meet_the_keyframes(case, request) -> None:
+    problem, plan, paths = request.getfixturevalue(case)
+    assert paths.ok, paths.reasons
+    traj = paths.trajectory
+    json.dumps(traj)  # the certificate field is plain JSON
+    assert traj["method"] == "optimised"
+    robots = _Robots(plan)
+    samples = {r: np.array(p) for r, p in traj["robots"].items()}
+    length = {len(p) for p in samples.values()}
+    assert len(length) == 1, "every robot has one configuration per sample"
+    # joint limits at every sample (the dense interpolation stays inside a box's limits)
+    for r, Q in samples.items():
+        model = robots.models[r]
+        assert np.all(Q >= model.lowerPositionLimit - 1e-6)
+        assert np.all(Q <= model.upperPositionLimit + 1e-6)
+    # segments tile the timeline; endpoints are the keyframes (or the operation before)
+    previous = None
+    for seg in traj["segments"]:
+        idx = seg["samples"]
+        assert idx == list(range(idx[0], idx[-1] + 1))
+        assert previous is None or idx[0] == previous["samples"][-1]
+        start = {r: samples[r][idx[0]] for r in samples}
+        end = {r: samples[r][idx[-1]] for r in samples}
+        k = seg["to"]
+        if seg["kind"] == "transit":
+            for r in samples:
+                assert np.abs(end[r] - plan["keyframes"][k]["q"][r]).max() <= 1e-6
+                if previous is None or previous["kind"] == "transit":
+                    assert np.abs(start[r] - plan["keyframes"][k - 1]["q"][r]).max() <= 1e-6
+            assert traj["keyframe_samples"][k] == idx[-1]
+        elif previous["kind"] == "transit":  # the first operation starts at its keyframe
+            for r in samples:
+                assert np.abs(start[r] - plan["keyframes"][k]["q"][r]).max() <= 1e-6
+        previous = seg
+    assert len(traj["keyframe_samples"]) == len(plan["keyframes"])
+    # coal on the dense interpolation, placed and allowed as docs/path.md says
+    assert _check_dense(problem, plan, traj) == []
+    assert traj["segments"][-1]["samples"][-1] == len(next(iter(samples.values()))) - 1
+
+
+def test_held_objects_follow_the_hand(cutting) -> None:
+    problem, plan, paths = cutting
+    traj = paths.trajectory
+    robots = _Robots(plan)
+    Q = np.array(traj["robots"]["left"])
+    carried = 0
+    for seg in traj["segments"]:
+        rules = seg["objects"]
+        k = seg["from"] if seg["kind"] == "transit" else seg["to"]
+        kf = plan["keyframes"][k]
+        for name, rule in rules.items():
+            att = kf["objects"][name]["attached"]
+            if att["kind"] == "held":
+                # the grip of the keyframe, unchanged along the motion
+                assert rule["held_by"] == att["robot"]
+                assert np.allclose(list_to_pose(rule["relative_pose"]),
+                                   list_to_pose(att["relative_pose"]), atol=1e-9)
+            elif att["kind"] != "attached":
+                assert "fixed" in rule
+                assert np.allclose(list_to_pose(rule["fixed"]),
+                                   list_to_pose(kf["objects"][name]["pose"]), atol=1e-9)
+        if "knife" in rules and "held_by" in rules["knife"]:
+            carried += 1
+            rel = list_to_pose(rules["knife"]["relative_pose"])
+            knife = [robots.tcp("left", Q[i]) @ rel for i in seg["samples"]]
+            # the knife moves with the hand, continuously (no jump between samples)
+            steps = [np.linalg.norm(b[:3, 3] - a[:3, 3])
+                     for a, b in zip(knife[:-1], knife[1:], strict=True)]
+            assert max(steps) < 0.1
+            if seg["kind"] == "transit":
+                # where the transit ends, the knife is where the keyframe says
+                end = robots.tcp("left", Q[seg["samples"][-1]]) @ rel
+                recorded = list_to_pose(plan["keyframes"][seg["to"]]["objects"]["knife"]["pose"])
+                assert np.allclose(end, recorded, atol=1e-5)
+            else:
+                # the blade point moves as the operation says (press down, slice along)
+                motion = seg["motion"]
+                a = robots.tcp("left", Q[seg["samples"][0]])
+                b = robots.tcp("left", Q[seg["samples"][-1]])
+                shift = (b @ rel)[:3, 3] - (a @ rel)[:3, 3]
+                expected = motion["distance"] * np.array(motion["direction"])
+                assert np.allclose(shift, expected, atol=1e-4)
+                assert np.allclose(a[:3, :3], b[:3, :3], atol=1e-4)  # a translation
+    assert carried >= 3  # the transit to the cut and both operations carry the knife
+
+
+def _tcp_wrench(problem, robots: _Robots, plan: dict, op: dict, robot: str,
+                q: np.ndarray) -> np.ndarray:
+    """The wrench (at the grasp-frame origin, world axes) the robot exerts at ``q`` during
+    ``op``: the exerted wrench at its point, which moves with the hand, and the support of the
+    weight of what the hand carries, at its centre of mass, which moves with the hand."""
+    k = op["keyframe"]
+    kf = plan["keyframes"][k]
+    T = robots.tcp(robot, q)
+    motion = T @ inverse(robots.tcp(robot, kf["q"][robot]))  # the hand's rigid displacement
+    chain = next(j for j in op["chain"] if j["type"] == "robot_joints"
+                 and j["parameters"]["robot"] == robot)
+    force, moment = np.zeros(3), np.zeros(3)
+    for term in chain["load_terms"]:
+        w = term["sign"] * np.array(term["wrench_world"])
+        if term["kind"] == "exerted":
+            p0 = list_to_pose(op["task_frame"])[:3, 3]
+            free = w[3:] - np.cross(p0, w[:3])  # the moment about the task point
+        elif term["kind"] == "gravity":
+            name = term["object"]
+            held = kf["objects"][name]["attached"]
+            assert held["kind"] == "held" and held["robot"] == robot
+            pose0 = list_to_pose(kf["objects"][name]["pose"])
+            p0 = pose0[:3, :3] @ problem.object(name).centre_of_mass() + pose0[:3, 3]
+            assert np.allclose(w[3:], np.cross(p0, w[:3]), atol=1e-9)  # a pure force at p0
+            free = np.zeros(3)
+        else:
+            raise AssertionError(f"unexpected load term {term['kind']}")
+        p = (motion @ np.append(p0, 1.0))[:3]
+        force += w[:3]
+        moment += free + np.cross(p - T[:3, 3], w[:3])
+    return np.concatenate([force, moment])
+
+
+def test_torques_stay_within_limits_along_the_forceful_segments(cutting, second_arm) -> None:
+    checked = 0
+    for problem, plan, paths in (cutting, second_arm):
+        robots = _Robots(plan)
+        traj = paths.trajectory
+        for seg in traj["segments"]:
+            if not seg["forceful"]:
+                continue
+            op = next(o for o in plan["forceful_operations"] if o["keyframe"] == seg["to"]
+                      and o["operation"] == seg["operation"])
+            for robot in seg["robots"]:
+                model, base = robots.models[robot], robots.bases[robot]
+                limit = np.array(robots.entries[robot]["torque_limits"])
+                Q = np.array(traj["robots"][robot])[seg["samples"]]
+                cert = next(j for j in op["chain"] if j["type"] == "robot_joints"
+                            and j["parameters"]["robot"] == robot)
+                for i, q in enumerate(Q):
+                    w = _tcp_wrench(problem, robots, plan, op, robot, q)
+                    J = numeric_frame_jacobian(model, q, "panda_hand_tcp", base)
+                    g = numeric_gravity(model, q, base)
+                    tau = J.T @ w + g
+                    assert np.all(np.abs(tau) <= limit * (1 + 1e-6)), (seg["index"], i, tau)
+                    if i == 0 and seg["samples"][0] == traj["keyframe_samples"][seg["to"]]:
+                        # the operation starts at the certified keyframe torques
+                        assert np.allclose(tau, cert["tau"], atol=1e-6)
+                    checked += 1
+                assert seg["max_torque_value"][robot] <= 1 + 1e-6
+    assert checked >= 3 * (PathOptions().waypoints + 1)  # press, slice and a push-twist
+
+
+# --- constructed cases ---------------------------------------------------------------------
+
+
+def _scene_with_block(xyz: list[float], size: list[float]):
+    """The one-arm bottle scene with its objects replaced by one tall block."""
+    problem = load_problem(PROBLEMS / "bottle_fixturing_one_arm.yaml")
+    block = Object(name="block", kind="block", shape=Box(type="box", size=size), mass=1.0,
+                   pose=Pose(xyz=xyz), on="table", movable=False)
+    return problem.model_copy(update={"objects": [block]})
+
+
+def _two_keyframe_plan(problem, q_a: np.ndarray, q_b: np.ndarray) -> dict:
+    """A minimal solved certificate: one robot moves from q_a to q_b, nothing else happens."""
+    robot = problem.robots[0]
+    model = load_arm(robot.model, robot.finger_opening)
+    objects = {o.name: {"pose": pose_to_list(world_pose(problem, o.name)),
+                        "attached": {"kind": "resting", "on": o.on}} for o in problem.objects}
+
+    def keyframe(i: int, q: np.ndarray, action: str) -> dict:
+        return {"index": i, "action": action, "q": {robot.name: [float(v) for v in q]},
+                "objects": objects, "vises": {v.name: {"closed_on": None}
+                                              for v in problem.vises}}
+
+    return {
+        "format": 1, "status": "solved",
+        "problem": {"name": problem.name, "file": problem.source, "domain": problem.domain},
+        "skeleton": [{"action": "move", "args": {"robot": robot.name}}],
+        "robots": [{"name": robot.name, "model": robot.model,
+                    "base": pose_to_list(robot.base.matrix()),
+                    "finger_opening": robot.finger_opening, "grasp_frame": "panda_hand_tcp",
+                    "joint_names": list(model.names)[1:],
+                    "torque_limits": [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]}],
+        "keyframes": [keyframe(0, q_a, "initial"), keyframe(1, q_b, f"move {robot.name}")],
+        "forceful_operations": [],
+    }
+
+
+def _sweep(j1: float) -> np.ndarray:
+    """A low hand (TCP about 13 cm above the table) swung about the base by joint 1."""
+    return np.array([j1, 0.45, 0.0, -2.0, 0.0, 2.45, 0.785])
+
+
+def test_the_optimised_path_avoids_an_obstacle_the_straight_line_hits() -> None:
+    problem = _scene_with_block([0.6, 0.0, 0.0], [0.08, 0.08, 0.25])
+    plan = _two_keyframe_plan(problem, _sweep(-0.6), _sweep(0.6))
+    checker = SceneCollisionChecker(problem)
+    pose = {"block": world_pose(problem, "block")}
+    straight = [checker.check({"left": q}, pose) for _t, q in
+                _dense(np.linspace(_sweep(-0.6), _sweep(0.6), 11), DENSE)]
+    hits = [c for found in straight for c in found]
+    assert any(c.b == "object/block" and c.a.startswith("left/") for c in hits), hits
+    result = plan_paths(plan, problem, dense=DENSE)
+    assert result.ok, result.reasons
+    Q = np.array(result.trajectory["robots"]["left"])
+    assert np.allclose(Q[0], _sweep(-0.6), atol=1e-9) and np.allclose(Q[-1], _sweep(0.6),
+                                                                        atol=1e-9)
+    optimised = [checker.check({"left": q}, pose) for _t, q in _dense(Q, DENSE)]
+    assert all(found == [] for found in optimised), [f for f in optimised if f]
+    segment = result.trajectory["segments"][0]
+    assert segment["ok"] and segment["attempts"] == 1  # the NLP itself, no retry
+
+
+def test_an_endpoint_in_collision_is_reported_with_the_colliding_pair() -> None:
+    problem = _scene_with_block([0.6, 0.0, 0.0], [0.08, 0.08, 0.25])
+    inside = _sweep(0.0)  # the hand inside the block
+    plan = _two_keyframe_plan(problem, _sweep(-0.6), inside)
+    result = plan_paths(plan, problem)
+    assert not result.ok
+    assert len(result.reasons) == 1
+    reason = result.reasons[0]
+    assert reason.startswith("segment 0 (move left): collision left/panda_")
+    assert "object/block" in reason and "mm deep" in reason and "keyframe configuration" in reason
+    assert result.trajectory["segments"][0]["ok"] is False
+
+
+def test_an_unsolved_plan_has_no_paths() -> None:
+    result = plan_paths({"status": "infeasible", "keyframes": []}, None)
+    assert not result.ok and "not 'solved'" in result.reasons[0]
