@@ -408,6 +408,58 @@ def _between(scene: Scene, k: int, s: float, start: _State, end: _State) -> _Sta
     return _State(q, poses, openings)
 
 
+def _path_state(scene: Scene, k: int, s: float) -> _State | None:
+    """The scene at fraction ``s`` of action ``k`` along the certificate's optimised path
+    (the path level's segments ending at keyframe ``k``: the transit, then any forceful
+    motion); None when the plan carries no path for it."""
+    traj = scene.plan.get("trajectory") or {}
+    segs = [g for g in traj.get("segments", []) if g.get("to") == k and g.get("samples")]
+    robots = traj.get("robots") or {}
+    if not segs or not robots:
+        return None
+    lengths = [max(len(g["samples"]) - 1, 1) for g in segs]
+    t = min(max(s, 0.0), 1.0) * sum(lengths)
+    seg, n = segs[-1], lengths[-1]
+    for g, m in zip(segs, lengths, strict=True):
+        if t <= m:
+            seg, n = g, m
+            break
+        t -= m
+    t = min(max(t, 0.0), n)
+    i = min(int(t), n - 1)
+    u = t - i
+    idx = seg["samples"]
+    j0, j1 = idx[i], idx[min(i + 1, len(idx) - 1)]
+    q = {r: (1 - u) * np.asarray(path[j0], float) + u * np.asarray(path[j1], float)
+         for r, path in robots.items()}
+    rules = seg.get("objects", {})
+    poses: dict[str, np.ndarray] = {}
+
+    def pose(name: str, depth: int = 0) -> np.ndarray:
+        if name not in poses:
+            rule = rules.get(name, {})
+            if "held_by" in rule and rule["held_by"] in scene.robots:
+                T = scene.robots[rule["held_by"]].frame(q[rule["held_by"]]) @ list_to_pose(
+                    rule["relative_pose"])
+            elif "attached_to" in rule and depth < 32:
+                T = pose(rule["attached_to"], depth + 1) @ list_to_pose(rule["relative_pose"])
+            elif "fixed" in rule:
+                T = list_to_pose(rule["fixed"])
+            else:
+                T = list_to_pose(scene.plan["keyframes"][k]["objects"][name]["pose"])
+            poses[name] = T
+        return poses[name]
+
+    for name in scene.plan["keyframes"][k]["objects"]:
+        pose(name)
+    frac = t / n
+    openings = {v: (1 - frac) * a + frac * b
+                for v, (a, b) in seg.get("vise_openings", {}).items()}
+    for v in scene.problem.vises:
+        openings.setdefault(v.name, _vise_opening(scene.problem, v, scene.plan["keyframes"][k]))
+    return _State(q, poses, openings)
+
+
 def _apply(scene: Scene, target: Any, state: _State) -> None:
     """Put robots, objects and vise jaws of ``state`` on ``target`` (visualizer or frame)."""
     for name, view in scene.robots.items():
@@ -602,8 +654,9 @@ def animate(plan: dict[str, Any], problem: Problem | None, vis: meshcat.Visualiz
     """Build the scene in ``vis`` (unless ``scene`` is given) and animate the plan.
 
     Each action takes ``seconds_per_action``: the first ``MOTION_FRACTION`` of it moves from
-    the previous keyframe to the action's keyframe (see :func:`_between` for how objects
-    follow), the rest holds it. The action's label is shown for its whole time; each forceful
+    the previous keyframe to the action's keyframe along the certificate's optimised path
+    (:func:`_path_state`; a plan without one interpolates, see :func:`_between`), the rest
+    holds it. The action's label is shown for its whole time; each forceful
     operation's arrow, arc and triads from ``OVERLAY_FROM`` of its action's motion to the end
     of the action. Call ``vis.set_animation(anim)`` to play it.
     """
@@ -624,7 +677,9 @@ def animate(plan: dict[str, Any], problem: Problem | None, vis: meshcat.Visualiz
     for f in range(total + 1):
         k = min(f // per_action, n - 2) + 1
         s = min(1.0, (f - (k - 1) * per_action) / motion)
-        state = states[k] if s >= 1.0 else _between(scene, k, s, states[k - 1], states[k])
+        state = _path_state(scene, k, s)
+        if state is None:
+            state = states[k] if s >= 1.0 else _between(scene, k, s, states[k - 1], states[k])
         with anim.at_frame(vis, f) as frame:
             _apply(scene, frame, state)
     # Visibility: keys at the changes only (boolean tracks hold their value until the next).

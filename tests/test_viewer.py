@@ -333,3 +333,29 @@ def test_screenshot_needs_a_browser(tmp_path):
     with pytest.raises(FileNotFoundError, match="apt-get install -y chromium"):
         viewer.screenshot(tmp_path / "x.html", tmp_path / "x.png",
                           chromium=str(tmp_path / "no-such-chromium"))
+
+
+def test_animation_follows_the_optimised_path(cutting):
+    """With the path level's trajectory in the certificate, an action plays its transit and
+    then its forceful motions: the arm ends where the slice ends, and the carried knife stays
+    in the hand."""
+    plan, problem = cutting
+    traj = plan["trajectory"]
+    assert traj.get("method") == "optimised"
+    vis, _window = recording_visualizer()
+    scene = viewer.build_scene(plan, problem, vis)
+    k = plan["forceful_operations"][0]["keyframe"]
+    segs = [g for g in traj["segments"] if g["to"] == k]
+    assert segs[0]["kind"] == "transit" and {g["kind"] for g in segs[1:]} == {"operation"}
+    start = viewer._path_state(scene, k, 0.0)
+    end = viewer._path_state(scene, k, 1.0)
+    path = traj["robots"]["left"]
+    assert np.allclose(start.q["left"], path[segs[0]["samples"][0]])
+    assert np.allclose(end.q["left"], path[segs[-1]["samples"][-1]])
+    rel = list_to_pose(segs[-1]["objects"]["knife"]["relative_pose"])
+    assert np.allclose(end.poses["knife"], scene.robots["left"].frame(end.q["left"]) @ rel)
+    # from the keyframe (end of the transit) the press and the slice move the blade on
+    lengths = [len(g["samples"]) - 1 for g in segs]
+    at_keyframe = viewer._path_state(scene, k, lengths[0] / sum(lengths))
+    moved = np.linalg.norm(end.poses["knife"][:3, 3] - at_keyframe.poses["knife"][:3, 3])
+    assert 0.02 < moved < 0.05
