@@ -191,6 +191,8 @@ def test_operation_overlays(bottle):
 
 def test_animation_follows_keyframes_and_the_hand(cutting):
     plan, problem = cutting
+    plan = copy.deepcopy(plan)
+    plan["trajectory"] = {}  # a plan without the path level: keyframe interpolation
     vis, _ = recording_visualizer()
     scene = viewer.build_scene(plan, problem, vis)
     fps, seconds = 10, 1.0
