@@ -99,13 +99,14 @@ def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
     """Markdown table of :func:`bench_skeletons` rows."""
     lines = [f"Measured on {platform.machine()} / Python {platform.python_version()}, "
              f"median of {repeat} runs of `solve_skeleton` (compile + build + warm start + "
-             "Ipopt + certificate + verification + Monte Carlo, seed 0). *Cold*: the program "
-             "cache cleared, everything built; *warm*: the same skeleton solved again, its "
+             "Ipopt + certificate + verification + Monte Carlo + path level, seed 0). "
+             "*Cold*: the program cache cleared, everything built; *warm*: the same "
+             "skeleton solved again, its "
              "built program reused (another seed, another margin level, a repeated sweep). "
              "The phase columns split the last cold run.", "",
              "| problem | skeleton | actions | verdict | cold s | warm s | compile | build | "
-             "solve | verify + MC | variables | constraints | Ipopt iterations |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "solve | verify + MC | paths | variables | constraints | Ipopt iterations |",
+             "|" + " --- |" * 14]
     for r in rows:
         expected = (r.verdict == "solved") == r.expected
         verdict = r.verdict if expected else f"**{r.verdict}** (unexpected)"
@@ -114,12 +115,14 @@ def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
         lines.append(f"| {r.problem} | {r.skeleton} | {r.actions} | {verdict} | "
                      f"{r.median_s:.2f} | {r.warm_s:.2f} | {ph.get('compile', 0.0):.2f} | "
                      f"{ph.get('build', 0.0):.2f} | {ph.get('solve', 0.0):.2f} | {check:.2f} | "
+                     f"{ph.get('paths', 0.0):.2f} | "
                      f"{r.variables} | {r.constraints} | {r.iterations} |")
     solved = [r.median_s for r in rows if r.verdict == "solved"]
     failed = [r.median_s for r in rows if r.verdict != "solved"]
     lines.append("")
     total = {k: sum((r.phases or {}).get(k, 0.0) for r in rows)
-             for k in ("compile", "build", "solve", "certificate", "verify", "monte_carlo")}
+             for k in ("compile", "build", "solve", "certificate", "verify", "monte_carlo",
+                       "paths")}
     whole = sum(total.values()) or 1.0
     lines.append("Where the cold time goes, over all cases: " + ", ".join(
         f"{k.replace('_', ' ')} {100 * v / whole:.0f}%" for k, v in total.items()) + ".")
