@@ -97,6 +97,10 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         print(f"error: --cost-threshold: expected a number >= 0 (or inf), got "
               f"{args.cost_threshold}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.workers < 1:
+        print(f"error: --workers: expected a positive count, got {args.workers}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.skeleton is None:
         return _search_and_report(problem, args)
     try:
@@ -145,6 +149,7 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
     import json
 
     from lgpforce.logic import DomainError
+    from lgpforce.parallel import WorkerError
     from lgpforce.plan import save
     from lgpforce.search import search
 
@@ -154,9 +159,12 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
 
     try:
         result = search(problem, args.max_length, args.time_limit, args.seed, progress,
-                        cost_threshold=args.cost_threshold)
+                        cost_threshold=args.cost_threshold, workers=args.workers)
     except DomainError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except WorkerError as exc:  # a worker process died or raised (--workers > 1)
+        print(f"error: --workers {args.workers}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if result.solved and args.out:
         save(result.plan, args.out)
@@ -300,11 +308,57 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """``lgpforce bench sweep``: a (problem, threshold, seed) grid of searches on Dask."""
+    import os
+    import time
+
+    from lgpforce.sweep import (
+        SweepError,
+        describe_run,
+        parse_thresholds,
+        rows_markdown,
+        run_sweep,
+        write_rows,
+    )
+
+    if not args.problems:
+        print("error: --problems: give at least one problem file", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        thresholds = parse_thresholds(args.thresholds)
+    except ValueError as exc:
+        print(f"error: --thresholds: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1 or args.seeds < 1:
+        print(f"error: --workers / --seeds: expected positive counts, got {workers} / "
+              f"{args.seeds}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    say = (lambda _m: None) if args.quiet else (lambda m: print(m, flush=True))
+    start = time.perf_counter()
+    try:
+        rows = run_sweep(args.problems, thresholds, args.seeds, address=args.address,
+                         workers=workers, max_length=args.max_length, say=say)
+    except (ProblemError, SweepError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    title = describe_run(workers, args.address, time.perf_counter() - start, len(rows))
+    if args.out:
+        path = write_rows(rows, args.out, title)
+        print(f"{title}\nresults written to {path}")
+    else:
+        print(rows_markdown(rows, title))
+    return EXIT_OK
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from lgpforce.bench import bench_search, bench_skeletons, search_table, skeleton_table
 
+    if args.suite == "sweep":
+        return _cmd_sweep(args)
     root = Path(args.root)
     if not (root / "problems").is_dir() or not (root / "skeletons").is_dir():
         print(f"error: --root {root}: expected the repository root (with problems/ and "
@@ -368,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="write the plan's animation as a self-contained HTML page")
     solve.add_argument("--view", action="store_true",
                        help="show the plan in a live meshcat viewer (loopback; prints its URL)")
+    solve.add_argument("--workers", type=int, default=1, metavar="N",
+                       help="evaluate candidate skeletons in N worker processes; same plan as "
+                            "the serial search (default 1: serial; docs/parallel.md)")
     solve.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")
     solve.add_argument("--json", action="store_true", help="print one JSON line")
     solve.set_defaults(func=_cmd_solve)
@@ -397,17 +454,36 @@ def build_parser() -> argparse.ArgumentParser:
     cert.add_argument("--seed", type=int, default=0)
     cert.set_defaults(func=_cmd_certify)
 
+    from lgpforce.execution import add_export_parser
+    from lgpforce.simulate import add_simulate_parser
+
+    add_export_parser(sub)  # lgpforce export PLAN: impedance setpoints + joint trajectory
+    add_simulate_parser(sub)  # lgpforce simulate PLAN: open-loop validation in MuJoCo
+
     bench = sub.add_parser("bench", help="benchmarks (timings are reported, never asserted)")
-    bench.add_argument("suite", choices=["skeletons", "search", "robust"],
+    bench.add_argument("suite", choices=["skeletons", "search", "robust", "sweep"],
                        help="skeletons: every hand-written paper strategy, median solve time; "
                             "search: every problem file, the strategy found and the time; "
-                            "robust: the paper's robustness experiments (figures + tables)")
+                            "robust: the paper's robustness experiments (figures + tables); "
+                            "sweep: a problem x threshold x seed grid of searches on Dask "
+                            "(docs/parallel.md)")
     bench.add_argument("--seeds", type=int, default=10,
-                       help="robust: seeds per cost threshold (default 10, as the paper)")
+                       help="robust, sweep: seeds per cost threshold (default 10, as the "
+                            "paper; a sweep uses seeds 0..N-1)")
     bench.add_argument("--max-length", type=int, default=7, metavar="K")
     bench.add_argument("--repeat", type=int, default=3, help="runs per case (median)")
     bench.add_argument("--root", default=".", help="repository root (problems/, skeletons/)")
     bench.add_argument("--out", metavar="FILE.md", help="write the markdown table here")
+    bench.add_argument("--problems", nargs="+", metavar="FILE",
+                       help="sweep: problem files of the grid")
+    bench.add_argument("--thresholds", default="inf", metavar="C,C,...",
+                       help="sweep: cost thresholds of the grid, e.g. inf,0.5,0.3 (default inf)")
+    bench.add_argument("--address", metavar="ADDR",
+                       help="sweep: Dask scheduler of an existing cluster, e.g. "
+                            "tcp://host:8786 (default: a local cluster)")
+    bench.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="sweep: worker processes of the local cluster (default: one per "
+                            "core; 1 runs the grid serially in this process)")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_cmd_bench)
     return parser

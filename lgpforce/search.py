@@ -9,7 +9,9 @@ Bounds, in order, for each candidate skeleton:
    infeasible fixturing method prunes every skeleton that relies on it;
 2. **pose bound**: the prefix up to and including the first forceful action, solved alone
    (its verdict is cached by the prefix; every longer skeleton contains its constraints);
-3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification.
+3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification;
+4. **path bound**: collision-free joint trajectories between the keyframes and along every
+   forceful motion (:mod:`lgpforce.path`), run on whole skeletons only.
 
 With a cost threshold (robust planning, docs/robustness.md) a candidate is solved at the
 chance-constraint margin the threshold asks for (:func:`lgpforce.robust.margin_for`), and at
@@ -42,7 +44,7 @@ class Attempt:
     """What happened to one candidate skeleton."""
 
     skeleton: str
-    bound: str  # "cache", "pose", "sequence", "verified", "cost"
+    bound: str  # "cache", "pose", "sequence", "verified", "path", "cost"
     solved: bool
     seconds: float
     reason: str = ""
@@ -61,6 +63,7 @@ class SearchResult:
     candidates: int = 0
     stop: str = ""
     best_cost: float = math.inf  # lowest certified cost among solved candidates
+    parallel: dict | None = None  # workers > 1: pool statistics (lgpforce.parallel)
 
     def counts(self) -> dict[str, int]:
         """How many candidates ended at each bound."""
@@ -104,9 +107,15 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
 
 def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, seed: int = 0,
            progress: Callable[[str], None] | None = None,
-           cost_threshold: float = math.inf) -> SearchResult:
+           cost_threshold: float = math.inf, workers: int = 1) -> SearchResult:
     """Find the first skeleton, in breadth-first order, whose plan passes verification and
-    whose certified cost (``-log P[success]``, Monte Carlo) is at most ``cost_threshold``."""
+    whose certified cost (``-log P[success]``, Monte Carlo) is at most ``cost_threshold``.
+
+    ``workers`` > 1 evaluates a look-ahead window of candidates in that many worker processes
+    (:mod:`lgpforce.parallel`, docs/parallel.md) and returns the same plan and attempts as the
+    serial search; ``workers=1`` is the serial loop below."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected a positive integer, got {workers!r}")
     start = time.perf_counter()
     say = progress or (lambda _msg: None)
     task = SymbolicTask.from_problem(problem)
@@ -115,47 +124,44 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     robust = math.isfinite(cost_threshold)
     say(f"searching skeletons up to length {max_length} ({len(graph.edges)} symbolic states, "
         f"{graph.dead_ends} dead ends pruned)"
-        + (f", cost threshold {cost_threshold:g}" if robust else ""))
+        + (f", cost threshold {cost_threshold:g}" if robust else "")
+        + (f", {workers} worker processes" if workers > 1 else ""))
     if graph.dist.get(graph.init) is None:
         result.stop = (f"no skeleton of length <= {max_length} reaches the goal symbolically")
         result.seconds = time.perf_counter() - start
         return result
-    evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
-    n = 0
-    for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):
-        result.candidates = n
-        elapsed = time.perf_counter() - start
-        if elapsed > time_limit:
-            result.stop = f"time limit of {time_limit:g} s reached after {n - 1} candidates"
-            result.candidates = n - 1
-            break
-        t0 = time.perf_counter()
-        forceful = [i for i, a in enumerate(sk.actions) if a.name in FORCEFUL]
-        ladder = MarginLadder(cost_threshold, len(forceful)) if robust else None
-        margin: float | None = ladder.level if ladder else 0.0
-        outcome: Attempt | None = None
-        while margin is not None:
-            verdict, attempt = evaluate(sk, forceful, margin)
-            outcome = attempt if outcome is None or _better(attempt, outcome) else outcome
-            if attempt.cost is not None:
-                result.best_cost = min(result.best_cost, attempt.cost)
-            if verdict is not None and attempt.solved:
-                result.solved, result.plan = True, verdict.plan
-                break
-            margin = ladder.after(attempt.cost is not None) if ladder else None
-        assert outcome is not None
-        outcome.seconds = time.perf_counter() - t0
-        result.attempts.append(outcome)
-        say(f"[{n}] {sk}: {_describe(outcome)}")
-        if result.solved:
-            break
+    if workers > 1:
+        from lgpforce.parallel import run_candidates
+
+        run_candidates(problem, iter_skeletons(task, graph, max_length), result, start=start,
+                       time_limit=time_limit, seed=seed, cost_threshold=cost_threshold,
+                       workers=workers, say=say)
+        n = result.candidates
+        if not result.solved and not result.stop:
+            result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
     else:
-        if not result.solved:
-            result.stop = f"all {n} candidates up to length {max_length} infeasible"
-            if robust:
-                result.stop = (f"no plan within cost threshold {cost_threshold:g} among {n} "
-                               f"candidates up to length {max_length}; best certified cost "
-                               f"{format_cost(result.best_cost)}")
+        evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
+        n = 0
+        for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):
+            result.candidates = n
+            elapsed = time.perf_counter() - start
+            if elapsed > time_limit:
+                result.stop = _time_stop(time_limit, n - 1)
+                result.candidates = n - 1
+                break
+            t0 = time.perf_counter()
+            outcome, verdict, best = evaluate_candidate(evaluate, sk, cost_threshold)
+            result.best_cost = min(result.best_cost, best)
+            if verdict is not None:
+                result.solved, result.plan = True, verdict.plan
+            outcome.seconds = time.perf_counter() - t0
+            result.attempts.append(outcome)
+            say(f"[{n}] {sk}: {_describe(outcome)}")
+            if result.solved:
+                break
+        else:
+            if not result.solved:
+                result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
     if robust and not result.solved and result.stop.startswith("time limit"):
         result.stop += f"; best certified cost {format_cost(result.best_cost)}"
     result.seconds = time.perf_counter() - start
@@ -171,13 +177,50 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
                        "cost": None if a.cost is None else
                        (a.cost if math.isfinite(a.cost) else "infinity"),
                        "margin": a.margin} for a in result.attempts]}
+        if result.parallel is not None:
+            result.plan["search"]["parallel"] = result.parallel
     return result
+
+
+def evaluate_candidate(evaluate: _Evaluator, sk: Skeleton, cost_threshold: float
+                       ) -> tuple[Attempt, PlanResult | None, float]:
+    """One candidate at the margin levels of its :class:`~lgpforce.robust.MarginLadder` (only
+    level 0 without a threshold): the attempt to report, the accepted verdict (None if the
+    candidate is not accepted) and the lowest certified cost seen on the way."""
+    robust = math.isfinite(cost_threshold)
+    forceful = [i for i, a in enumerate(sk.actions) if a.name in FORCEFUL]
+    ladder = MarginLadder(cost_threshold, len(forceful)) if robust else None
+    margin: float | None = ladder.level if ladder else 0.0
+    outcome: Attempt | None = None
+    best = math.inf
+    while margin is not None:
+        verdict, attempt = evaluate(sk, forceful, margin)
+        outcome = attempt if outcome is None or _better(attempt, outcome) else outcome
+        if attempt.cost is not None:
+            best = min(best, attempt.cost)
+        if verdict is not None and attempt.solved:
+            return outcome, verdict, best
+        margin = ladder.after(attempt.cost is not None) if ladder else None
+    assert outcome is not None
+    return outcome, None, best
+
+
+def _time_stop(time_limit: float, candidates: int) -> str:
+    return f"time limit of {time_limit:g} s reached after {candidates} candidates"
+
+
+def _exhausted(n: int, max_length: int, cost_threshold: float, best_cost: float) -> str:
+    """The stop reason when every candidate was evaluated and none was accepted."""
+    if math.isfinite(cost_threshold):
+        return (f"no plan within cost threshold {cost_threshold:g} among {n} candidates up to "
+                f"length {max_length}; best certified cost {format_cost(best_cost)}")
+    return f"all {n} candidates up to length {max_length} infeasible"
 
 
 def _better(a: Attempt, b: Attempt) -> bool:
     """Which of two evaluations of one candidate to report: solved, then lower cost, then the
     one that got further."""
-    order = ("cache", "pose", "sequence", "verified", "cost")
+    order = ("cache", "pose", "sequence", "verified", "path", "cost")
     if a.solved != b.solved:
         return a.solved
     if a.cost is not None and b.cost is not None and a.cost != b.cost:
@@ -215,8 +258,7 @@ class _Evaluator:
             prefix = Skeleton(sk.actions[: forceful[0] + 1])
             key = (str(prefix), margin)
             if key not in self.prefix_verdict:
-                pre = solve_skeleton(self.problem, prefix, self.options, require_goal=False,
-                                     margin=margin)
+                pre = self._solve(prefix, False, margin)
                 cost = plan_cost(pre.plan) if pre.solved else None
                 why = pre.reasons[0] if pre.reasons else ""
                 if pre.solved and cost is not None and cost > self.threshold:
@@ -230,7 +272,7 @@ class _Evaluator:
             ok, why, cost = self.prefix_verdict[key]
             if not ok:
                 return None, Attempt(text, "pose", False, 0.0, why, cost, margin)
-        verdict = solve_skeleton(self.problem, sk, self.options, margin=margin)
+        verdict = self._solve(sk, True, margin)
         if verdict.solved:
             cost = plan_cost(verdict.plan)
             if cost <= self.threshold:
@@ -240,11 +282,17 @@ class _Evaluator:
                    f"margin {margin:.2f} (weakest: {weakest})")
             return verdict, Attempt(text, "cost", False, 0.0, why, cost, margin)
         why = verdict.reasons[0] if verdict.reasons else "infeasible"
-        bound = "verified" if why.startswith("verification") else "sequence"
+        bound = ("verified" if why.startswith("verification") else
+                 "path" if why.startswith("path:") else "sequence")
         for i in forceful:
             if _only_at(verdict, i + 1) and bound == "sequence":
                 self.infeasible_keys[keys[i]] = why
         return None, Attempt(text, bound, False, 0.0, why, margin=margin)
+
+    def _solve(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
+        """One NLP solve (the parallel search replays recorded ones through this hook)."""
+        return solve_skeleton(self.problem, sk, self.options, require_goal=require_goal,
+                              margin=margin)
 
 
 def _only_at(result: PlanResult, keyframe: int) -> bool:
