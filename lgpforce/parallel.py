@@ -335,6 +335,9 @@ def _stop(pool: ProcessPoolExecutor) -> None:
             p.terminate()
     for p in processes:
         p.join(timeout=10)
+        if p.is_alive():  # a worker busy in native code can ignore SIGTERM for a while
+            p.kill()
+            p.join(timeout=5)
 
 
 __all__ = ["SolveRecord", "WorkerError", "run_candidates"]
