@@ -470,7 +470,8 @@ class Compiler:
         try:
             self.reach(robot, target, f"{label} turned {math.degrees(TWIST_ANGLE):.0f} deg")
             self.robot_joints(None, robot, load, f"{label} turned:")
-            self.hand_clear_of(robot, ignore, f"{label} turned")
+            # no pair dropped: the turned configuration's guess is only an IK estimate
+            self.hand_clear_of(robot, ignore, f"{label} turned", cutoff=np.inf)
         finally:
             rs.q = q0
         if tool is not None:
@@ -594,7 +595,8 @@ class Compiler:
             _HAND_SPHERES[key] = out
         return _HAND_SPHERES[key]
 
-    def hand_clear_of(self, robot: str, ignore: set[str], label: str) -> None:
+    def hand_clear_of(self, robot: str, ignore: set[str], label: str,
+                      cutoff: float = OBJECT_CUTOFF) -> None:
         """The hand and distal arm (spheres) stay off every object not in ``ignore``, the
         vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF``
         (robots) or ``OBJECT_CUTOFF`` (objects, vise jaws) at the initial guess are left out;
@@ -625,8 +627,7 @@ class Compiler:
         for obj in self.state:
             if obj in ignore or obj in self.removed:
                 continue
-            near = np.flatnonzero(self._numeric_object_gap(obj, centres, radii)
-                                  <= OBJECT_CUTOFF)
+            near = np.flatnonzero(self._numeric_object_gap(obj, centres, radii) <= cutoff)
             if near.size:
                 self._spheres_off_object(C[:, near.tolist()], radii[near], obj,
                                          f"{label}: hand clear of {obj}")
@@ -635,7 +636,7 @@ class Compiler:
             shift = np.array([0.0, 0.0, size[2] / 2])
             local_guess = ((centres - T[:3, 3]) @ T[:3, :3] + shift).T
             near = np.flatnonzero(_solid_gap(local_guess, radii, size[2], half, None)
-                                  <= OBJECT_CUTOFF)
+                                  <= cutoff)
             if not near.size:
                 continue
             Ck = C[:, near.tolist()]

@@ -534,6 +534,7 @@ def slice_cut(c: Compiler, a: Action) -> None:
     half = (v.shape.size[0] / 2 if not isinstance(v.shape, Cylinder) else v.shape.radius) - 0.02
     s = c.var(f"cut_at_{veg}", 1, -half, half, 0.0)
     cut = R_v @ ca.vertcat(s, 0, height(v)) + p_v
+    _cut_beside_jaws(c, veg, knife, s, cut, half)
     R_veg = np.array(c.guess(R_v))
     veg_yaw = float(np.arctan2(R_veg[1, 0], R_veg[0, 0]))
     candidates = [veg_yaw + np.pi / 2, veg_yaw - np.pi / 2]
@@ -557,6 +558,27 @@ def slice_cut(c: Compiler, a: Action) -> None:
         op.decision["cut_position"] = s
     c.hand_clear_of(robot, {knife}, f"{robot} cutting {veg}")
     c.twisted.add(veg)
+
+
+def _cut_beside_jaws(c: Compiler, veg: str, knife: str, s: ca.SX, cut: ca.SX,
+                     half: float) -> None:
+    """A vegetable held by a vise is cut where it sticks out of the jaws: the blade pressed
+    into it would otherwise go into the jaws (their tops are level with a clamped object's)."""
+    from lgpforce.collision import vise_boxes
+
+    st = c.state[veg]
+    for vise in c.problem.vises:
+        if c.vise_closed.get(vise.name) != veg and not (
+                isinstance(st, Resting) and st.support == vise.name):
+            continue
+        jaw_length = max(size[0] for part, size, _T in vise_boxes(c.problem, vise, 0.0)
+                         if part.startswith("jaw"))
+        clear = jaw_length / 2 + c.scene.object(knife).shape.size[1] / 2 + 0.005
+        along = (ca.DM(rot_z(vise.yaw)).T @ (cut - ca.DM(vise.centre)))[0]
+        c.add(f"{knife} cuts beside the jaws of {vise.name}", along ** 2 - clear ** 2,
+              0.0, np.inf, "geometry")
+        if clear + 0.005 <= half:  # start on one side (the gradient vanishes in the middle)
+            c.set_guess(s, clear + 0.005)
 
 
 # --- the registry ----------------------------------------------------------------------------

@@ -272,6 +272,7 @@ def run_candidates(problem: Problem, candidates: Iterable[Skeleton], result: Sea
             done[j] = records
             stats["worker_seconds"] += seconds
 
+    children_before = {c.pid for c in multiprocessing.active_children()}
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_init_worker, initargs=(problem, seed, cost_threshold))
     n = 1
@@ -313,7 +314,7 @@ def run_candidates(problem: Problem, candidates: Iterable[Skeleton], result: Sea
     finally:
         stats["discarded"] = len(futures) + len(done)
         stats["worker_seconds"] = round(stats["worker_seconds"], 3)
-        _stop(pool)
+        _stop(pool, children_before)
 
 
 def _stop_at_time_limit(result: SearchResult, time_limit: float, n: int) -> None:
@@ -325,10 +326,11 @@ def _crash(j: int, sk: Skeleton, exc: BaseException) -> WorkerError:
     return WorkerError(f"a worker process died while evaluating candidate {j} ({sk}): {exc}")
 
 
-def _stop(pool: ProcessPoolExecutor) -> None:
+def _stop(pool: ProcessPoolExecutor, children_before: set[int] | None = None) -> None:
     """Cancel what is queued and end the pool's processes now: a speculative candidate still
     running would otherwise delay the answer by its whole solve."""
     processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in processes:
         if p.is_alive():
@@ -338,6 +340,18 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         if p.is_alive():  # a worker busy in native code can ignore SIGTERM for a while
             p.kill()
             p.join(timeout=5)
+    if manager is not None:  # it may still start a replacement for a dead worker
+        manager.join(timeout=10)
+    # a broken pool (a worker died) may have started a replacement after the snapshot:
+    # every child process started during this search is the pool's
+    if children_before is not None:
+        for c in multiprocessing.active_children():
+            if c.pid not in children_before:
+                c.terminate()
+                c.join(timeout=10)
+                if c.is_alive():
+                    c.kill()
+                    c.join(timeout=5)
 
 
 __all__ = ["SolveRecord", "WorkerError", "run_candidates"]

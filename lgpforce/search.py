@@ -225,6 +225,8 @@ def _better(a: Attempt, b: Attempt) -> bool:
         return a.solved
     if a.cost is not None and b.cost is not None and a.cost != b.cost:
         return a.cost < b.cost
+    if (a.cost is None) != (b.cost is None):  # a certified cost says more than none
+        return a.cost is not None
     return order.index(a.bound) >= order.index(b.bound)
 
 
