@@ -252,7 +252,7 @@ def _load_plan(args: argparse.Namespace) -> tuple[dict, Problem] | None:
     return None
 
 
-def _load_solved_plan(args: argparse.Namespace, verb: str):
+def load_solved_plan(args: argparse.Namespace, verb: str):
     """The plan and its problem, or None (after a message) if unreadable or not solved."""
     loaded = _load_plan(args)
     if loaded is not None and loaded[0].get("status") != "solved":
@@ -263,7 +263,7 @@ def _load_solved_plan(args: argparse.Namespace, verb: str):
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    loaded = _load_solved_plan(args, "shown")
+    loaded = load_solved_plan(args, "shown")
     if loaded is None:
         return EXIT_BAD_INPUT
     plan, problem = loaded
@@ -287,7 +287,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 def _cmd_certify(args: argparse.Namespace) -> int:
     from lgpforce.robust import certify, format_cost
 
-    loaded = _load_solved_plan(args, "certified")
+    loaded = load_solved_plan(args, "certified")
     if loaded is None:
         return EXIT_BAD_INPUT
     plan, problem = loaded

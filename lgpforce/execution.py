@@ -1218,22 +1218,12 @@ def add_export_parser(sub: Any) -> argparse.ArgumentParser:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """``lgpforce export``: exit 0 written, 2 bad input."""
-    from lgpforce.plan import load
-    from lgpforce.problem import ProblemError, load_problem
+    from lgpforce.cli import load_solved_plan
 
-    try:
-        plan = load(args.plan)
-        problem = load_problem(args.problem or plan["problem"]["file"])
-    except ProblemError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    loaded = load_solved_plan(args, "exported")
+    if loaded is None:
         return 2
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
-        return 2
-    if plan.get("status") != "solved":
-        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
-              "exported", file=sys.stderr)
-        return 2
+    plan, problem = loaded
     fmt = args.format or ("csv" if str(args.out).endswith(".csv") else "json")
     try:
         overrides: dict[str, Any] = {}

@@ -1568,22 +1568,12 @@ def add_simulate_parser(sub: Any) -> argparse.ArgumentParser:
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``lgpforce simulate``: exit 0 every operator held in the nominal run, 1 one failed, 2 bad
     input."""
-    from lgpforce.plan import load
-    from lgpforce.problem import ProblemError, load_problem
+    from lgpforce.cli import load_solved_plan
 
-    try:
-        plan = load(args.plan)
-        problem = load_problem(args.problem or plan["problem"]["file"])
-    except ProblemError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    loaded = load_solved_plan(args, "simulated")
+    if loaded is None:
         return 2
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
-        return 2
-    if plan.get("status") != "solved":
-        print(f"error: {args.plan}: the plan is {plan.get('status')!r}; only solved plans are "
-              "simulated", file=sys.stderr)
-        return 2
+    plan, problem = loaded
     if args.perturb < 0:
         print(f"error: --perturb: expected a count >= 0, got {args.perturb}", file=sys.stderr)
         return 2
