@@ -541,3 +541,18 @@ class SceneCollisionChecker:
         half = np.einsum("nab,nb->na", np.abs(R), self._aabb_h)
         gap = np.abs(centre[i] - centre[j]) - half[i] - half[j]
         return np.all(gap <= 0.0, axis=1)
+
+
+_CHECKERS: dict[str, SceneCollisionChecker] = {}
+
+
+def checker_for(problem: Problem) -> SceneCollisionChecker:
+    """The collision checker of a problem, built once (loading the meshes takes ~1 s) and
+    shared by every check: its queries place all geometry afresh, so it keeps no state."""
+    key = problem.model_dump_json()
+    if key not in _CHECKERS:
+        if len(_CHECKERS) > 8:
+            _CHECKERS.clear()
+        _CHECKERS[key] = SceneCollisionChecker(problem)
+    return _CHECKERS[key]
+

@@ -27,7 +27,7 @@ from lgpforce.grasps import GraspFamily, grasp_family
 from lgpforce.robust import Perturbation, edge_distance
 from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
-from lgpforce.spatial import orientation_residual, rot_z, rotation_angle
+from lgpforce.spatial import homogeneous, orientation_residual, rot_z, rotation_angle
 
 Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 
@@ -520,7 +520,12 @@ class Compiler:
         return np.asarray(best, float)
 
     def _guess_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        R, p = self.pose(name)
+        """An object's pose (R, p) at the initial guess."""
+        return self._pose_guess(self.pose(name))
+
+    def _pose_guess(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """A pose (R, p) at the initial guess."""
+        R, p = pose
         if isinstance(R, np.ndarray):
             return R, np.asarray(p, float).reshape(3)
         return np.array(self.guess(R)), np.array(self.guess(p)).reshape(3)
@@ -760,10 +765,8 @@ class Compiler:
 
     def _guess_pose_h(self, pose: Pose) -> np.ndarray:
         """A pose's 4x4 matrix at the initial guess."""
-        T = np.eye(4)
-        T[:3, :3] = np.asarray(self.guess(pose[0]), float).reshape(3, 3)
-        T[:3, 3] = np.asarray(self.guess(pose[1]), float).reshape(3)
-        return T
+        R, p = self._pose_guess(pose)
+        return homogeneous(np.asarray(R, float).reshape(3, 3), p)
 
     def _tight_mu(self, mu: float) -> Any:
         return ca.fmax(mu - self.kappa * self.uncertainty.friction, 0.02)

@@ -73,7 +73,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from lgpforce.collision import NEUTRAL_Q, SceneCollisionChecker, jaw_width, vise_boxes
+from lgpforce.collision import NEUTRAL_Q, checker_for, jaw_width, vise_boxes
 from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_gravity
 from lgpforce.nlp import TWIST_ANGLE
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, rpy_to_matrix, shape_height
@@ -425,18 +425,6 @@ def _all_link_spheres(model_name: str, finger_opening: float
             for ls in fit_link_spheres(model_name, finger_opening)]
 
 
-_CHECKERS: dict[str, SceneCollisionChecker] = {}
-
-
-def _checker(problem: Problem) -> SceneCollisionChecker:
-    key = problem.model_dump_json()
-    if key not in _CHECKERS:
-        if len(_CHECKERS) > 8:
-            _CHECKERS.clear()
-        _CHECKERS[key] = SceneCollisionChecker(problem)
-    return _CHECKERS[key]
-
-
 # --- robots (numeric) ---------------------------------------------------------------------
 
 
@@ -760,7 +748,7 @@ class _PathPlanner:
         self.plan, self.problem, self.options = plan, problem, options
         self.scene = _Scene(plan, problem)
         self.arms = {r["name"]: _Arm(r, problem) for r in plan["robots"]}
-        self.checker = _checker(problem)
+        self.checker = checker_for(problem)
         self.gravity = np.array([0.0, 0.0, -float(problem.gravity)])
         self.timing = {"nlp": 0.0, "coal": 0.0, "build": 0.0}
         self.static_obstacles: dict[tuple, _Obstacles] = {}

@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from lgpforce import mechanics as mech
-from lgpforce.collision import SceneCollisionChecker, jaw_width
+from lgpforce.collision import checker_for, jaw_width
 from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, root_object, shape_height
 from lgpforce.robots import load_arm
@@ -186,7 +186,7 @@ def _check_resting(report: VerifyReport, problem: Problem, where: str, name: str
 
 def _check_collisions(report: VerifyReport, problem: Problem, plan: dict,
                       qs: list[dict[str, np.ndarray]], poses: list[dict[str, np.ndarray]]) -> None:
-    checker = SceneCollisionChecker(problem)
+    checker = checker_for(problem)
     for i, kf in enumerate(plan["keyframes"]):
         allowed = _allowed_contacts(problem, plan, i)
         openings = {}
