@@ -206,3 +206,106 @@ def search_table(rows: list[SearchRow], repeat: int, max_length: int) -> str:
     med = statistics.median(r.median_s for r in rows)
     lines += ["", f"Median over problems: {med:.1f} s."]
     return "\n".join(lines)
+
+
+class AgainstError(ValueError):
+    """``--against`` does not name a checkout of lgpforce."""
+
+
+@dataclass
+class CompareRow:
+    """One problem file searched by two versions of lgpforce, each in fresh processes."""
+
+    problem: str
+    skeleton: str  # found by this version
+    same_plan: bool  # the other version found the same skeleton
+    search_then: float  # median seconds of the search (as the process reports it)
+    search_now: float
+    process_then: float  # median wall seconds of the whole `lgpforce solve` process
+    process_now: float
+
+
+def _solve_in_process(package_root: Path, problem: Path, max_length: int,
+                      timeout: float) -> tuple[dict, float]:
+    """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path:
+    the JSON line it prints and its wall time."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(package_root))
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "lgpforce", "solve", str(problem), "--json",
+                           "--max-length", str(max_length)], env=env, capture_output=True,
+                          text=True, timeout=timeout, cwd=package_root)
+    wall = time.perf_counter() - start
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode not in (0, 1) or not lines:
+        raise AgainstError(f"{package_root}: `lgpforce solve {problem.name}` exited "
+                           f"{proc.returncode}: {proc.stderr.strip()[-500:]}")
+    return json.loads(lines[-1]), wall
+
+
+def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 7,
+                  progress: bool = True, timeout: float = 900.0) -> list[CompareRow]:
+    """Every problem file of ``root`` searched by the lgpforce checkout at ``against`` and by
+    this one, alternately, each run a fresh ``lgpforce solve`` process (imports, mesh loading
+    and solver builds included); medians of ``repeat`` runs."""
+    import lgpforce
+
+    against = Path(against).resolve()
+    if not (against / "lgpforce" / "__init__.py").is_file():
+        raise AgainstError(f"--against {against}: expected a checkout of lgpforce (a "
+                           "directory with lgpforce/__init__.py), e.g. `git worktree add "
+                           "/tmp/prev v0.2`")
+    here = Path(lgpforce.__file__).resolve().parents[1]
+    rows = []
+    for path in sorted((root / "problems").glob("*.yaml")):
+        runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}
+        for _ in range(repeat):
+            for label, package in (("then", against), ("now", here)):
+                runs[label].append(_solve_in_process(package, path.resolve(), max_length,
+                                                     timeout))
+        now, then = runs["now"][-1][0], runs["then"][-1][0]
+        row = CompareRow(
+            path.stem, now.get("skeleton") or f"no plan: {now.get('stop', '')}",
+            now.get("skeleton") == then.get("skeleton"),
+            statistics.median(d["seconds"] for d, _ in runs["then"]),
+            statistics.median(d["seconds"] for d, _ in runs["now"]),
+            statistics.median(w for _, w in runs["then"]),
+            statistics.median(w for _, w in runs["now"]))
+        rows.append(row)
+        if progress:
+            print(f"{row.problem:38s} search {row.search_then:6.1f} -> {row.search_now:6.1f} s"
+                  f"  process {row.process_then:6.1f} -> {row.process_now:6.1f} s"
+                  f"{'' if row.same_plan else '  (different plan)'}", flush=True)
+    return rows
+
+
+def against_table(rows: list[CompareRow], repeat: int, max_length: int, against: Path) -> str:
+    """Markdown table of :func:`bench_against` rows."""
+    lines = [f"`lgpforce bench search --against {against} --repeat {repeat}` (max length "
+             f"{max_length}), measured on {platform.machine()} / Python "
+             f"{platform.python_version()}: every problem file solved by the previous "
+             "release (*then*) and this version (*now*), alternately, each run a fresh "
+             "`lgpforce solve --json` process; medians of "
+             f"{repeat} runs. *search*: the search's own time (enumeration, bounds, NLPs, "
+             "certificate, verification, paths); *process*: the whole command (imports, "
+             "mesh loading, solver builds, writing).", "",
+             "| problem | plan found now | same as then | search then s | search now s | "
+             "speed-up | process then s | process now s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r.problem} | `{r.skeleton}` | {'yes' if r.same_plan else '**no**'} "
+                     f"| {r.search_then:.2f} | {r.search_now:.2f} | "
+                     f"×{r.search_then / max(r.search_now, 1e-9):.1f} | {r.process_then:.1f} | "
+                     f"{r.process_now:.1f} |")
+    med = {k: statistics.median(getattr(r, k) for r in rows)
+           for k in ("search_then", "search_now", "process_then", "process_now")}
+    under = sum(r.search_now < 1.0 for r in rows)
+    lines += ["", f"Median over problems: search {med['search_then']:.2f} s then, "
+              f"{med['search_now']:.2f} s now; process {med['process_then']:.1f} s then, "
+              f"{med['process_now']:.1f} s now. Searches under 1 s now: {under} of "
+              f"{len(rows)}; slowest now {max(r.search_now for r in rows):.1f} s."]
+    return "\n".join(lines)

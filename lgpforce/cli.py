@@ -373,7 +373,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"figures in {docs / 'images'} and tables in {docs / 'robustness.md'}" if docs
               else "(give --out docs/robustness.md to write the figures and tables)")
         return EXIT_OK
-    if args.suite == "search":
+    if args.suite == "search" and args.against:
+        from lgpforce.bench import AgainstError, against_table, bench_against
+
+        try:
+            rows = bench_against(root, Path(args.against), args.repeat, args.max_length,
+                                 progress=not args.quiet)
+        except AgainstError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        table = against_table(rows, args.repeat, args.max_length, Path(args.against))
+    elif args.suite == "search":
         rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
         table = search_table(rows, args.repeat, args.max_length)
     else:
@@ -484,6 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--workers", type=int, default=None, metavar="N",
                        help="sweep: worker processes of the local cluster (default: one per "
                             "core; 1 runs the grid serially in this process)")
+    bench.add_argument("--against", metavar="DIR",
+                       help="search: compare with the lgpforce checkout in DIR (e.g. the "
+                            "previous release: git worktree add DIR TAG), fresh processes")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_cmd_bench)
     return parser

@@ -63,7 +63,7 @@ import numpy as np
 import pinocchio as pin
 
 from lgpforce.problem import Box, Cylinder, Object, Problem, Vise, rpy_to_matrix, world_pose
-from lgpforce.robots import load_arm_with_geometry, robot_urdf
+from lgpforce.robots import load_arm_with_collision, robot_urdf
 
 __all__ = [
     "NEUTRAL_Q",
@@ -322,7 +322,7 @@ class SceneCollisionChecker:
     def _add_robot(self, robot) -> None:
         if robot.name in (*CATEGORIES, "robot"):
             raise ValueError(f"robot name {robot.name!r} clashes with a body category: rename it")
-        model, gmodel, _visual = load_arm_with_geometry(robot.model, robot.finger_opening)
+        model, gmodel = load_arm_with_collision(robot.model, robot.finger_opening)
         first = len(self._geoms)
         bodies: list[int] = []
         for go in gmodel.geometryObjects:

@@ -7,8 +7,15 @@ the NLP imposes the real constraints.
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 import pinocchio as pin
+
+#: Solved IK problems (the search compiles many skeletons sharing a prefix, whose actions ask
+#: for the same guesses): key -> (model kept alive, configuration, residual).
+_SOLVED: OrderedDict[tuple, tuple[pin.Model, np.ndarray, float]] = OrderedDict()
+SOLVED_CACHE = 4096
 
 
 def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
@@ -18,8 +25,28 @@ def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
     """Configuration placing ``frame`` (+ ``offset`` in it) at ``target`` (4x4, world).
 
     With ``axis_only`` only the position and the z axis are matched (yaw about z free).
-    Returns the best configuration found and its residual norm (metres/radians).
+    Returns the best configuration found and its residual norm (metres/radians); the same
+    question asked again is answered from a cache.
     """
+    key = (id(model), frame, np.asarray(base, float).tobytes(),
+           np.asarray(target, float).tobytes(), np.asarray(q0, float).tobytes(),
+           None if offset is None else np.asarray(offset, float).tobytes(), axis_only,
+           restarts, iterations, seed, tol)
+    if key in _SOLVED:
+        _SOLVED.move_to_end(key)
+        _model, q, err = _SOLVED[key]
+        return q.copy(), err
+    q, err = _solve_ik(model, base, frame, target, q0, offset, axis_only, restarts,
+                       iterations, seed, tol)
+    _SOLVED[key] = (model, q.copy(), err)
+    while len(_SOLVED) > SOLVED_CACHE:
+        _SOLVED.popitem(last=False)
+    return q, err
+
+
+def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
+              q0: np.ndarray, offset: np.ndarray | None, axis_only: bool, restarts: int,
+              iterations: int, seed: int, tol: float) -> tuple[np.ndarray, float]:
     data = model.createData()
     fid = model.getFrameId(frame)
     base_inv = np.linalg.inv(base)

@@ -47,7 +47,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import linprog, nnls
 
 __all__ = [
     "GRAVITY",
@@ -590,6 +589,8 @@ def _solve_polyhedral(
 ) -> PatchResult:
     dirs = _pyramid_dirs_np(n, m, tangents)
     G = _columns_np(np.repeat(c, 4, axis=0), dirs.reshape(-1, 3))
+    from scipy.optimize import nnls  # imported on first use: scipy.optimize takes 0.4 s
+
     lam, _ = nnls(G, -w, maxiter=50 * G.shape[1])
     res = float(np.linalg.norm(G @ lam + w))  # nnls' own rnorm can be 0 when it is not
     forces = np.einsum("ij,ijk->ik", lam.reshape(-1, 4), dirs)
@@ -618,6 +619,8 @@ def _solve_soc(
     cosine) would be added. ``pool``: extra starting directions ``(dirs (k,3), owner (k,))``.
     Returns the result and the directions/owners with positive weight (a warm-start pool).
     """
+    from scipy.optimize import nnls
+
     k = c.shape[0]
     D = _pyramid_dirs_np(n, m, tangents).reshape(-1, 3)
     own = np.repeat(np.arange(k), 4)
@@ -722,6 +725,8 @@ def patch_feasible_batch(
     pts = np.broadcast_to(P[:, :, None, :], dirs.shape)
     G = np.concatenate([dirs, np.cross(pts, dirs)], axis=-1).reshape(B, -1, 6)
     G = np.swapaxes(G, 1, 2)  # (B, 6, 4k)
+    from scipy.optimize import nnls
+
     out = np.empty(B, bool)
     for b in range(B):
         lam, _ = nnls(G[b], -w[b], maxiter=50 * G.shape[2])
@@ -756,6 +761,8 @@ _S_BOUND = 1e9
 
 def _lp_interval(G: np.ndarray, w_fixed: np.ndarray, w_task: np.ndarray) -> ScaleInterval:
     """min/max s s.t. G lam + s w_task = -w_fixed, lam >= 0 (two HiGHS LPs)."""
+    from scipy.optimize import linprog
+
     k = G.shape[1]
     A = np.hstack([G, w_task[:, None]])
     bounds = [(0.0, None)] * k + [(-_S_BOUND, _S_BOUND)]

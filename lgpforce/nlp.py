@@ -96,6 +96,10 @@ class RobotState:
     holding: str | None = None
     pressing: list[tuple[str, str, Any]] = field(default_factory=list)  # (object, contact, force)
     press_points: dict[tuple[str, str], Any] = field(default_factory=dict)
+    #: (configuration, pose): the grasp frame at that configuration equals this pose of the
+    #: grasped object's frame (set where the hand reaches a grasp; the stability bound can
+    #: then judge the grasp without the arm's kinematics)
+    grasp_pose: tuple[Any, Pose] | None = None
 
 
 @dataclass
@@ -227,6 +231,9 @@ class Compiler:
         self.carry_joints: list[tuple[int, ChainJoint]] = []
         self._fk_cache: dict[tuple[str, int, str], tuple[Pose, Any]] = {}
         self._sphere_cache: dict[tuple[str, int], list[tuple[Any, float]]] = {}
+        #: held objects whose pose at a configuration is pinned to an expression free of the
+        #: arm's joints (:meth:`pin`): name -> (configuration, pose)
+        self.pinned: dict[str, tuple[Any, Pose]] = {}
         self._init_state()
 
     # --- variables and constraints ------------------------------------------------------
@@ -322,6 +329,9 @@ class Compiler:
         if isinstance(st, Attached):
             Rp, pp = self.pose(st.parent)
             return Rp @ st.rel[:3, :3], Rp @ st.rel[:3, 3] + pp
+        pinned = self.pinned.get(name)
+        if pinned is not None and pinned[0] is self.robots[st.robot].q:
+            return pinned[1]
         R_t, p_t = self.tcp(st.robot)
         R_g, p_g = st.grasp.pose(st.params)
         R_o = R_t @ R_g.T
@@ -440,6 +450,25 @@ class Compiler:
         self.equal(f"{label} position", p - p_t)
         self.equal(f"{label} orientation", orientation_residual(R, R_t))
 
+    def pin(self, obj: str, pose: Pose, label: str) -> None:
+        """The held ``obj`` is at ``pose`` (an expression free of the arm's joints) in its
+        robot's current configuration. Adds the equality, and from here on, while the robot
+        stays in this configuration, ``pose`` stands for the object's pose and, through the
+        grasp, for the robot's grasp frame: the same values at a feasible point, but the
+        stability conditions of the tool's chain no longer depend on the arm, so the
+        stability bound (:mod:`lgpforce.relax`) can judge them."""
+        st = self.state[obj]
+        if not isinstance(st, Held):
+            raise CompileError(f"action {self.k} ({self.action}): {obj} is not held")
+        R_o, p_o = self.pose(obj)
+        R, p = pose
+        self.equal(f"{label} orientation", orientation_residual(R_o, R))
+        self.equal(f"{label} position", p_o - p)
+        rs = self.robots[st.robot]
+        R_g, p_g = st.grasp.pose(st.params)
+        self.pinned[obj] = (rs.q, pose)
+        rs.grasp_pose = (rs.q, (R @ R_g, R @ p_g + p))
+
     def turn(self, op: ForcefulOperation, robot: str, load: Load, ignore: set[str],
              label: str, tool: str | None = None) -> None:
         """A twist must be performable, not only started: a second configuration of
@@ -494,7 +523,9 @@ class Compiler:
         init = self._grasp_guess(robot, obj, fam, self.guess(R_o), self.guess(p_o).reshape(3))
         params = self.var(f"grasp_{obj}", len(fam.names), fam.lower, fam.upper, init)
         R_g, p_g = fam.pose(params)
-        self.reach(robot, (R_o @ R_g, R_o @ p_g + p_o), f"{robot} hand at {family} grasp on {obj}")
+        target = (R_o @ R_g, R_o @ p_g + p_o)
+        self.reach(robot, target, f"{robot} hand at {family} grasp on {obj}")
+        self.robots[robot].grasp_pose = (self.robots[robot].q, target)
         return fam, params
 
     def _grasp_guess(self, robot: str, obj: str, fam: GraspFamily, R_obj: np.ndarray,
@@ -928,8 +959,13 @@ class Compiler:
                     body: str) -> ChainJoint:
         """The limit surface of ``robot``'s two-pad grasp (frame = its grasp frame)."""
         grasp = next(r.grasp for r in self.problem.robots if r.name == robot)
+        rs = self.robots[robot]
+        # where the hand reached the grasp in this configuration, the grasp frame as the
+        # object's (equal to the arm's by the reach constraint, and free of the arm's joints)
+        frame = (rs.grasp_pose[1] if rs.grasp_pose is not None and rs.grasp_pose[0] is rs.q
+                 else self.tcp(robot))
         return self.circular_joint(op, f"{robot} grasp on {body}", mech.JointKind.GRASP,
-                                   self.tcp(robot), transmitted, grasp.mu, grasp.pad_radius,
+                                   frame, transmitted, grasp.mu, grasp.pad_radius,
                                    grasp.normal_force, body)
 
     def carry_chain(self, robot: str, obj: str) -> None:
@@ -1147,13 +1183,23 @@ def compile_skeleton(scene: Scene, skeleton: Skeleton,
 class Program:
     """The solvers built from one compiled skeleton: the exact program, its report function
     and the (lazily built) elastic twin. Building them costs as much as solving, so a
-    program is reused for every solve of the same skeleton (other seeds, repeated sweeps)."""
+    program is reused for every solve of the same skeleton (other seeds, repeated sweeps);
+    the exact solver itself is built on first use (a skeleton the stability bound rejects
+    never needs it)."""
 
     nlp: dict
     bounds: dict
-    solver: Any
+    options: SolveOptions
     report: Any
     lazy: _LazyElastic
+    closures: list | None = None  # the stability bound's sub-programs (lgpforce.relax)
+    _solver: Any = None
+
+    @property
+    def solver(self) -> Any:
+        if self._solver is None:
+            self._solver = _ipopt(self.nlp, self.options)
+        return self._solver
 
 
 class _AtLevel:
@@ -1178,7 +1224,7 @@ def build_program(c: Compiler, options: SolveOptions) -> Program:
     inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
     report = ca.Function("report", inputs, [ca.vertcat(*[g.value for g in c.groups])
                                             if c.groups else ca.SX(0, 1)])
-    return Program(nlp, bounds, _ipopt(nlp, options), report,
+    return Program(nlp, bounds, options, report,
                    _LazyElastic(c, nlp, bounds, options))
 
 

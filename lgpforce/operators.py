@@ -150,14 +150,21 @@ def _tool_guess(c: Compiler, robot: str, tool: str, tip_target: ca.SX,
 
 
 def _tool_on(c: Compiler, robot: str, tool: str, target: ca.SX, label: str) -> None:
-    """A new keyframe where the held tool stands upright with its tip on ``target``."""
+    """A new keyframe where the held tool stands upright (its heading a variable) with its
+    tip on ``target``."""
     t = c.scene.object(tool)
+    R_now = np.array(c.guess(c.pose(tool)[0]))
     c.move(robot)
-    R_t, p_t = c.pose(tool)
-    tip = R_t @ ca.DM(t.tip.point) + p_t
     _tool_guess(c, robot, tool, target)
-    _axis_down(c, R_t, f"{tool}", sign=1.0)
-    c.equal(label, tip - target)
+    heading = c.var(f"heading_{tool}", 1, -2 * np.pi, 2 * np.pi,
+                    float(np.arctan2(R_now[1, 0], R_now[0, 0])))
+    R = _rot_z_ca(heading)
+    c.pin(tool, (R, target - R @ ca.DM(t.tip.point)), label)
+
+
+def _rot_z_ca(angle: ca.SX) -> ca.SX:
+    cz, sz = ca.cos(angle), ca.sin(angle)
+    return ca.vertcat(ca.horzcat(cz, -sz, 0), ca.horzcat(sz, cz, 0), ca.horzcat(0, 0, 1))
 
 
 # --- kinematic operators --------------------------------------------------------------------
@@ -528,8 +535,7 @@ def slice_cut(c: Compiler, a: Action) -> None:
     k = c.scene.object(knife)
     v = c.scene.object(veg)
     c.move(robot)
-    R_k, p_k = c.pose(knife)
-    blade = R_k @ ca.DM(k.tip.point) + p_k
+    R_k = c.pose(knife)[0]
     R_v, p_v = c.pose(veg)
     half = (v.shape.size[0] / 2 if not isinstance(v.shape, Cylinder) else v.shape.radius) - 0.02
     s = c.var(f"cut_at_{veg}", 1, -half, half, 0.0)
@@ -542,13 +548,16 @@ def slice_cut(c: Compiler, a: Action) -> None:
     now = float(np.arctan2(R_now[1, 0], R_now[0, 0]))
     yaw = min(candidates, key=lambda y: abs(np.angle(np.exp(1j * (y - now)))))
     _tool_guess(c, robot, knife, cut, yaw=yaw)
-    _axis_down(c, R_k, f"{knife}", sign=1.0)
-    c.equal(f"{knife} blade on {veg}", blade - cut)
-    c.equal(f"{knife} blade across {veg}", ca.dot(R_k[:, 0], R_v[:, 0]))
+    # upright, blade across the vegetable: the knife's frame is the vegetable's turned by a
+    # quarter turn (the side the guess faces), so the task frame needs no arm kinematics
+    R_across = (ca.DM(R_v) if isinstance(R_v, np.ndarray) else R_v) @ ca.DM(
+        rot_z(yaw - veg_yaw))
+    c.pin(knife, (R_across, cut - R_across @ ca.DM(k.tip.point)),
+          f"{knife} blade across {veg}")
     fixings = []
     for name in ("press", "slice"):
         op, _frame, w = c.operation(name, veg)
-        op.task_frame = (R_k, cut)
+        op.task_frame = (R_across, cut)
         exerted = _exerted(c, op, op.task_frame, w)
         through_hand = exerted - c.gravity([knife])
         c.grasp_joint(op, robot, through_hand, knife)

@@ -32,6 +32,7 @@ from lgpforce.nlp import (
 from lgpforce.nlp import compile_skeleton as _compile
 from lgpforce.plan import certificate
 from lgpforce.problem import Problem
+from lgpforce.relax import stability_bound
 from lgpforce.robust import PlanEstimate, attach, certify, format_cost
 from lgpforce.scene import Scene
 from lgpforce.skeleton import Skeleton, SkeletonError, check_skeleton, load_skeleton
@@ -145,6 +146,21 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     return entry
 
 
+def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
+            ) -> SolveResult | None:
+    """The stability bound (:func:`lgpforce.relax.stability_bound`): an infeasible result
+    when a stability condition fails whatever the arms do, else None."""
+    start = time.perf_counter()
+    violations, x = stability_bound(c, program, margin if c.robust else None, options.seed)
+    if not violations:
+        return None
+    nlp = program.nlp
+    return SolveResult(success=False, compiler=c, x=x, violations=violations,
+                       seconds=time.perf_counter() - start, iterations=0, attempts=0,
+                       n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
+                       status="infeasible (stability bound)")
+
+
 def goal_reached(c: Compiler) -> list[str]:
     """The goal facts of the problem that the compiled skeleton does not achieve."""
     missing = []
@@ -193,8 +209,15 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                 "problem": {"name": problem.name, "file": problem.source},
                 "violations": [reason]}
         return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start)
-    with _phase(phases, "solve"):
-        result = solve_compiled(c, options, program, margin)
+    with _phase(phases, "bound"):
+        pruned = bounded(c, program, options, margin)
+    if pruned is not None:
+        result = pruned
+    else:
+        with _phase(phases, "build"):
+            _ = program.solver  # built on first use
+        with _phase(phases, "solve"):
+            result = solve_compiled(c, options, program, margin)
     with _phase(phases, "certificate"):
         plan = certificate(result)
     plan["timing"]["phases"] = phases

@@ -25,6 +25,7 @@ __all__ = [
     "example_robot_data_share",
     "finger_joint_names",
     "load_arm",
+    "load_arm_with_collision",
     "load_arm_with_geometry",
     "load_urdf_model",
     "robot_urdf",
@@ -134,6 +135,19 @@ def _full_models_with_geometry(path: str) -> tuple[pin.Model, pin.GeometryModel,
     return model, collision, visual
 
 
+@functools.lru_cache(maxsize=8)
+def _full_models_with_collision(path: str) -> tuple[pin.Model, pin.GeometryModel]:
+    dirs = _package_dirs(pathlib.Path(path))
+    try:
+        model, collision = pin.buildModelsFromUrdf(path, dirs,
+                                                   geometry_types=pin.GeometryType.COLLISION)
+    except (RuntimeError, ValueError) as exc:
+        raise RobotModelError(
+            f"cannot load URDF {path!r} with its collision meshes (package dirs {dirs}): {exc}"
+        ) from exc
+    return model, collision
+
+
 def load_urdf_model(model: str | os.PathLike[str] = "panda") -> pin.Model:
     """Return the full (unreduced) Pinocchio model of a robot, fingers included."""
     return _full_model(str(robot_urdf(model))).copy()
@@ -212,6 +226,30 @@ def load_arm(model: str | os.PathLike[str] = "panda", finger_opening: float = 0.
     full = _full_model(path)
     _lock_configuration(full, finger_opening)  # validate before touching the cache
     return _reduced_model(path, float(finger_opening)).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _reduced_models_with_collision(path: str, finger_opening: float
+                                   ) -> tuple[pin.Model, pin.GeometryModel]:
+    full, collision = _full_models_with_collision(path)
+    ids, q_ref = _lock_configuration(full, finger_opening)
+    if not ids:
+        return full.copy(), collision.copy()
+    reduced, geom = pin.buildReducedModel(full, collision, ids, q_ref)
+    return reduced, geom
+
+
+def load_arm_with_collision(model: str | os.PathLike[str] = "panda",
+                            finger_opening: float = 0.04
+                            ) -> tuple[pin.Model, pin.GeometryModel]:
+    """Like :func:`load_arm_with_geometry` without the visual meshes (their loading takes
+    ~50 times longer than the collision meshes'): the reduced model and its collision
+    geometry."""
+    path = str(robot_urdf(model))
+    full = _full_model(path)
+    _lock_configuration(full, finger_opening)
+    reduced, collision = _reduced_models_with_collision(path, float(finger_opening))
+    return reduced.copy(), collision.copy()
 
 
 def load_arm_with_geometry(

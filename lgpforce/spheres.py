@@ -62,10 +62,9 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 import pinocchio as pin
-from scipy.optimize import minimize
 from scipy.spatial import ConvexHull, QhullError
 
-from lgpforce.robots import load_arm_with_geometry, robot_urdf
+from lgpforce.robots import load_arm_with_collision, robot_urdf
 
 __all__ = [
     "LinkSpheres",
@@ -138,7 +137,7 @@ def _key(model: str | os.PathLike[str]) -> str:
 @functools.lru_cache(maxsize=8)
 def _link_points(model: str, finger_opening: float) -> tuple[tuple[str, np.ndarray, bool], ...]:
     """(frame name, points in that frame, moves) per link that has collision geometry."""
-    pmodel, gmodel, _visual = load_arm_with_geometry(model, finger_opening)
+    pmodel, gmodel = load_arm_with_collision(model, finger_opening)
     groups: dict[str, list[np.ndarray]] = {}
     moving: dict[str, bool] = {}
     for go in gmodel.geometryObjects:
@@ -279,6 +278,8 @@ def _min_ball(points: np.ndarray) -> tuple[np.ndarray, float]:
 
         def cons_jac(x: np.ndarray) -> np.ndarray:
             return np.column_stack([2.0 * (P - x[:3]), np.ones(len(P))])
+
+        from scipy.optimize import minimize  # on a fit only (0.4 s to import)
 
         res = minimize(lambda x: x[3], np.array([0.0, 0.0, 0.0, 1.0]),
                        jac=lambda x: np.array([0.0, 0.0, 0.0, 1.0]),

@@ -1,0 +1,169 @@
+"""The stability bound: a relaxation of a compiled skeleton that needs no robot geometry.
+
+A forceful operation often fails for a reason no arm configuration can change: a beam resting
+on the table by friction alone cannot take the nut's torque, a bottle on a slippery table
+turns with its cap. Such a stability constraint depends only on variables like the extra push,
+the lateral force or the corner-contact forces, never on a robot's joint angles. For every
+keyframe this module takes the stability rows that involve no robot configuration, the
+variables they depend on, and every other constraint row of the program that depends on
+those variables alone (the *closure*). Dropping every other row relaxes the program, so if
+the closure has no feasible point neither has the skeleton: it is rejected in milliseconds
+instead of after a full elastic Ipopt solve.
+
+The closure is solved as an elastic program (every row relaxed by a slack, the weighted sum
+minimised) from the skeleton's initial guess and from one perturbed start; only when both
+need slack, and a whole constraint group is violated at the optimum, is the skeleton pruned.
+The closures are built once per program and reused (other seeds, margin levels, sweeps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lgpforce.nlp import TOLERANCE, Compiler, Program, Violation, _AtLevel
+
+#: Total slack above which a closure counts as infeasible (its rows are normalised: ratios
+#: of limit surfaces, torques over limits, residuals over the load scale).
+INFEASIBLE_SLACK = 1e-4
+#: Variable blocks named like this are robot configurations: rows that depend on one are
+#: left to the full program.
+CONFIGURATION_PREFIX = "q_"
+
+
+@dataclass
+class Closure:
+    """The configuration-free stability rows of one keyframe with their closure."""
+
+    keyframe: int
+    columns: np.ndarray  # indices into the program's x
+    rows: np.ndarray  # indices into the program's g
+    groups: list[int]  # indices of the compiler's groups whose rows all lie in ``rows``
+    solver: Any
+
+
+def closures(c: Compiler, program: Program) -> list[Closure]:
+    """The closures of ``program`` (built on first use, then kept on the program)."""
+    if program.closures is not None:
+        return program.closures
+    out: list[Closure] = []
+    nlp = program.nlp
+    x, g = nlp["x"], nlp["g"]
+    if g.shape[0] == 0 or x.shape[0] == 0:
+        program.closures = out
+        return out
+    rowptr, cols = ca.jacobian_sparsity(g, x).get_crs()
+    support = [frozenset(cols[rowptr[r]:rowptr[r + 1]]) for r in range(g.shape[0])]
+    sizes = [b.shape[0] for b in c._x]
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    configuration = frozenset(
+        j for i, name in enumerate(c._xnames) if name.startswith(CONFIGURATION_PREFIX)
+        for j in range(starts[i], starts[i + 1]))
+    group_rows: list[range] = []
+    r0 = 0
+    for grp in c.groups:
+        group_rows.append(range(r0, r0 + grp.expr.shape[0]))
+        r0 += grp.expr.shape[0]
+    for k in sorted({grp.keyframe for grp in c.groups if grp.kind == "stability"}):
+        seeds = [r for gi, grp in enumerate(c.groups)
+                 if grp.kind == "stability" and grp.keyframe == k
+                 for r in group_rows[gi] if not support[r] & configuration]
+        columns = frozenset().union(*(support[r] for r in seeds)) if seeds else frozenset()
+        if not columns:
+            continue  # constant rows: the full program reports them
+        rows = np.array([r for r in range(len(support)) if support[r] and support[r] <= columns])
+        inside = set(rows.tolist())
+        groups = [gi for gi, rr in enumerate(group_rows)
+                  if len(rr) and all(r in inside for r in rr)]
+        out.append(Closure(k, np.array(sorted(columns)), rows, groups,
+                           _elastic_solver(nlp, x, g, np.array(sorted(columns)), rows,
+                                           program.bounds)))
+    program.closures = out
+    return out
+
+
+def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.ndarray,
+                    bounds: dict) -> Any:
+    """Ipopt over ``x[columns]`` and one slack per row: minimise the total slack."""
+    y = ca.vertcat(*[x[int(j)] for j in columns])
+    sub = ca.vertcat(*[g[int(r)] for r in rows])
+    s = ca.SX.sym("s", len(rows))
+    lbg, ubg = bounds["lbg"][rows], bounds["ubg"][rows]
+    parts, lo, hi = [], [], []
+    for i in range(len(rows)):
+        if np.isfinite(ubg[i]):
+            parts.append(sub[i] - s[i])
+            lo.append(-np.inf)
+            hi.append(ubg[i])
+        if np.isfinite(lbg[i]):
+            parts.append(sub[i] + s[i])
+            lo.append(lbg[i])
+            hi.append(np.inf)
+    problem = {"x": ca.vertcat(y, s), "f": ca.sum1(s), "g": ca.vertcat(*parts)}
+    if "p" in nlp:
+        problem["p"] = nlp["p"]
+    solver = ca.nlpsol("stability_bound", "ipopt", problem, {
+        "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
+                  "mu_strategy": "adaptive"},
+        "print_time": False, "error_on_fail": False})
+    solver.lo, solver.hi = np.array(lo), np.array(hi)
+    return solver
+
+
+def stability_bound(c: Compiler, program: Program, level: float | None = None,
+                    seed: int = 0) -> tuple[list[Violation], np.ndarray | None]:
+    """The violations that prove the skeleton infeasible without its robot geometry, and the
+    point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
+    closure is feasible."""
+    bounds = program.bounds
+    lbx, ubx = bounds["lbx"], bounds["ubx"]
+    x0 = np.clip(bounds["x0"], lbx, ubx)
+    rng = np.random.default_rng(seed)
+    report = _AtLevel(program.report, level)
+    for cl in closures(c, program):
+        x = x0.copy()
+        proven = True
+        for attempt in range(2):
+            y0 = x0[cl.columns]
+            lo, hi = lbx[cl.columns], ubx[cl.columns]
+            if attempt:
+                span = np.where(np.isfinite(hi - lo), hi - lo, 2.0)
+                y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0),
+                             lo, hi)
+            n = len(cl.rows)
+            sol = _AtLevel(cl.solver, level)(
+                x0=np.concatenate([y0, np.full(n, 1.0)]),
+                lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),
+                lbg=cl.solver.lo, ubg=cl.solver.hi)
+            z = np.array(sol["x"]).reshape(-1)
+            x = x0.copy()
+            x[cl.columns] = np.clip(z[: len(cl.columns)], lo, hi)
+            if float(np.sum(z[len(cl.columns):])) <= INFEASIBLE_SLACK:
+                proven = False
+                break
+        if not proven:
+            continue
+        values = np.array(report(x)).reshape(-1)
+        out = []
+        for gi in cl.groups:
+            grp = c.groups[gi]
+            tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
+            v = float(values[gi])
+            if not np.isfinite(v) or v > grp.limit + tol:
+                out.append(Violation(f"{grp.label} (stability bound: whatever the arms do)",
+                                     grp.keyframe,
+                                     grp.action, v, grp.limit, grp.kind))
+        if out:
+            out.sort(key=lambda vi: -(vi.value - vi.limit))
+            # the other side of the conflict: stability groups of the closure at their limits
+            for gi in cl.groups:
+                grp, v = c.groups[gi], float(values[gi])
+                if (grp.kind == "stability" and grp.limit > 0
+                        and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
+                    out.append(Violation(grp.label, grp.keyframe, grp.action, v, grp.limit,
+                                         "binding"))
+            return out, x
+    return [], None

@@ -1,0 +1,123 @@
+"""The stability bound (lgpforce.relax): it rejects exactly what the physics forbids whatever
+the arms do, checked against an independent cvxpy/clarabel model, and never a shipped
+strategy that solves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from lgpforce import load_problem, solve_skeleton
+from lgpforce.bench import SKELETON_CASES
+from lgpforce.nlp import SolveOptions, build_program, solve_compiled
+from lgpforce.operators import MAX_LATERAL_FORCE
+from lgpforce.planner import compile_skeleton
+from lgpforce.relax import stability_bound
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def beam_torque_capacity(problem) -> float:
+    """The largest twist (N*m about the nut's vertical axis) the bare beam resting on the
+    table resists: cvxpy + clarabel, corner forces in the 4-sided friction pyramid of the
+    patch model, any lateral bolt force within the operator's bound, the beam assembly's
+    weight at its centre."""
+    beam = problem.object("beam")
+    T = beam.pose.matrix()
+    hx, hy = beam.shape.size[0] / 2, beam.shape.size[1] / 2
+    corners = [T[:3, :3] @ np.array([sx * hx, sy * hy, 0.0]) + T[:3, 3]
+               for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+    nut_point = T[:3, 3] + np.array([0.0, 0.0, 0.04 + 0.03])  # bolt on the beam, nut on it
+    mass = sum(problem.object(n).mass for n in ("beam", "bolt", "nut"))
+    mu = next(s.mu for s in problem.surfaces if s.name == beam.on)
+    n = np.array([0.0, 0.0, 1.0])
+    t1, t2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])  # the model's tangents
+    lam = cp.Variable((4, 4), nonneg=True)
+    lateral = cp.Variable(2)
+    tau = cp.Variable()
+    dirs = [n + mu * t1, n - mu * t1, n + mu * t2, n - mu * t2]
+    force = sum(lam[i, j] * dirs[j] for i in range(4) for j in range(4))
+    moment = sum(lam[i, j] * np.cross(corners[i], dirs[j]) for i in range(4) for j in range(4))
+    f_lat = cp.hstack([lateral[0], lateral[1], 0.0])
+    weight = np.array([0.0, 0.0, -9.81 * mass])
+    centre = T[:3, 3]
+    # moments about the origin: lateral force at the nut, the twist, the weight
+    m_ext = (cp.hstack([-nut_point[2] * lateral[1], nut_point[2] * lateral[0],
+                        nut_point[0] * lateral[1] - nut_point[1] * lateral[0]])
+             + cp.hstack([0.0, 0.0, tau]) + np.cross(centre, weight))
+    prob = cp.Problem(cp.Maximize(tau), [force + f_lat + weight == 0, moment + m_ext == 0,
+                                         cp.abs(lateral) <= MAX_LATERAL_FORCE])
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL
+    return float(tau.value)
+
+
+def with_twist(problem, torque: float):
+    op = problem.task.operations["twist"]
+    wrench = list(op.wrench[:5]) + [torque]
+    task = problem.task.model_copy(update={"operations": {
+        "twist": op.model_copy(update={"wrench": wrench})}})
+    return problem.model_copy(update={"task": task})
+
+
+def bound_of(problem, skeleton: str):
+    c = compile_skeleton(problem, skeleton)
+    return stability_bound(c, build_program(c, SolveOptions()))[0]
+
+
+@pytest.mark.parametrize("problem_file", ["nut_fingers.yaml", "nut_second_arm.yaml",
+                                          "nut_three_weights.yaml"])
+def test_bare_beam_bound_agrees_with_its_torque_capacity(problem_file: str) -> None:
+    problem = load_problem(ROOT / "problems" / problem_file)
+    twist = abs(problem.task.operations["twist"].wrench[5])
+    capacity = beam_torque_capacity(problem)
+    violations = bound_of(problem, "hand_twist left nut bolt top")
+    if twist < 0.98 * capacity:
+        assert violations == []
+    else:
+        assert twist > 1.02 * capacity
+        assert violations and violations[0].label.startswith("beam-table patch equilibrium")
+        assert violations[0].keyframe == 1
+
+
+@pytest.mark.parametrize("factor", [0.9, 1.1])
+def test_the_bound_switches_at_the_independent_capacity(factor: float) -> None:
+    problem = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    capacity = beam_torque_capacity(problem)
+    violations = bound_of(with_twist(problem, factor * capacity), "hand_twist left nut bolt top")
+    assert (violations != []) == (factor > 1)
+
+
+def test_a_pruned_skeleton_never_runs_the_whole_program() -> None:
+    problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
+    result = solve_skeleton(problem, str(ROOT / "skeletons" / "bottle_table.txt"))
+    assert not result.solved
+    assert "stability bound" in result.reasons[0]
+    assert result.solve.iterations == 0 and result.solve.status.endswith("(stability bound)")
+    assert "solve" not in result.plan["timing"]["phases"]
+    # the same verdict from the whole program (warm start, elastic phase), keyframe and cause
+    c = compile_skeleton(problem, str(ROOT / "skeletons" / "bottle_table.txt"))
+    full = solve_compiled(c, SolveOptions())
+    assert not full.success
+    assert {v.keyframe for v in full.violations if v.kind != "binding"} == {1}
+    assert any(v.label == "left grasp on cap limit surface" for v in full.violations)
+
+
+@pytest.mark.parametrize("case", [c for c in SKELETON_CASES if c[2]],
+                         ids=lambda c: f"{c[0].removesuffix('.yaml')}:{c[1]}")
+def test_no_shipped_strategy_that_solves_is_pruned(case) -> None:
+    problem_file, skeleton_file, _ = case
+    problem = load_problem(ROOT / "problems" / problem_file)
+    assert bound_of(problem, str(ROOT / "skeletons" / skeleton_file)) == []
+
+
+def test_the_hard_cut_fails_in_the_knife_grasp_whatever_the_arm_does() -> None:
+    problem = load_problem(ROOT / "problems" / "cutting_knife_top_hard.yaml")
+    violations = bound_of(problem, str(ROOT / "skeletons" / "cutting_top.txt"))
+    assert violations and violations[0].label.startswith("left grasp on knife limit surface")
+    # the soft cut with the same skeleton passes the bound
+    soft = load_problem(ROOT / "problems" / "cutting_knife_top_soft.yaml")
+    assert bound_of(soft, str(ROOT / "skeletons" / "cutting_top.txt")) == []
