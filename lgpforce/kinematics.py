@@ -265,6 +265,33 @@ class ArmKinematics:
         """Joint effort limits (N·m or N) from the URDF."""
         return np.array(self._model.effortLimit, dtype=float)
 
+    def last_joint_about(self, frame: str) -> float | None:
+        """If the last joint is a revolute joint turning about ``frame``'s z axis through its
+        origin (rigidly, as the Panda's joint 7 turns the hand about its approach axis): a
+        bound on that joint's gravity torque from the bodies it carries (N*m); else None.
+
+        Then the last joint's torque under a wrench at ``frame`` is its moment about the z
+        axis, whatever the configuration (:meth:`Compiler.robot_joints`)."""
+        model = self._model
+        fid = _frame_id(model, frame)
+        last = model.njoints - 1
+        if last < 1 or model.frames[fid].parentJoint != last or model.joints[last].nv != 1:
+            return None
+        data = model.createData()
+        q = pin.neutral(model)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        v, w = J[:3, -1], J[3:, -1]
+        z = data.oMf[fid].rotation[:, 2]
+        if not (abs(np.linalg.norm(w) - 1.0) < 1e-9 and np.linalg.norm(v) < 1e-9
+                and abs(abs(float(w @ z)) - 1.0) < 1e-9):
+            return None
+        inertia = model.inertias[last]
+        com = data.oMi[last].act(inertia.lever) - data.oMi[last].translation
+        off_axis = float(np.linalg.norm(com - (com @ w) * w))
+        return float(inertia.mass) * float(np.linalg.norm(self._gravity)) * off_axis
+
     # ------------------------------------------------------------------ construction
     def _build_joint_placements(self) -> None:
         """World rotation/position of every joint frame as SX expressions of ``self._q``."""

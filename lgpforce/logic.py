@@ -21,12 +21,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 from pddl import parse_domain
 from pddl.logic.base import And, ExistsCondition, ForallCondition, Imply, Not, Or
 from pddl.logic.predicates import DerivedPredicate, EqualTo, Predicate
 
 from lgpforce import operators as ops
+from lgpforce.cache import cache_file, write_atomically
 from lgpforce.problem import Problem
 from lgpforce.skeleton import Action, Skeleton
 
@@ -70,6 +72,28 @@ class SymbolicDomain:
         return out
 
 
+def _parse(path: Path) -> Any:
+    """``pddl.parse_domain``, through the on-disk cache (building the parser takes ~0.5 s of
+    every fresh process; a parsed domain loads in a millisecond), keyed by the file's text
+    and the parser's version."""
+    import pickle
+
+    import pddl
+
+    text = path.read_bytes()
+    entry = cache_file("pddl", repr((str(path.resolve()), text,
+                                     getattr(pddl, "__version__", ""))), ".pickle")
+    if entry is not None and entry.exists():
+        try:
+            return pickle.loads(entry.read_bytes())  # noqa: S301 - our own cache entry
+        except Exception:  # noqa: BLE001 - unreadable entry: parse again and overwrite
+            pass
+    parsed = parse_domain(str(path))
+    if entry is not None:
+        write_atomically(entry, pickle.dumps(parsed))
+    return parsed
+
+
 @lru_cache(maxsize=8)
 def load_domain(domain: str, directory: Path = DOMAIN_DIR) -> SymbolicDomain:
     """Parse and merge ``core.pddl`` with ``<domain>.pddl``; check it against the builders."""
@@ -82,7 +106,7 @@ def load_domain(domain: str, directory: Path = DOMAIN_DIR) -> SymbolicDomain:
         if not path.is_file():
             raise DomainError(f"symbolic domain file {path} not found")
         try:
-            parsed = parse_domain(str(path))
+            parsed = _parse(path)
         except Exception as exc:  # the parser raises several kinds; name the file
             raise DomainError(f"{path}: cannot parse the PDDL domain ({exc})") from None
         for t, parent in parsed.types.items():

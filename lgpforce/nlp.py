@@ -947,6 +947,7 @@ class Compiler:
                                                                          *[-1.0] * 7),
                      ca.vertcat(*[1.0] * 7, *[np.inf] * 7), "stability",
                      ca.mmax(ca.fabs(tau_t) / lim), 1.0)
+        self._wrist_row(robot, exerted, label)
         self.loaded_robots.add(robot)
         joint = ChainJoint(f"{robot} joints", mech.JointKind.ROBOT_JOINTS.value, (R_t, p_t),
                            exerted, {"tau_limit": info.torque_limit.tolist(), "robot": robot},
@@ -954,6 +955,26 @@ class Compiler:
         if op is not None:
             op.joints.append(joint)
         return joint
+
+    def _wrist_row(self, robot: str, exerted: Load, label: str) -> None:
+        """Where the grasp frame is pinned to an arm-free pose and the arm's last joint turns
+        about its approach axis (the Panda's joint 7), that joint's torque is the moment
+        about the axis whatever the other joints do: the same limit (widened by the most
+        the hand's weight can add) written without the arm's kinematics. Implied by the
+        torque rows, so it changes no solution; it lets the stability bound see that a hand
+        twist is beyond the wrist."""
+        info = self.scene.robots[robot]
+        rs = self.robots[robot]
+        carried = info.kin.last_joint_about(GRASP_FRAME)
+        if carried is None or rs.grasp_pose is None or rs.grasp_pose[0] is not rs.q:
+            return
+        R_g, p_g = rs.grasp_pose[1]
+        moment = mech.inverse_transform_wrench_ca(ca.DM.eye(3), p_g, exerted.expr())[3:]
+        limit = float(info.torque_limit[-1])
+        about_axis = ca.dot(R_g[:, 2], moment) / limit
+        bound = 1.0 + carried / limit
+        self.add(f"{label} wrist torque about the grasp axis", about_axis, -bound, bound,
+                 "stability", ca.fabs(about_axis), bound)
 
     def grasp_joint(self, op: ForcefulOperation | None, robot: str, transmitted: Load,
                     body: str) -> ChainJoint:

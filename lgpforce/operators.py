@@ -188,6 +188,9 @@ def pick(c: Compiler, a: Action) -> None:
     c.hand_clear_of(robot, set(c.assembly(obj)), f"{robot} picking {obj}")
     c.state[obj] = Held(robot, fam, params, on=st.support)
     c.robots[robot].holding = obj
+    # until the hand moves the object stays where it rests (the reach constraint says so):
+    # its pose, and everything attached to it, free of the arm's joints
+    c.pinned[obj] = (c.robots[robot].q, st.pose)
 
 
 def _support_frame(c: Compiler, obj: str, support: str) -> tuple:

@@ -62,9 +62,13 @@ Certification (independent of the optimiser)
 
 from __future__ import annotations
 
+import copy
 import functools
+import hashlib
+import json
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -1554,8 +1558,32 @@ def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
                           time.perf_counter() - start)
     if problem is None:
         problem = load_problem(plan["problem"]["file"])
-    result = _PathPlanner(plan, problem, options).run()
+    key = _plan_key(plan, problem, options)
+    if key in _PLANNED:
+        _PLANNED.move_to_end(key)
+        result = copy.deepcopy(_PLANNED[key])
+        result.trajectory["reused"] = True
+    else:
+        result = _PathPlanner(plan, problem, options).run()
+        _PLANNED[key] = copy.deepcopy(result)
+        while len(_PLANNED) > PLANNED_CACHE:
+            _PLANNED.popitem(last=False)
     result.seconds = time.perf_counter() - start
     result.trajectory["seconds"] = result.seconds
     result.timing["total"] = result.seconds
     return result
+
+
+#: Path results by everything the path level reads (the same plan again, e.g. from another
+#: seed of a sweep whose NLP converged to the same keyframes, is not planned twice).
+_PLANNED: OrderedDict[str, PathResult] = OrderedDict()
+PLANNED_CACHE = 32
+
+
+def _plan_key(plan: dict[str, Any], problem: Problem, options: PathOptions) -> str:
+    """A digest of the plan's robots, skeleton, keyframes and forceful operations, the
+    problem and the options: the whole input of :class:`_PathPlanner`."""
+    text = json.dumps([plan.get("robots"), plan.get("skeleton"), plan.get("keyframes"),
+                       plan.get("forceful_operations"), problem.model_dump_json(),
+                       repr(options)], sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()

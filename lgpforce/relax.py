@@ -71,16 +71,19 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
         seeds = [r for gi, grp in enumerate(c.groups)
                  if grp.kind == "stability" and grp.keyframe == k
                  for r in group_rows[gi] if not support[r] & configuration]
-        columns = frozenset().union(*(support[r] for r in seeds)) if seeds else frozenset()
-        if not columns:
-            continue  # constant rows: the full program reports them
-        rows = np.array([r for r in range(len(support)) if support[r] and support[r] <= columns])
+        if not seeds:
+            continue
+        columns = frozenset().union(*(support[r] for r in seeds))
+        # the seeds (constant ones too: a wrist torque fixed by the task) and every row that
+        # depends on their variables alone
+        rows = np.array(sorted(set(seeds) | {r for r in range(len(support))
+                                             if support[r] and support[r] <= columns}))
         inside = set(rows.tolist())
         groups = [gi for gi, rr in enumerate(group_rows)
                   if len(rr) and all(r in inside for r in rr)]
-        out.append(Closure(k, np.array(sorted(columns)), rows, groups,
-                           _elastic_solver(nlp, x, g, np.array(sorted(columns)), rows,
-                                           program.bounds)))
+        cols = np.array(sorted(columns), dtype=int)
+        out.append(Closure(k, cols, rows, groups,
+                           _elastic_solver(nlp, x, g, cols, rows, program.bounds)))
     program.closures = out
     return out
 
@@ -88,7 +91,7 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
 def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.ndarray,
                     bounds: dict) -> Any:
     """Ipopt over ``x[columns]`` and one slack per row: minimise the total slack."""
-    y = ca.vertcat(*[x[int(j)] for j in columns])
+    y = ca.vertcat(*[x[int(j)] for j in columns]) if len(columns) else ca.SX(0, 1)
     sub = ca.vertcat(*[g[int(r)] for r in rows])
     s = ca.SX.sym("s", len(rows))
     lbg, ubg = bounds["lbg"][rows], bounds["ubg"][rows]

@@ -51,7 +51,6 @@ returns a fresh list.
 from __future__ import annotations
 
 import functools
-import hashlib
 import itertools
 import math
 import os
@@ -62,8 +61,8 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 import pinocchio as pin
-from scipy.spatial import ConvexHull, QhullError
 
+from lgpforce.cache import cache_file
 from lgpforce.robots import load_arm_with_collision, robot_urdf
 
 __all__ = [
@@ -181,6 +180,8 @@ class _Polytope:
     @classmethod
     def hull(cls, points: np.ndarray) -> _Polytope:
         """The convex hull of ``points``; flat, collinear and single-point sets included."""
+        from scipy.spatial import ConvexHull, QhullError  # on a fit only (0.7 s to import)
+
         points = np.asarray(points, dtype=float)
         try:
             hull = ConvexHull(points)
@@ -197,6 +198,8 @@ class _Polytope:
 
     @classmethod
     def _degenerate_hull(cls, points: np.ndarray) -> _Polytope:
+        from scipy.spatial import ConvexHull, QhullError
+
         centre = points.mean(axis=0)
         _, sv, vt = np.linalg.svd(points - centre)
         rank = int(np.sum(sv > 1e-9 * max(float(sv[0]), 1e-300))) if len(sv) else 0
@@ -258,6 +261,8 @@ class _Polytope:
 
 
 def _hull_volume(points: np.ndarray) -> float:
+    from scipy.spatial import ConvexHull, QhullError
+
     try:
         return float(ConvexHull(points).volume)
     except (QhullError, ValueError):
@@ -450,10 +455,6 @@ def _cache_file(model: str, finger_opening: float, per_link: int, margin: float,
                 links: tuple[str, ...] | None) -> pathlib.Path | None:
     """Where a fit is kept between runs (``$LGPFORCE_CACHE`` or ``~/.cache/lgpforce``),
     named by the URDF (path, size, mtime) and the fit's arguments; None to not cache."""
-    root = os.environ.get("LGPFORCE_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
-                                                         "lgpforce"))
-    if root.lower() in ("", "0", "off", "none"):
-        return None
     try:
         urdf = robot_urdf(model)
         st = urdf.stat()
@@ -461,8 +462,7 @@ def _cache_file(model: str, finger_opening: float, per_link: int, margin: float,
         return None
     text = repr((FIT_VERSION, str(urdf.resolve()), st.st_size, st.st_mtime_ns,
                  float(finger_opening), per_link, float(margin), links))
-    digest = hashlib.sha256(text.encode()).hexdigest()[:24]
-    return pathlib.Path(root) / f"spheres-{digest}.npz"
+    return cache_file("spheres", text, ".npz")
 
 
 @functools.lru_cache(maxsize=32)

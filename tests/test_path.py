@@ -403,3 +403,17 @@ def test_an_endpoint_in_collision_is_reported_with_the_colliding_pair() -> None:
 def test_an_unsolved_plan_has_no_paths() -> None:
     result = plan_paths({"status": "infeasible", "keyframes": []}, None)
     assert not result.ok and "not 'solved'" in result.reasons[0]
+
+
+def test_the_same_plan_is_planned_once_and_a_changed_one_again() -> None:
+    problem = _scene_with_block([0.6, 0.0, 0.0], [0.08, 0.08, 0.25])
+    plan = _two_keyframe_plan(problem, _sweep(-0.55), _sweep(0.55))
+    first = plan_paths(plan, problem, dense=DENSE)
+    again = plan_paths(json.loads(json.dumps(plan)), problem, dense=DENSE)
+    assert "reused" not in first.trajectory and again.trajectory["reused"] is True
+    assert again.ok == first.ok and again.trajectory["robots"] == first.trajectory["robots"]
+    moved = json.loads(json.dumps(plan))
+    moved["keyframes"][1]["q"]["left"] = _sweep(0.5).tolist()
+    third = plan_paths(moved, problem, dense=DENSE)
+    assert "reused" not in third.trajectory
+    assert np.allclose(third.trajectory["robots"]["left"][-1], _sweep(0.5), atol=1e-9)

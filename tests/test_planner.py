@@ -114,7 +114,9 @@ def test_twisting_beyond_the_wrist_torque_limit_is_infeasible() -> None:
     _problem, result = solve("nut_weight_spanner.yaml",
                              "pick left weight; place left weight beam; hand_twist left nut bolt")
     assert not result.solved
-    assert any("left twisting nut: joint torques" in r for r in result.reasons), result.reasons
+    # found by the stability bound: the moment about the grasp axis is joint 7's torque
+    assert "left twisting nut: wrist torque about the grasp axis" in result.reasons[0]
+    assert "value 1.04 > 1" in result.reasons[0]  # 12.5 / 12
 
 
 @pytest.mark.parametrize(("skeleton", "message"), [

@@ -121,3 +121,22 @@ def test_the_hard_cut_fails_in_the_knife_grasp_whatever_the_arm_does() -> None:
     # the soft cut with the same skeleton passes the bound
     soft = load_problem(ROOT / "problems" / "cutting_knife_top_soft.yaml")
     assert bound_of(soft, str(ROOT / "skeletons" / "cutting_top.txt")) == []
+
+
+def test_the_wrist_row_is_joint_7_torque_at_a_solved_twist() -> None:
+    """At the finger twist of the loose nut the arm-free wrist row equals the last entry of
+    the torque rows (J^T w + g, checked against Pinocchio in test_kinematics) up to the
+    hand's weight, the most it is widened by."""
+    problem = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    result = solve_skeleton(problem, "hand_twist left nut bolt top", paths=False)
+    assert result.solved
+    c = result.solve.compiler
+    wrist = next(g for g in c.groups if g.label.endswith("wrist torque about the grasp axis"))
+    joints = next(j for op in c.operations for j in op.joints if j.name == "left joints")
+    tau = np.asarray(result.solve.evaluate(joints.extra["tau"])).reshape(-1)
+    limit = float(c.scene.robots["left"].kin.torque_limit[-1])
+    carried = c.scene.robots["left"].kin.last_joint_about("panda_hand_tcp")
+    about_axis = float(result.solve.evaluate(wrist.expr)) * limit
+    assert abs(abs(about_axis) - 3.0) < 1e-6  # the whole twist goes through the wrist
+    assert abs(abs(tau[6]) - abs(about_axis)) <= carried + 1e-6
+    assert 0.0 < carried < 0.1  # the Panda hand's centre of mass sits close to the axis
