@@ -234,6 +234,7 @@ class Compiler:
         #: held objects whose pose at a configuration is pinned to an expression free of the
         #: arm's joints (:meth:`pin`): name -> (configuration, pose)
         self.pinned: dict[str, tuple[Any, Pose]] = {}
+        self._home_grasp: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._init_state()
 
     # --- variables and constraints ------------------------------------------------------
@@ -289,9 +290,11 @@ class Compiler:
         base = info.base[:3, 3]
         radial = np.asarray(at, float).reshape(3)[:2] - base[:2]
         az = float(np.arctan2(radial[1], radial[0]))
-        R_home = np.array(info.kin.frame_pose(ca.DM(info.home), GRASP_FRAME)[0])
-        az_home = float(np.arctan2(*(np.array(info.kin.frame_pose(ca.DM(info.home),
-                                     GRASP_FRAME)[1]).reshape(3)[:2] - base[:2])[::-1]))
+        if robot not in self._home_grasp:
+            R, p = info.kin.frame_pose(ca.DM(info.home), GRASP_FRAME)
+            self._home_grasp[robot] = (np.array(R), np.array(p).reshape(3))
+        R_home, p_home = self._home_grasp[robot]
+        az_home = float(np.arctan2(*(p_home[:2] - base[:2])[::-1]))
         R_ref = rot_z(az - az_home) @ R_home
         out = np.array([np.cos(az), np.sin(az), 0.0])
         return rotation_angle(R_target, R_ref) + 0.5 * (1.0 - float(R_target[:, 2] @ out))
@@ -1506,12 +1509,13 @@ class _Elastic:
 
 def _excess(expr: Any, lb: np.ndarray, ub: np.ndarray) -> Any:
     """How far the rows of ``lb <= expr <= ub`` exceed their bounds (max over rows)."""
+    lb, ub = np.asarray(lb, float).reshape(-1), np.asarray(ub, float).reshape(-1)
+    above, below = np.flatnonzero(np.isfinite(ub)), np.flatnonzero(np.isfinite(lb))
     parts = []
-    for j in range(expr.shape[0]):
-        if np.isfinite(ub[j]):
-            parts.append(expr[j] - ub[j])
-        if np.isfinite(lb[j]):
-            parts.append(lb[j] - expr[j])
+    if len(above):
+        parts.append(expr[above.tolist()] - ca.DM(ub[above]))
+    if len(below):
+        parts.append(ca.DM(lb[below]) - expr[below.tolist()])
     return ca.mmax(ca.vertcat(*parts)) if parts else ca.SX(0)
 
 

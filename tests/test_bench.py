@@ -1,0 +1,31 @@
+"""`lgpforce bench search --against DIR`: another checkout side by side, fresh processes."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from lgpforce.bench import against_table, bench_against
+from lgpforce.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_against_runs_both_checkouts_in_fresh_processes(tmp_path: Path) -> None:
+    (tmp_path / "problems").mkdir()
+    (tmp_path / "skeletons").mkdir()
+    shutil.copy(ROOT / "problems" / "nut_fingers.yaml", tmp_path / "problems")
+    rows = bench_against(tmp_path, ROOT, repeat=1, progress=False)
+    assert [r.problem for r in rows] == ["nut_fingers"]
+    row = rows[0]
+    # the same code on both sides finds the same plan; a fresh process costs more than
+    # its search (imports, model loading)
+    assert row.same_plan and row.skeleton == "hand_twist left nut bolt top"
+    assert 0 < row.search_now < row.process_now and 0 < row.search_then < row.process_then
+    table = against_table(rows, 1, 7, ROOT)
+    assert "| nut_fingers | `hand_twist left nut bolt top` | yes |" in table
+
+
+def test_against_rejects_a_directory_without_lgpforce(tmp_path: Path, capsys) -> None:
+    assert main(["bench", "search", "--against", str(tmp_path), "--root", str(ROOT)]) == 2
+    assert "expected a checkout of lgpforce" in capsys.readouterr().err
