@@ -407,35 +407,39 @@ def margin_for(threshold: float, forceful_operations: int) -> float:
 
 
 class MarginLadder:
-    """The margin levels tried for one skeleton under a cost threshold: first
-    :func:`margin_for`, then bisection on ``[0, 1]`` — lower after an infeasible program
-    (the tightened constraints ask too much), higher after a plan whose certified cost is
-    still above the threshold — and finally the nominal program (level 0) if it was not
-    tried: the margins are a heuristic and the Monte Carlo cost, not the level, decides.
-    At most ``tries`` levels."""
+    """The margin levels tried for one skeleton under a cost threshold. First the nominal
+    program (level 0): a plan that already certifies within the threshold needs nothing
+    tighter, and if the nominal program is infeasible so is every tightened one (they only
+    add constraints). Then :func:`margin_for`, then bisection on ``[0, 1]`` — lower after an
+    infeasible program (the tightened constraints ask too much), higher after a plan whose
+    certified cost is still above the threshold. The margins are a heuristic; the Monte Carlo
+    cost, not the level, decides. At most ``tries`` levels."""
 
     def __init__(self, threshold: float, forceful_operations: int, tries: int = 4):
-        self.level = margin_for(threshold, forceful_operations)
+        self.target = margin_for(threshold, forceful_operations)
+        self.level = 0.0
         self.lo, self.hi = 0.0, 1.0
         self.left = tries - 1
-        self.tried = [self.level]
+        self.tried = [0.0]
 
     def after(self, too_costly: bool) -> float | None:
         """The next level after the current one ended infeasible (``too_costly=False``) or
-        above the threshold (``True``); None when the tries are used up."""
+        above the threshold (``True``); None when nothing is left to try."""
         if self.left <= 0:
             return None
-        self.left -= 1
-        if too_costly:
+        if self.tried == [0.0]:  # after the nominal program
+            if not too_costly or self.target <= 0.0:
+                return None
+            nxt = self.target
+        elif too_costly:
             self.lo = self.level
             nxt = 1.0 if self.hi >= 1.0 and self.level >= 0.5 else 0.5 * (self.level + self.hi)
         else:
             self.hi = self.level
             nxt = 0.5 * (self.lo + self.level)
-        if min(abs(nxt - t) for t in self.tried) < 0.05 or self.left == 0:
-            nxt = 0.0  # the bisection has converged (or the last try): the nominal program
-            if 0.0 in self.tried:
-                return None
+        if min(abs(nxt - t) for t in self.tried) < 0.05:
+            return None  # the bisection has converged
+        self.left -= 1
         self.level = nxt
         self.tried.append(nxt)
         return nxt

@@ -134,13 +134,16 @@ def test_margin_level_from_threshold():
     assert margin_for(0.5, 1) == pytest.approx(2 * math.exp(-0.5) - 1)
     assert margin_for(0.5, 2) > margin_for(0.5, 1)  # the budget is split between operations
     ladder = MarginLadder(0.3, 1)
-    first = ladder.level
+    assert ladder.level == 0.0  # the nominal program first
+    first = ladder.after(too_costly=True)  # its plan too costly: the threshold's level
+    assert first == margin_for(0.3, 1)
     lower = ladder.after(too_costly=False)  # infeasible: ask less
-    assert lower < first
+    assert 0.0 < lower < first
     higher = ladder.after(too_costly=True)  # too costly: ask more, below the failed level
     assert lower < higher < first
-    assert ladder.after(True) == 0.0  # the last try is the nominal program
     assert ladder.after(True) is None  # four tries
+    # a nominal program that is infeasible ends the ladder: tightening only adds constraints
+    assert MarginLadder(0.3, 1).after(too_costly=False) is None
 
 
 @pytest.fixture(scope="module")
