@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
@@ -297,8 +297,19 @@ class _Evaluator:
 
     def _solve(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """One NLP solve (the parallel search replays recorded ones through this hook)."""
-        return solve_skeleton(self.problem, sk, self.options, require_goal=require_goal,
-                              margin=margin)
+        return solve_skeleton(self.problem, sk, level_options(self.options, margin),
+                              require_goal=require_goal, margin=margin)
+
+
+#: Starts of a solve at a tightened margin level: an infeasible level only sends the margin
+#: ladder lower (the nominal program has been tried first), so one elastic attempt decides it
+#: instead of a second, randomly restarted one.
+LEVEL_SEEDS = 1
+
+
+def level_options(options: SolveOptions, margin: float) -> SolveOptions:
+    """The solve options at margin level ``margin`` (fewer restarts above the nominal)."""
+    return replace(options, seeds=min(options.seeds, LEVEL_SEEDS)) if margin > 0 else options
 
 
 def _only_at(result: PlanResult, keyframe: int) -> bool:
@@ -324,7 +335,7 @@ def solve_within(problem: Problem, skeleton: Skeleton | str, options: SolveOptio
     margin: float | None = ladder.level
     best: PlanResult | None = None
     while margin is not None:
-        result = solve_skeleton(problem, sk, options, margin=margin)
+        result = solve_skeleton(problem, sk, level_options(options, margin), margin=margin)
         if result.solved and plan_cost(result.plan) <= threshold:
             return result
         if best is None or (result.solved and (not best.solved or plan_cost(result.plan)
