@@ -309,3 +309,105 @@ def against_table(rows: list[CompareRow], repeat: int, max_length: int, against:
               f"{med['process_now']:.1f} s now. Searches under 1 s now: {under} of "
               f"{len(rows)}; slowest now {max(r.search_now for r in rows):.1f} s."]
     return "\n".join(lines)
+
+
+#: Skeletons the previous release rejected only after the whole NLP: (problem, skeleton file
+#: under skeletons/ or skeleton text).
+BOUND_CASES: list[tuple[str, str]] = [
+    ("bottle_fixturing_two_arms", "bottle_table.txt"),
+    ("bottle_pushtwist_mat", "bottle_fingertips.txt"),
+    ("nut_second_arm", "hand_twist left nut bolt top"),
+    ("nut_second_arm", "pick left spanner top; tool_twist left spanner nut bolt"),
+    ("nut_second_arm", "pick right beam top; hand_twist left nut bolt top"),
+    ("nut_three_weights", "pick left weight_heavy side; place left weight_heavy beam; "
+                          "hand_twist left nut bolt top"),
+    ("cutting_vise_block", "pick left knife side; slice_cut left knife cucumber"),
+    ("cutting_knife_top_hard", "cutting_top.txt"),
+]
+
+#: The timing loop of :func:`bench_bound`, run in a fresh process against either checkout: only
+#: the public API that both releases have (load_problem, solve_skeleton, the program cache).
+_BOUND_LOOP = """
+import json, statistics, sys, time
+from pathlib import Path
+from lgpforce import load_problem, solve_skeleton
+from lgpforce.planner import _PROGRAMS
+root, repeat, cases = Path(sys.argv[1]), int(sys.argv[2]), json.loads(sys.argv[3])
+solve_skeleton(load_problem(root / "problems" / "nut_fingers.yaml"),
+               "hand_twist left nut bolt top")  # first-use costs out of the way
+for problem, skeleton in cases:
+    p = load_problem(root / "problems" / f"{problem}.yaml")
+    sk = str(root / "skeletons" / skeleton) if skeleton.endswith(".txt") else skeleton
+    times = []
+    for _ in range(repeat):
+        _PROGRAMS.clear()
+        start = time.perf_counter()
+        result = solve_skeleton(p, sk)
+        times.append(time.perf_counter() - start)
+    print(json.dumps({"median": statistics.median(times), "solved": result.solved,
+                      "reason": result.reasons[0] if result.reasons else ""}), flush=True)
+"""
+
+
+@dataclass
+class BoundRow:
+    problem: str
+    skeleton: str
+    now_s: float
+    reason: str
+    then_s: float | None = None
+
+
+def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> list[BoundRow]:
+    """Every :data:`BOUND_CASES` skeleton solved cold (median of ``repeat``) by this checkout
+    and, with ``against``, by that one, each in one fresh process."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import lgpforce
+
+    def run(package: Path) -> list[dict]:
+        proc = subprocess.run([sys.executable, "-c", _BOUND_LOOP, str(root.resolve()),
+                               str(repeat), json.dumps(BOUND_CASES)], capture_output=True,
+                              text=True, env=dict(os.environ, PYTHONPATH=str(package)),
+                              cwd=package, timeout=1800)
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+        if proc.returncode != 0 or len(lines) != len(BOUND_CASES):
+            raise AgainstError(f"{package}: the bound benchmark failed: "
+                               f"{proc.stderr.strip()[-500:]}")
+        return [json.loads(ln) for ln in lines]
+
+    here = Path(lgpforce.__file__).resolve().parents[1]
+    then = None
+    if against is not None:
+        against = Path(against).resolve()
+        if not (against / "lgpforce" / "__init__.py").is_file():
+            raise AgainstError(f"--against {against}: expected a checkout of lgpforce")
+        then = run(against)
+    now = run(here)
+    return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)
+            for (p, sk), n, t in zip(BOUND_CASES, now, then or now, strict=True)]
+
+
+def bound_table(rows: list[BoundRow], repeat: int, against: Path | None) -> str:
+    """Markdown table of :func:`bench_bound` rows."""
+    cmd = f"lgpforce bench bound --repeat {repeat}" + (f" --against {against}" if against
+                                                        else "")
+    lines = [f"`{cmd}`, measured on {platform.machine()} / Python "
+             f"{platform.python_version()}: each skeleton solved cold (program cache cleared), "
+             f"median of {repeat}, one fresh process per checkout after a warm-up solve.", ""]
+    if against:
+        lines += ["| problem | skeleton | then s | now s | speed-up | reason now |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+    else:
+        lines += ["| problem | skeleton | s | reason |", "| --- | --- | --- | --- |"]
+    for r in rows:
+        reason = r.reason if len(r.reason) <= 110 else r.reason[:110] + "…"
+        if r.then_s is not None:
+            lines.append(f"| {r.problem} | `{r.skeleton}` | {r.then_s:.2f} | {r.now_s:.2f} | "
+                         f"×{r.then_s / max(r.now_s, 1e-9):.1f} | {reason} |")
+        else:
+            lines.append(f"| {r.problem} | `{r.skeleton}` | {r.now_s:.2f} | {reason} |")
+    return "\n".join(lines)

@@ -373,7 +373,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"figures in {docs / 'images'} and tables in {docs / 'robustness.md'}" if docs
               else "(give --out docs/robustness.md to write the figures and tables)")
         return EXIT_OK
-    if args.suite == "search" and args.against:
+    if args.suite == "bound":
+        from lgpforce.bench import AgainstError, bench_bound, bound_table
+
+        against = Path(args.against) if args.against else None
+        try:
+            rows = bench_bound(root, args.repeat, against)
+        except AgainstError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        table = bound_table(rows, args.repeat, against)
+    elif args.suite == "search" and args.against:
         from lgpforce.bench import AgainstError, against_table, bench_against
 
         try:
@@ -471,12 +481,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_simulate_parser(sub)  # lgpforce simulate PLAN: open-loop validation in MuJoCo
 
     bench = sub.add_parser("bench", help="benchmarks (timings are reported, never asserted)")
-    bench.add_argument("suite", choices=["skeletons", "search", "robust", "sweep"],
+    bench.add_argument("suite", choices=["skeletons", "search", "robust", "sweep", "bound"],
                        help="skeletons: every hand-written paper strategy, median solve time; "
                             "search: every problem file, the strategy found and the time; "
                             "robust: the paper's robustness experiments (figures + tables); "
                             "sweep: a problem x threshold x seed grid of searches on Dask "
-                            "(docs/parallel.md)")
+                            "(docs/parallel.md); bound: skeletons the stability bound rejects, "
+                            "cold solve times")
     bench.add_argument("--seeds", type=int, default=10,
                        help="robust, sweep: seeds per cost threshold (default 10, as the "
                             "paper; a sweep uses seeds 0..N-1)")
@@ -495,8 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="sweep: worker processes of the local cluster (default: one per "
                             "core; 1 runs the grid serially in this process)")
     bench.add_argument("--against", metavar="DIR",
-                       help="search: compare with the lgpforce checkout in DIR (e.g. the "
-                            "previous release: git worktree add DIR TAG), fresh processes")
+                       help="search, bound: compare with the lgpforce checkout in DIR (e.g. "
+                            "the previous release: git worktree add DIR TAG), fresh processes")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_cmd_bench)
     return parser

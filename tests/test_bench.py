@@ -29,3 +29,15 @@ def test_against_runs_both_checkouts_in_fresh_processes(tmp_path: Path) -> None:
 def test_against_rejects_a_directory_without_lgpforce(tmp_path: Path, capsys) -> None:
     assert main(["bench", "search", "--against", str(tmp_path), "--root", str(ROOT)]) == 2
     assert "expected a checkout of lgpforce" in capsys.readouterr().err
+
+
+def test_bound_cases_are_rejected_by_the_stability_bound() -> None:
+    from lgpforce.bench import bench_bound, bound_table
+
+    rows = bench_bound(ROOT, repeat=1)
+    by_skeleton = {r.skeleton: r for r in rows}
+    # the fingertip push-twist fails in the arm's torques, which only the whole NLP sees
+    assert "stability bound" not in by_skeleton["bottle_fingertips.txt"].reason
+    assert all("stability bound" in r.reason for r in rows
+               if r.skeleton != "bottle_fingertips.txt"), [r.reason for r in rows]
+    assert "| nut_second_arm | `hand_twist left nut bolt top` |" in bound_table(rows, 1, None)
