@@ -410,9 +410,9 @@ class MarginLadder:
     """The margin levels tried for one skeleton under a cost threshold. First the nominal
     program (level 0): a plan that already certifies within the threshold needs nothing
     tighter, and if the nominal program is infeasible so is every tightened one (they only
-    add constraints). Then :func:`margin_for`, then bisection on ``[0, 1]`` — lower after an
-    infeasible program (the tightened constraints ask too much), higher after a plan whose
-    certified cost is still above the threshold. The margins are a heuristic; the Monte Carlo
+    add constraints). Then :func:`margin_for` (0.5 if that is ~0), then bisection on
+    ``[0, 1]`` — lower after an infeasible program (the tightened constraints ask too much),
+    higher after a plan whose certified cost is still above the threshold. The margins are a heuristic; the Monte Carlo
     cost, not the level, decides. At most ``tries`` levels."""
 
     def __init__(self, threshold: float, forceful_operations: int, tries: int = 4):
@@ -428,9 +428,11 @@ class MarginLadder:
         if self.left <= 0:
             return None
         if self.tried == [0.0]:  # after the nominal program
-            if not too_costly or self.target <= 0.0:
+            if not too_costly:
                 return None
-            nxt = self.target
+            # the threshold's level, or (when it asks for no margin, yet the nominal plan is
+            # too costly) the middle of the range
+            nxt = self.target if self.target >= 0.05 else 0.5
         elif too_costly:
             self.lo = self.level
             nxt = 1.0 if self.hi >= 1.0 and self.level >= 0.5 else 0.5 * (self.level + self.hi)

@@ -144,6 +144,8 @@ def test_margin_level_from_threshold():
     assert ladder.after(True) is None  # four tries
     # a nominal program that is infeasible ends the ladder: tightening only adds constraints
     assert MarginLadder(0.3, 1).after(too_costly=False) is None
+    # a threshold whose level is ~0 (p = exp(-1) < 1/2) still tightens a too costly plan
+    assert margin_for(1.0, 1) == 0.0 and MarginLadder(1.0, 1).after(too_costly=True) == 0.5
 
 
 @pytest.fixture(scope="module")
