@@ -38,6 +38,17 @@ SKELETON_CASES: list[tuple[str, str, bool]] = [
 ]
 
 
+def _cold() -> None:
+    """Forget what a solve may reuse from an earlier identical one in this process: built
+    programs, memoised IK guesses and path results (the path level's built solvers stay, as
+    in any long-running process)."""
+    from lgpforce import ik, path
+
+    _PROGRAMS.clear()
+    ik._SOLVED.clear()
+    path._PLANNED.clear()
+
+
 @dataclass
 class SkeletonRow:
     problem: str
@@ -63,7 +74,7 @@ def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[
         skeleton = str(root / "skeletons" / skeleton_file)
         times, warm, result = [], [], None
         for _ in range(repeat):
-            _PROGRAMS.clear()
+            _cold()
             start = time.perf_counter()
             result = solve_skeleton(problem, skeleton, SolveOptions(seed=0))
             times.append(time.perf_counter() - start)
@@ -102,7 +113,8 @@ def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
              "Ipopt + certificate + verification + Monte Carlo + path level, seed 0). "
              "*Cold*: the program cache cleared, everything built; *warm*: the same "
              "skeleton solved again, its "
-             "built program reused (another seed, another margin level, a repeated sweep). "
+             "built program reused (another seed, another margin level, a repeated sweep) "
+             "and, the plan being identical, its path results too. "
              "The phase columns split the last cold run.", "",
              "| problem | skeleton | actions | verdict | cold s | warm s | compile | build | "
              "solve | verify + MC | paths | variables | constraints | Ipopt iterations |",
@@ -168,7 +180,7 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
         problem = load_problem(path)
         times, result = [], None
         for _ in range(repeat):
-            _PROGRAMS.clear()  # cold: every candidate compiled and built afresh
+            _cold()  # every candidate compiled and built afresh
             start = time.perf_counter()
             result = search(problem, max_length, time_limit=600.0)
             times.append(time.perf_counter() - start)
