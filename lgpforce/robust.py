@@ -412,8 +412,8 @@ class MarginLadder:
     tighter, and if the nominal program is infeasible so is every tightened one (they only
     add constraints). Then :func:`margin_for` (0.5 if that is ~0), then bisection on
     ``[0, 1]`` — lower after an infeasible program (the tightened constraints ask too much),
-    higher after a plan whose certified cost is still above the threshold. The margins are a heuristic; the Monte Carlo
-    cost, not the level, decides. At most ``tries`` levels."""
+    higher after a plan whose certified cost is still above the threshold. The margins are a
+    heuristic; the Monte Carlo cost, not the level, decides. At most ``tries`` levels."""
 
     def __init__(self, threshold: float, forceful_operations: int, tries: int = 4):
         self.target = margin_for(threshold, forceful_operations)
