@@ -10,8 +10,8 @@ those variables alone (the *closure*). Dropping every other row relaxes the prog
 the closure has no feasible point neither has the skeleton: it is rejected in milliseconds
 instead of after a full elastic Ipopt solve.
 
-The closure is solved as an elastic program (every row relaxed by a slack, the weighted sum
-minimised) from the skeleton's initial guess and from one perturbed start; only when both
+The closure is solved as an elastic program (every row relaxed by a slack, the sum of the
+slacks minimised) from the skeleton's initial guess and from one perturbed start; only when both
 need slack, and a whole constraint group is violated at the optimum, is the skeleton pruned.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
 """
@@ -127,7 +127,6 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
     rng = np.random.default_rng(seed)
     report = _AtLevel(program.report, level)
     for cl in closures(c, program):
-        x = x0.copy()
         proven = True
         for attempt in range(2):
             y0 = x0[cl.columns]
@@ -157,8 +156,7 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
             v = float(values[gi])
             if not np.isfinite(v) or v > grp.limit + tol:
                 out.append(Violation(f"{grp.label} (stability bound: whatever the arms do)",
-                                     grp.keyframe,
-                                     grp.action, v, grp.limit, grp.kind))
+                                     grp.keyframe, grp.action, v, grp.limit, grp.kind))
         if out:
             out.sort(key=lambda vi: -(vi.value - vi.limit))
             # the other side of the conflict: stability groups of the closure at their limits
