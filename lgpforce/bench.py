@@ -237,6 +237,16 @@ class CompareRow:
     process_now: float
 
 
+def _checkout(path: Path) -> Path:
+    """``path`` resolved, if it is a checkout of lgpforce (raises :class:`AgainstError`)."""
+    path = Path(path).resolve()
+    if not (path / "lgpforce" / "__init__.py").is_file():
+        raise AgainstError(f"--against {path}: expected a checkout of lgpforce (a "
+                           "directory with lgpforce/__init__.py), e.g. `git worktree add "
+                           "/tmp/prev v0.2`")
+    return path
+
+
 def _solve_in_process(package_root: Path, problem: Path, max_length: int,
                       timeout: float) -> tuple[dict, float]:
     """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path:
@@ -266,11 +276,7 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     and solver builds included); medians of ``repeat`` runs."""
     import lgpforce
 
-    against = Path(against).resolve()
-    if not (against / "lgpforce" / "__init__.py").is_file():
-        raise AgainstError(f"--against {against}: expected a checkout of lgpforce (a "
-                           "directory with lgpforce/__init__.py), e.g. `git worktree add "
-                           "/tmp/prev v0.2`")
+    against = _checkout(against)
     here = Path(lgpforce.__file__).resolve().parents[1]
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
@@ -394,10 +400,7 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     here = Path(lgpforce.__file__).resolve().parents[1]
     then = None
     if against is not None:
-        against = Path(against).resolve()
-        if not (against / "lgpforce" / "__init__.py").is_file():
-            raise AgainstError(f"--against {against}: expected a checkout of lgpforce")
-        then = run(against)
+        then = run(_checkout(against))
     now = run(here)
     return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)
             for (p, sk), n, t in zip(BOUND_CASES, now, then or now, strict=True)]

@@ -355,7 +355,17 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from lgpforce.bench import bench_search, bench_skeletons, search_table, skeleton_table
+    from lgpforce.bench import (
+        AgainstError,
+        against_table,
+        bench_against,
+        bench_bound,
+        bench_search,
+        bench_skeletons,
+        bound_table,
+        search_table,
+        skeleton_table,
+    )
 
     if args.suite == "sweep":
         return _cmd_sweep(args)
@@ -373,32 +383,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"figures in {docs / 'images'} and tables in {docs / 'robustness.md'}" if docs
               else "(give --out docs/robustness.md to write the figures and tables)")
         return EXIT_OK
-    if args.suite == "bound":
-        from lgpforce.bench import AgainstError, bench_bound, bound_table
-
-        against = Path(args.against) if args.against else None
-        try:
-            rows = bench_bound(root, args.repeat, against)
-        except AgainstError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        table = bound_table(rows, args.repeat, against)
-    elif args.suite == "search" and args.against:
-        from lgpforce.bench import AgainstError, against_table, bench_against
-
-        try:
-            rows = bench_against(root, Path(args.against), args.repeat, args.max_length,
+    against = Path(args.against) if args.against else None
+    try:
+        if args.suite == "bound":
+            table = bound_table(bench_bound(root, args.repeat, against), args.repeat,
+                                against)
+        elif args.suite == "search" and against is not None:
+            rows = bench_against(root, against, args.repeat, args.max_length,
                                  progress=not args.quiet)
-        except AgainstError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        table = against_table(rows, args.repeat, args.max_length, Path(args.against))
-    elif args.suite == "search":
-        rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
-        table = search_table(rows, args.repeat, args.max_length)
-    else:
-        rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
-        table = skeleton_table(rows, args.repeat)
+            table = against_table(rows, args.repeat, args.max_length, against)
+        elif args.suite == "search":
+            rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
+            table = search_table(rows, args.repeat, args.max_length)
+        else:
+            rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
+            table = skeleton_table(rows, args.repeat)
+    except AgainstError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.out:
         Path(args.out).write_text(table + "\n")
         print(f"table written to {args.out}")

@@ -158,13 +158,8 @@ def _tool_on(c: Compiler, robot: str, tool: str, target: ca.SX, label: str) -> N
     _tool_guess(c, robot, tool, target)
     heading = c.var(f"heading_{tool}", 1, -2 * np.pi, 2 * np.pi,
                     float(np.arctan2(R_now[1, 0], R_now[0, 0])))
-    R = _rot_z_ca(heading)
+    R = rot_z(heading)
     c.pin(tool, (R, target - R @ ca.DM(t.tip.point)), label)
-
-
-def _rot_z_ca(angle: ca.SX) -> ca.SX:
-    cz, sz = ca.cos(angle), ca.sin(angle)
-    return ca.vertcat(ca.horzcat(cz, -sz, 0), ca.horzcat(sz, cz, 0), ca.horzcat(0, 0, 1))
 
 
 # --- kinematic operators --------------------------------------------------------------------

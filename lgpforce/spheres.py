@@ -51,6 +51,7 @@ returns a fresh list.
 from __future__ import annotations
 
 import functools
+import io
 import itertools
 import math
 import os
@@ -62,7 +63,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from lgpforce.cache import cache_file
+from lgpforce.cache import cache_file, write_atomically
 from lgpforce.robots import load_arm_with_collision, robot_urdf
 
 __all__ = [
@@ -478,17 +479,13 @@ def _fit_cached(model: str, finger_opening: float, per_link: int, margin: float,
         except (OSError, KeyError, ValueError):
             pass  # unreadable: fit again and overwrite
     out = _fit(model, finger_opening, per_link, margin, links)
-    if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            arrays = {"names": np.array([s.frame for s in out])}
-            for i, sph in enumerate(out):
-                arrays[f"c_{i}"], arrays[f"r_{i}"] = sph.centres, sph.radii
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, **arrays)
-            os.replace(tmp, path)
-        except OSError:
-            pass  # a read-only home: fit every run
+    if path is not None:  # a read-only home: fit every run
+        arrays = {"names": np.array([s.frame for s in out])}
+        for i, sph in enumerate(out):
+            arrays[f"c_{i}"], arrays[f"r_{i}"] = sph.centres, sph.radii
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        write_atomically(path, buffer.getvalue())
     return out
 
 
