@@ -218,6 +218,7 @@ class ArmKinematics:
         self._jac_funs: dict[int, cs.Function] = {}
         self._point_jac_funs: dict[int, cs.Function] = {}
         self._gravity_fun: cs.Function | None = None
+        self._last_joint: dict[str, float | None] = {}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -271,7 +272,13 @@ class ArmKinematics:
         bound on that joint's gravity torque from the bodies it carries (N*m); else None.
 
         Then the last joint's torque under a wrench at ``frame`` is its moment about the z
-        axis, whatever the configuration (:meth:`Compiler.robot_joints`)."""
+        axis, whatever the configuration (:meth:`Compiler.robot_joints`). Computed once per
+        frame."""
+        if frame not in self._last_joint:
+            self._last_joint[frame] = self._last_joint_about(frame)
+        return self._last_joint[frame]
+
+    def _last_joint_about(self, frame: str) -> float | None:
         model = self._model
         fid = _frame_id(model, frame)
         last = model.njoints - 1

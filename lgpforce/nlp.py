@@ -967,11 +967,11 @@ class Compiler:
         torque rows, so it changes no solution; it lets the stability bound see that a hand
         twist is beyond the wrist."""
         info = self.scene.robots[robot]
-        rs = self.robots[robot]
         carried = info.kin.last_joint_about(GRASP_FRAME)
-        if carried is None or rs.grasp_pose is None or rs.grasp_pose[0] is not rs.q:
+        reached = self._reached_grasp(robot)
+        if carried is None or reached is None:
             return
-        R_g, p_g = rs.grasp_pose[1]
+        R_g, p_g = reached
         moment = mech.inverse_transform_wrench_ca(ca.DM.eye(3), p_g, exerted.expr())[3:]
         limit = float(info.torque_limit[-1])
         about_axis = ca.dot(R_g[:, 2], moment) / limit
@@ -979,15 +979,20 @@ class Compiler:
         self.add(f"{label} wrist torque about the grasp axis", about_axis, -bound, bound,
                  "stability", ca.fabs(about_axis), bound)
 
+    def _reached_grasp(self, robot: str) -> Pose | None:
+        """Where the hand reached a grasp in its current configuration: the grasp frame as
+        the object's pose times the grasp (equal to the arm's by the reach or pin
+        constraint, and free of the arm's joints); None otherwise."""
+        rs = self.robots[robot]
+        if rs.grasp_pose is None or rs.grasp_pose[0] is not rs.q:
+            return None
+        return rs.grasp_pose[1]
+
     def grasp_joint(self, op: ForcefulOperation | None, robot: str, transmitted: Load,
                     body: str) -> ChainJoint:
         """The limit surface of ``robot``'s two-pad grasp (frame = its grasp frame)."""
         grasp = next(r.grasp for r in self.problem.robots if r.name == robot)
-        rs = self.robots[robot]
-        # where the hand reached the grasp in this configuration, the grasp frame as the
-        # object's (equal to the arm's by the reach constraint, and free of the arm's joints)
-        frame = (rs.grasp_pose[1] if rs.grasp_pose is not None and rs.grasp_pose[0] is rs.q
-                 else self.tcp(robot))
+        frame = self._reached_grasp(robot) or self.tcp(robot)
         return self.circular_joint(op, f"{robot} grasp on {body}", mech.JointKind.GRASP,
                                    frame, transmitted, grasp.mu, grasp.pad_radius,
                                    grasp.normal_force, body)
@@ -1217,6 +1222,9 @@ class Program:
     report: Any
     lazy: _LazyElastic
     closures: list | None = None  # the stability bound's sub-programs (lgpforce.relax)
+    #: the stability bound's verdict per (margin level, seed): deterministic, so a warm solve
+    #: of the same program does not run it again
+    bound_verdicts: dict = field(default_factory=dict)
     _solver: Any = None
 
     @property

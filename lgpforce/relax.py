@@ -120,7 +120,16 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
                     seed: int = 0) -> tuple[list[Violation], np.ndarray | None]:
     """The violations that prove the skeleton infeasible without its robot geometry, and the
     point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
-    closure is feasible."""
+    closure is feasible. The verdict is kept on the program per level and seed."""
+    key = (level, seed)
+    if key not in program.bound_verdicts:
+        program.bound_verdicts[key] = _stability_bound(c, program, level, seed)
+    violations, x = program.bound_verdicts[key]
+    return list(violations), None if x is None else x.copy()
+
+
+def _stability_bound(c: Compiler, program: Program, level: float | None, seed: int
+                     ) -> tuple[list[Violation], np.ndarray | None]:
     bounds = program.bounds
     lbx, ubx = bounds["lbx"], bounds["ubx"]
     x0 = np.clip(bounds["x0"], lbx, ubx)
