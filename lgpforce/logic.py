@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -135,6 +135,19 @@ def load_domain(domain: str, directory: Path = DOMAIN_DIR) -> SymbolicDomain:
 
 # --- the symbolic task of a problem -----------------------------------------------------------
 
+#: A compiled formula: does it hold in these facts under this binding?
+Holds = Callable[[set[Atom] | frozenset[Atom], dict[str, str]], bool]
+
+
+@dataclass
+class _Compiled:
+    """A task's derived predicates (name, variables, groundings, condition) and its actions
+    (name, action, variables, groundings, precondition), formulas compiled."""
+
+    derived: list[tuple[str, tuple[str, ...], list[tuple[str, ...]], Holds]]
+    actions: list[tuple[str, SymbolicAction, tuple[str, ...], list[tuple[str, ...]], Holds]]
+
+
 KIND_PREDICATES = {"weight", "beam", "pusher", "spanner", "knife", "vegetable", "cap", "bottle",
                    "nut", "bolt"}
 
@@ -148,6 +161,10 @@ class SymbolicTask:
     init: frozenset[Atom]
     goal: frozenset[Atom]
     forbid: frozenset[str]
+    _closures: dict[frozenset[Atom], frozenset[Atom]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
+    _compiled_formulas: _Compiled | None = field(default=None, init=False, repr=False,
+                                                 compare=False)
 
     @classmethod
     def from_problem(cls, problem: Problem) -> SymbolicTask:
@@ -199,45 +216,76 @@ class SymbolicTask:
     # --- semantics ----------------------------------------------------------------------
 
     def closure(self, state: frozenset[Atom]) -> frozenset[Atom]:
-        """``state`` with every derived fact added (fixpoint)."""
+        """``state`` with every derived fact added (fixpoint); memoised per state."""
+        known = self._closures.get(state)
+        if known is not None:
+            return known
         facts = set(state)
-        while True:
+        derived = self._compiled().derived
+        added = True
+        while added:
             added = False
-            for dp in self.domain.derived:
-                terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
-                for values in itertools.product(*(sorted(self.objects.get(t, ()))
-                                                  for _v, t in terms)):
-                    atom = (dp.predicate.name, *values)
-                    if atom in facts:
-                        continue
-                    binding = {v: val for (v, _t), val in zip(terms, values, strict=True)}
-                    if self._holds(dp.condition, facts, binding):
+            for name, variables, groundings, holds in derived:
+                for values in groundings:
+                    atom = (name, *values)
+                    if atom not in facts and holds(
+                            facts, dict(zip(variables, values, strict=True))):
                         facts.add(atom)
                         added = True
-            if not added:
-                return frozenset(facts)
+        out = self._closures[state] = frozenset(facts)
+        return out
 
-    def _holds(self, f: object, facts: set[Atom] | frozenset[Atom], b: dict[str, str]) -> bool:
+    def _compiled(self) -> _Compiled:
+        """The domain's formulas compiled against this task's objects (built once)."""
+        if self._compiled_formulas is None:
+            derived = []
+            for dp in self.domain.derived:
+                terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
+                derived.append((dp.predicate.name, tuple(v for v, _t in terms),
+                                self._groundings([t for _v, t in terms]),
+                                self._compile(dp.condition)))
+            actions = []
+            for name in sorted(self.domain.actions):
+                if name in self.forbid:
+                    continue
+                a = self.domain.actions[name]
+                actions.append((name, a, tuple(v for v, _t in a.params),
+                                self._groundings([t for _v, t in a.params]),
+                                self._compile(a.precondition)))
+            self._compiled_formulas = _Compiled(derived, actions)
+        return self._compiled_formulas
+
+    def _groundings(self, types: list[str]) -> list[tuple[str, ...]]:
+        """Every tuple of objects of these types, in sorted order."""
+        return list(itertools.product(*(sorted(self.objects.get(t, ())) for t in types)))
+
+    def _compile(self, f: object) -> Holds:
+        """A PDDL formula as a function of the facts and a variable binding (names not bound
+        stand for themselves: constants)."""
         if isinstance(f, Predicate):
-            return (f.name, *(b.get(str(t.name), str(t.name)) for t in f.terms)) in facts
-        if isinstance(f, And):
-            return all(self._holds(o, facts, b) for o in f.operands)
-        if isinstance(f, Or):
-            return any(self._holds(o, facts, b) for o in f.operands)
+            name, terms = f.name, tuple(str(t.name) for t in f.terms)
+            return lambda facts, b: (name, *map(b.get, terms, terms)) in facts
+        if isinstance(f, And | Or):
+            parts = [self._compile(o) for o in f.operands]
+            if isinstance(f, And):
+                return lambda facts, b: all(p(facts, b) for p in parts)
+            return lambda facts, b: any(p(facts, b) for p in parts)
         if isinstance(f, Not):
-            return not self._holds(f.argument, facts, b)
+            inner = self._compile(f.argument)
+            return lambda facts, b: not inner(facts, b)
         if isinstance(f, Imply):
-            return (not self._holds(f.operands[0], facts, b)) or self._holds(f.operands[1],
-                                                                            facts, b)
+            premise, conclusion = (self._compile(o) for o in f.operands)
+            return lambda facts, b: not premise(facts, b) or conclusion(facts, b)
         if isinstance(f, EqualTo):
-            return b.get(str(f.left.name), str(f.left)) == b.get(str(f.right.name), str(f.right))
+            left, right = (str(f.left.name), str(f.left)), (str(f.right.name), str(f.right))
+            return lambda facts, b: b.get(*left) == b.get(*right)
         if isinstance(f, ExistsCondition | ForallCondition):
-            names = [(str(v.name), next(iter(v.type_tags))) for v in f.variables]
-            combos = itertools.product(*(sorted(self.objects.get(t, ())) for _v, t in names))
-            test = (self._holds(f.condition, facts, b | dict(zip([n for n, _ in names], c,
-                                                                   strict=True)))
-                    for c in combos)
-            return any(test) if isinstance(f, ExistsCondition) else all(test)
+            names = tuple(str(v.name) for v in f.variables)
+            combos = self._groundings([next(iter(v.type_tags)) for v in f.variables])
+            inner = self._compile(f.condition)
+            test = any if isinstance(f, ExistsCondition) else all
+            return lambda facts, b: test(
+                inner(facts, {**b, **dict(zip(names, c, strict=True))}) for c in combos)
         raise DomainError(f"unsupported PDDL formula {f!r}")
 
     def _apply(self, effect: object, state: frozenset[Atom], b: dict[str, str]
@@ -257,14 +305,10 @@ class SymbolicTask:
         """Every applicable ground action (name and all its arguments) and its next state."""
         facts = self.closure(state)
         out = []
-        for name in sorted(self.domain.actions):
-            if name in self.forbid:
-                continue
-            a = self.domain.actions[name]
-            for values in itertools.product(*(sorted(self.objects.get(t, ()))
-                                              for _v, t in a.params)):
-                b = {v: val for (v, _t), val in zip(a.params, values, strict=True)}
-                if self._holds(a.precondition, facts, b):
+        for name, a, variables, groundings, holds in self._compiled().actions:
+            for values in groundings:
+                b = dict(zip(variables, values, strict=True))
+                if holds(facts, b):
                     out.append(((name, *values), self._apply(a.effect, state, b)))
         return out
 
