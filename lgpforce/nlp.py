@@ -1226,12 +1226,97 @@ class Program:
     #: of the same program does not run it again
     bound_verdicts: dict = field(default_factory=dict)
     _solver: Any = None
+    cap: _IterationCap | None = None  # stops the exact solver early (set per call)
 
     @property
     def solver(self) -> Any:
         if self._solver is None:
-            self._solver = _ipopt(self.nlp, self.options)
+            self.cap = _IterationCap(self.nlp)
+            self._solver = _ipopt(self.nlp, self.options, callback=self.cap,
+                                  hessian=self.lazy.hessian.exact())
         return self._solver
+
+
+class _Hessian:
+    """The Hessian of the exact program's Lagrangian (upper triangle), generated once and
+    shared: the exact solver takes it as is, the elastic twin through a map of its rows
+    onto the exact ones (its slacks enter linearly). Generating it is most of a solver's
+    build time."""
+
+    def __init__(self, nlp: dict, options: SolveOptions):
+        self.nlp, self.options = nlp, options
+        self._fn: Any = None
+
+    def exact(self) -> Any:
+        """``hess_lag`` of the exact program, or None when Ipopt approximates it."""
+        if self.options.hessian != "exact":
+            return None
+        if self._fn is None:
+            nlp = self.nlp
+            x, g = nlp["x"], nlp["g"]
+            p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+            lagrangian = lam_f * nlp["f"] + (ca.dot(lam_g, g) if g.shape[0] else 0)
+            self._fn = ca.Function("exact_hessian", [x, p, lam_f, lam_g],
+                                   [ca.triu(ca.hessian(lagrangian, x)[0])],
+                                   ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        return self._fn
+
+    def elastic(self, rows: np.ndarray, n_slack: int, f_scale: float) -> Any:
+        """``hess_lag`` of an elastic program whose constraint ``r`` is exact row
+        ``rows[r]`` plus slacks, its objective ``f_scale * f`` plus slacks, its variables
+        the exact ones followed by ``n_slack`` slacks."""
+        exact = self.exact()
+        if exact is None:
+            return None
+        nx, ng = self.nlp["x"].shape[0], self.nlp["g"].shape[0]
+        npar = self.nlp["p"].shape[0] if "p" in self.nlp else 0
+        x, p = ca.MX.sym("x", nx + n_slack), ca.MX.sym("p", npar)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(rows))
+        fold = ca.DM(ca.Sparsity.triplet(ng, len(rows), [int(r) for r in rows],
+                                         list(range(len(rows)))), 1.0)
+        H = exact(x[:nx], p, f_scale * lam_f, ca.mtimes(fold, lam_g))
+        return ca.Function("elastic_hessian", [x, p, lam_f, lam_g],
+                           [ca.diagcat(H, ca.MX(n_slack, n_slack))],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+class _IterationCap(ca.Callback):
+    """Ipopt's iteration callback that stops a solve after ``limit`` iterations (set before
+    each call: a staged warm start that has not converged in a few dozen iterations is
+    infeasible with the other keyframes held, and the elastic program repairs it faster)."""
+
+    def __init__(self, nlp: dict):
+        ca.Callback.__init__(self)
+        self.sizes = {"x": nlp["x"].shape[0], "lam_x": nlp["x"].shape[0],
+                      "g": nlp["g"].shape[0], "lam_g": nlp["g"].shape[0], "f": 1,
+                      "lam_p": nlp["p"].shape[0] if "p" in nlp else 0}
+        self.limit: int | None = None
+        self.count = 0
+        self.construct("iteration_cap", {})
+
+    def start(self, limit: int | None) -> None:
+        """Before a solve: stop it after ``limit`` iterations (``None``: never)."""
+        self.limit, self.count = limit, 0
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self.sizes.get(ca.nlpsol_out(i), 0), 1)
+
+    def eval(self, arg: list) -> list:
+        self.count += 1
+        return [1 if self.limit is not None and self.count > self.limit else 0]
 
 
 class _AtLevel:
@@ -1303,6 +1388,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         active = group_k == k
         # the exact program first, staged through bounds; the elastic one (built only when
         # needed) when a stage fails
+        program.cap.start(STAGE_MAX_ITER)
         sol = solver(x0=x, lbx=np.where(free, lbx, x), ubx=np.where(free, ubx, x),
                      lbg=np.where(active, lbg, -np.inf), ubg=np.where(active, ubg, np.inf))
         stats = solver.stats()
@@ -1312,7 +1398,9 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
             continue
         x, _slack = lazy.get().solve(x, keyframe=k)
-        stats_log.append(f"warm start keyframe {k}: exact failed, elastic {lazy.get().last}")
+        stats_log.append(f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
+                         f"iterations, {stats.get('return_status')}), elastic "
+                         f"{lazy.get().last}")
     rng = np.random.default_rng(options.seed)
     attempts, status, best = 0, "not run", None
     for attempt in range(max(1, options.seeds)):
@@ -1333,7 +1421,10 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             best = (x0, total)
         if total > POLISH_SLACK:
             continue
-        # feasible, or so nearly that the exact program is worth a try from here
+        # feasible, or so nearly that the exact program is worth a try from here; from a
+        # feasible point the polish only improves the objective, and one that has not
+        # settled within a few dozen iterations keeps the point it started from
+        program.cap.start(STAGE_MAX_ITER if total <= SLACK_TOL else None)
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         exact_iterations += int(stats.get("iter_count", 0))
@@ -1362,14 +1453,25 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                        n_constraints=ng, status=status if not violations else "infeasible")
 
 
-def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None) -> Any:
+def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
+           callback: ca.Callback | None = None, hessian: Any = None) -> Any:
+    """Ipopt on ``nlp`` (``hessian``: a ``hess_lag`` function to use instead of generating
+    one)."""
     ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
              "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
              "sb": "yes", "hessian_approximation": options.hessian}
+    extra = {"iteration_callback": callback} if callback is not None else {}
+    if hessian is not None:
+        extra["hess_lag"] = hessian
     return ca.nlpsol("lgp", "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                           "error_on_fail": False})
+                                           "error_on_fail": False} | extra)
 
 
+#: Iterations after which a staged warm-start solve, or a polish from a feasible point, is
+#: stopped (the shipped strategies' successful ones take at most 32).
+STAGE_MAX_ITER = 40
+#: Weight of the exact program's objective in the elastic one (beside the slacks).
+ELASTIC_F_SCALE = 1e-4
 #: Slack weights of the elastic program: give way on physics before geometry.
 ELASTIC_WEIGHT = {"stability": 1.0, "limits": 1.0, "geometry": 30.0}
 #: Total weighted slack below which an elastic solution counts as feasible.
@@ -1383,7 +1485,8 @@ class _LazyElastic:
     """Builds the elastic program on first use (most solves never need it)."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
-        self.args = (c, nlp, bounds, options)
+        self.hessian = _Hessian(nlp, options)
+        self.args = (c, nlp, bounds, options, self.hessian)
         self.program: _Elastic | None = None
         self.c = c
 
@@ -1418,58 +1521,53 @@ class _Elastic:
     """The elastic twin of the NLP: every row of the geometry and stability groups gets a
     slack (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
 
-    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
+    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions,
+                 hessian: _Hessian):
         self.c = c
-        self.soft = [g for g in c.groups if g.kind != "kinematics"]
-        rows, lb, ub, row_k = [], [], [], []
-        slacks: list[Any] = []  # one per soft row (a group of spheres gives way sphere by sphere)
-        weights: list[float] = []
-        excess: list[Any] = []
-        for grp in c.groups:
-            soft = grp.kind != "kinematics"
-            for j in range(grp.expr.shape[0]):
-                lo, hi = grp.lb[j], grp.ub[j]
-                e = grp.expr[j]
-                if not soft:
-                    rows.append(e)
-                    lb.append(lo)
-                    ub.append(hi)
-                    row_k.append(grp.keyframe)
-                    continue
-                sj = ca.SX.sym(f"s{len(slacks)}")
-                slacks.append(sj)
-                weights.append(ELASTIC_WEIGHT[grp.kind])
-                excess.append(_excess(e, lb=np.array([lo]), ub=np.array([hi])))
-                if np.isfinite(hi):
-                    rows.append(e - sj)
-                    lb.append(-np.inf)
-                    ub.append(hi)
-                    row_k.append(grp.keyframe)
-                if np.isfinite(lo):
-                    rows.append(e + sj)
-                    lb.append(lo)
-                    ub.append(np.inf)
-                    row_k.append(grp.keyframe)
-        self.n = len(slacks)
-        self.weights = np.array(weights)
-        svec = ca.vertcat(*slacks) if slacks else ca.SX(0, 1)
-        f = (ca.dot(ca.DM(self.weights), svec) if slacks else 0) + 1e-4 * nlp["f"]
-        program = {"x": ca.vertcat(nlp["x"], svec), "f": f,
-                   "g": ca.vertcat(*rows) if rows else ca.SX(0, 1)}
+        g = nlp["g"]
+        sizes = [grp.expr.shape[0] for grp in c.groups]
+        kind = np.repeat([grp.kind for grp in c.groups], sizes) if sizes else np.zeros(0, str)
+        keyframe = np.repeat([grp.keyframe for grp in c.groups], sizes).astype(int)
+        lb = np.asarray(bounds["lbg"], float).reshape(-1)
+        ub = np.asarray(bounds["ubg"], float).reshape(-1)
+        soft = kind != "kinematics"
+        # one slack per soft row (a group of spheres gives way sphere by sphere); a soft row
+        # becomes e - s <= ub and / or e + s >= lb, a kinematic row stays lb <= e <= ub
+        slack_of = np.cumsum(soft) - 1
+        self.n = n = int(soft.sum())
+        self.weights = np.array([ELASTIC_WEIGHT[k] for k in kind[soft]], float)
+        svec = ca.SX.sym("s", n)
+        hard = np.flatnonzero(~soft)
+        above = np.flatnonzero(soft & np.isfinite(ub))
+        below = np.flatnonzero(soft & np.isfinite(lb))
+        rows = np.concatenate([hard, above, below]).astype(int)
+
+        def pick(m: Any, idx: np.ndarray) -> Any:
+            return m[idx.tolist()] if len(idx) else ca.SX(0, 1)
+
+        program_g = ca.vertcat(pick(g, hard), pick(g, above) - pick(svec, slack_of[above]),
+                               pick(g, below) + pick(svec, slack_of[below]))
+        f = (ca.dot(ca.DM(self.weights), svec) if n else 0) + ELASTIC_F_SCALE * nlp["f"]
+        program = {"x": ca.vertcat(nlp["x"], svec), "f": f, "g": program_g}
         if "p" in nlp:
             program["p"] = nlp["p"]
         self.level: float | None = None  # the margin parameter's value (robust mode)
         # the elastic program starts far from feasibility more often: twice the iterations
-        self.solver = _ipopt(program, options, max_iter=2 * options.max_iter)
+        self.hess_lag = hessian.elastic(rows, n, ELASTIC_F_SCALE)
+        self.solver = _ipopt(program, options, max_iter=2 * options.max_iter,
+                             hessian=self.hess_lag)
         self.lbx, self.ubx = bounds["lbx"], bounds["ubx"]
-        self.lbg, self.ubg = np.array(lb, float), np.array(ub, float)
-        self.row_k = np.array(row_k)
+        self.lbg = np.concatenate([lb[hard], np.full(len(above), -np.inf), lb[below]])
+        self.ubg = np.concatenate([ub[hard], ub[above], np.full(len(below), np.inf)])
+        self.row_k = keyframe[rows]
         self.block_k = np.concatenate([np.full(b.shape[0], k)
                                        for b, k in zip(c._x, c._xk, strict=True)]
                                       ) if c._x else np.zeros(0)
+        # how far each soft row exceeds its bounds (an infinite bound never binds)
+        excess = ca.fmax(pick(g, np.flatnonzero(soft)) - ca.DM(ub[soft]),
+                         ca.DM(lb[soft]) - pick(g, np.flatnonzero(soft)))
         inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
-        self._residual = ca.Function("soft", inputs, [ca.vertcat(*excess) if excess
-                                                      else ca.SX(0, 1)])
+        self._residual = ca.Function("soft", inputs, [excess if n else ca.SX(0, 1)])
         self.iterations = 0
         self.last = ""
 

@@ -72,3 +72,69 @@ def test_dead_ends_are_pruned() -> None:
     enum = enumerate_skeletons(task, 5)
     assert enum.dead_ends > 0
     assert all(len(s) <= 5 for s in enum.candidates)
+
+
+def _reference_holds(task: SymbolicTask, f: object, facts: frozenset, b: dict) -> bool:
+    """A plain recursive reading of a PDDL formula (the semantics the compiled formulas of
+    ``SymbolicTask`` must keep)."""
+    import itertools
+
+    from pddl.logic.base import And, ExistsCondition, ForallCondition, Imply, Not, Or
+    from pddl.logic.predicates import EqualTo, Predicate
+
+    def holds(f: object, b: dict) -> bool:
+        if isinstance(f, Predicate):
+            return (f.name, *(b.get(str(t.name), str(t.name)) for t in f.terms)) in facts
+        if isinstance(f, And):
+            return all(holds(o, b) for o in f.operands)
+        if isinstance(f, Or):
+            return any(holds(o, b) for o in f.operands)
+        if isinstance(f, Not):
+            return not holds(f.argument, b)
+        if isinstance(f, Imply):
+            return not holds(f.operands[0], b) or holds(f.operands[1], b)
+        if isinstance(f, EqualTo):
+            return b.get(str(f.left.name), str(f.left)) == b.get(str(f.right.name), str(f.right))
+        names = [(str(v.name), next(iter(v.type_tags))) for v in f.variables]
+        combos = itertools.product(*(sorted(task.objects.get(t, ())) for _n, t in names))
+        test = (holds(f.condition, b | {n: c for (n, _t), c in zip(names, combo, strict=True)})
+                for combo in combos)
+        assert isinstance(f, ExistsCondition | ForallCondition)
+        return any(test) if isinstance(f, ExistsCondition) else all(test)
+
+    return holds(f, b)
+
+
+@pytest.mark.parametrize("problem_file", ["nut_three_weights.yaml", "bottle_pushtwist_mat.yaml",
+                                          "cutting_vise_block.yaml"])
+def test_compiled_formulas_agree_with_a_plain_reading(problem_file: str) -> None:
+    """On every reachable state of a domain: the derived facts are the fixpoint of the plain
+    reading of their conditions, and the applicable actions are those whose preconditions
+    hold in that reading."""
+    import itertools
+
+    from lgpforce.logic import state_graph
+
+    task = SymbolicTask.from_problem(load_problem(ROOT / "problems" / problem_file))
+    graph = state_graph(task, 3)
+    assert len(graph.edges) > 10
+    for state in list(graph.edges)[:25]:
+        facts = task.closure(state)
+        assert state <= facts
+        for dp in task.domain.derived:
+            terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
+            for values in itertools.product(*(sorted(task.objects.get(t, ())) for _v, t in terms)):
+                b = {v: val for (v, _t), val in zip(terms, values, strict=True)}
+                atom = (dp.predicate.name, *values)
+                assert (atom in facts) == _reference_holds(task, dp.condition, facts, b), atom
+        applicable = {a for a, _t in task.successors(state)}
+        expected = set()
+        for name, action in task.domain.actions.items():
+            if name in task.forbid:
+                continue
+            for values in itertools.product(*(sorted(task.objects.get(t, ()))
+                                              for _v, t in action.params)):
+                b = {v: val for (v, _t), val in zip(action.params, values, strict=True)}
+                if _reference_holds(task, action.precondition, facts, b):
+                    expected.add((name, *values))
+        assert applicable == expected

@@ -1,0 +1,72 @@
+"""The keyframe NLP's solvers: the elastic twin's Lagrangian Hessian, shared from the exact
+program, equals the one CasADi derives for the elastic program itself; the iteration cap
+stops a solve where it is told to."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from lgpforce import load_problem
+from lgpforce.nlp import SolveOptions
+from lgpforce.planner import _compiled
+from lgpforce.skeleton import load_skeleton
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _program(problem_file: str, skeleton: str, margin: float = 0.0):
+    problem = load_problem(ROOT / "problems" / problem_file)
+    return _compiled(problem, load_skeleton(str(ROOT / "skeletons" / skeleton)), margin,
+                     SolveOptions())
+
+
+@pytest.mark.parametrize(("problem_file", "skeleton", "margin"), [
+    ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", 0.0),
+    ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", 0.0),
+    ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3),  # robust: a parameter
+])
+def test_shared_elastic_hessian_equals_the_elastic_programs_own(problem_file: str,
+                                                                skeleton: str,
+                                                                margin: float) -> None:
+    _c, program = _program(problem_file, skeleton, margin)
+    elastic = program.lazy.get()
+    solver = elastic.solver
+    nx = solver.size1_in("x0")
+    ng = solver.size1_in("lbg")
+    npar = solver.size1_in("p")
+    x, p = ca.SX.sym("x", nx), ca.SX.sym("p", npar)
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
+    f = solver.get_function("nlp_f")(x, p)
+    g = solver.get_function("nlp_g")(x, p)
+    own = ca.Function("own", [x, p, lam_f, lam_g],
+                      [ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), x)[0])])
+    rng = np.random.default_rng(0)
+    x0 = np.clip(np.concatenate([program.bounds["x0"], np.zeros(nx - len(program.bounds["x0"]))])
+                 + rng.normal(0.0, 0.05, nx), -1e3, 1e3)
+    for trial in range(3):
+        args = (x0 + rng.normal(0.0, 0.05, nx), np.full(npar, margin), rng.uniform(0.5, 2.0),
+                rng.normal(0.0, 1.0, ng))
+        shared = np.array(ca.densify(elastic.hess_lag(*args)))
+        reference = np.array(ca.densify(own(*args)))
+        assert np.abs(reference).max() > 1e-3, trial  # the rows carry curvature
+        np.testing.assert_allclose(shared, reference, rtol=1e-8,
+                                   atol=1e-9 * np.abs(reference).max())
+
+
+def test_the_iteration_cap_stops_a_solve_where_it_is_told() -> None:
+    _c, program = _program("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
+    solver, bounds = program.solver, program.bounds
+    kw = {"x0": np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"]), "lbx": bounds["lbx"],
+          "ubx": bounds["ubx"], "lbg": bounds["lbg"], "ubg": bounds["ubg"]}
+    program.cap.start(3)
+    solver(**kw)
+    assert solver.stats()["return_status"] == "User_Requested_Stop"
+    assert solver.stats()["iter_count"] == 3
+    program.cap.start(None)
+    solver(**kw)
+    assert solver.stats()["return_status"] != "User_Requested_Stop"
+    assert solver.stats()["iter_count"] > 3
