@@ -42,9 +42,11 @@ Optimisation (one CasADi ``nlpsol`` per arm model and waypoint count, built once
     clearance; along a prescribed path no closer than along its IK guess, ramping back to the
     clearance next to a zone; near a free end ramping from the endpoint's own gap. Slots are
     filled at the initial guess and re-filled at the solution while some pair ends up closer
-    than its bound (:data:`ACTIVATION_ROUNDS`). Ipopt runs with the objective's (constant)
-    Hessian as a Gauss-Newton Hessian and stops at a feasible point whose objective has
-    settled (:data:`IPOPT_OPTIONS`).
+    than its bound (:data:`ACTIVATION_ROUNDS`). A guess that already meets every constraint
+    (to :data:`GUESS_TOL`) is kept without Ipopt: a straight line is the optimum of the
+    smoothness objective. Ipopt runs with the objective's (constant) Hessian as a
+    Gauss-Newton Hessian and stops at a feasible point whose objective has settled
+    (:data:`IPOPT_OPTIONS`).
 
 Certification (independent of the optimiser)
     Every segment is re-checked on a dense linear interpolation of its waypoints (``dense``
@@ -119,6 +121,10 @@ ACTIVATION_TOL = 2e-3
 #: How far the hand leaves and arrives along its approach axis in a transit's contact zones
 #: [m].
 APPROACH_DISTANCE = 0.08
+#: A guess that meets every constraint of the path program to this tolerance is taken as
+#: is, without Ipopt; its status then reads :data:`GUESS_FEASIBLE`.
+GUESS_TOL = 1e-9
+GUESS_FEASIBLE = "initial guess feasible"
 #: Weight of the swept margin (half of a sphere's chord to its neighbouring waypoints) added
 #: to the clearance of free waypoints; 0 turns it off.
 SWEEP = 1.0
@@ -393,7 +399,20 @@ class _Solver:
                                  "hess_lag": hess})
         self.ng = (s * n, nq * n, 6 * n)
         self.nq = nq
+        self._g: Any = None  # the constraint function, for checking a guess
         self.build_seconds = time.perf_counter() - start
+
+    def feasible(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
+                 lbg: np.ndarray, ubg: np.ndarray) -> bool:
+        """Whether ``x0`` already satisfies every bound and constraint of the program (to
+        :data:`GUESS_TOL`): a feasible straight-line guess is the optimum of the smoothness
+        objective without constraints, so Ipopt would only confirm it."""
+        if self._g is None:
+            self._g = self.solver.get_function("nlp_g")
+        if np.any(x0 < lbx - GUESS_TOL) or np.any(x0 > ubx + GUESS_TOL):
+            return False
+        g = np.array(self._g(x0, p)).reshape(-1)
+        return bool(np.all(g >= lbg - GUESS_TOL) and np.all(g <= ubg + GUESS_TOL))
 
     def solve(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
               lbg: np.ndarray, ubg: np.ndarray) -> tuple[np.ndarray, str, int]:
@@ -1353,14 +1372,17 @@ class _PathPlanner:
                                 np.maximum(Off, -_OFF).reshape(-1, order="F"),
                                 np.maximum(offz, -_OFF).reshape(-1, order="F"),
                                 T.reshape(-1, order="F")])
-            X, status, _iters = solver.solve(Q.reshape(-1), lbx, ubx, p, lbg, ubg)
+            if _round == 0 and solver.feasible(Q.reshape(-1), lbx, ubx, p, lbg, ubg):
+                X, status = Q.copy(), GUESS_FEASIBLE
+            else:
+                X, status, _iters = solver.solve(Q.reshape(-1), lbx, ubx, p, lbg, ubg)
             X = np.clip(X, arm.lower, arm.upper)
             X[0] = q0
             if seg.kind == "transit":
                 X[n] = seg.end[robot]
             statuses.append(status)
             Q = X
-            if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level", GUESS_FEASIBLE):
                 break  # no better selection repairs a failed solve
             gaps = all_gaps(Q)
             worst = min(float(np.min(np.where(masks[i], np.inf, gaps[i] - bounds[i]),

@@ -14,7 +14,7 @@ import pytest
 from lgpforce import load_problem, solve_skeleton
 from lgpforce.collision import SceneCollisionChecker, jaw_width
 from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
-from lgpforce.path import PathOptions, plan_paths
+from lgpforce.path import GUESS_FEASIBLE, PathOptions, plan_paths
 from lgpforce.problem import Box, Object, Pose, world_pose
 from lgpforce.robots import load_arm
 from lgpforce.spatial import inverse, list_to_pose, pose_to_list
@@ -385,6 +385,24 @@ def test_the_optimised_path_avoids_an_obstacle_the_straight_line_hits() -> None:
     assert all(found == [] for found in optimised), [f for f in optimised if f]
     segment = result.trajectory["segments"][0]
     assert segment["ok"] and segment["attempts"] == 1  # the NLP itself, no retry
+
+
+def test_a_clear_straight_line_is_kept_without_ipopt() -> None:
+    """Away from every obstacle the straight line in joint space meets every constraint of
+    the path program and is the optimum of its smoothness objective: it is kept as is (the
+    coal check still judges it)."""
+    problem = _scene_with_block([-0.6, 0.0, 0.0], [0.08, 0.08, 0.25])  # behind the robot
+    a, b = (np.array([j1, -0.3, 0.0, -1.8, 0.0, 1.6, 0.785]) for j1 in (-0.6, 0.6))  # hand high
+    plan = _two_keyframe_plan(problem, a, b)
+    result = plan_paths(plan, problem, dense=DENSE)
+    assert result.ok, result.reasons
+    segment = result.trajectory["segments"][0]
+    assert segment["ipopt_status"] == GUESS_FEASIBLE
+    Q = np.array(result.trajectory["robots"]["left"])
+    np.testing.assert_allclose(Q, np.linspace(a, b, len(Q)), atol=1e-12)
+    checker = SceneCollisionChecker(problem)
+    pose = {"block": world_pose(problem, "block")}
+    assert all(checker.check({"left": q}, pose) == [] for _t, q in _dense(Q, DENSE))
 
 
 def test_an_endpoint_in_collision_is_reported_with_the_colliding_pair() -> None:
