@@ -214,6 +214,7 @@ class Compiler:
         self._ubx: list[np.ndarray] = []
         self._x0: list[np.ndarray] = []
         self._xnames: list[str] = []
+        self._xkeys: list[str] = []  # the blocks' symbol names ("k<keyframe>_<name>")
         self._xk: list[int] = []
         self.groups: list[Group] = []
         self.cost: Any = ca.SX(0)
@@ -250,6 +251,7 @@ class Compiler:
         self._ubx.append(np.broadcast_to(np.asarray(ub, float), (n,)).copy())
         self._x0.append(np.broadcast_to(np.asarray(init, float), (n,)).copy())
         self._xnames.append(name)
+        self._xkeys.append(f"k{self.k}_{name}")
         self._xk.append(self.k if keyframe is None else keyframe)
         return x
 
@@ -1225,6 +1227,8 @@ class Program:
     #: the stability bound's verdict per (margin level, seed): deterministic, so a warm solve
     #: of the same program does not run it again
     bound_verdicts: dict = field(default_factory=dict)
+    #: a nominal program's feasible optimum per seed: where its tightened margin levels start
+    nominal_x: dict = field(default_factory=dict)
     _solver: Any = None
     cap: _IterationCap | None = None  # stops the exact solver early (set per call)
 
@@ -1351,8 +1355,13 @@ def program_key(options: SolveOptions) -> tuple:
 
 
 def solve_compiled(c: Compiler, options: SolveOptions | None = None,
-                   program: Program | None = None, margin: float = 0.0) -> SolveResult:
+                   program: Program | None = None, margin: float = 0.0,
+                   x_start: np.ndarray | None = None) -> SolveResult:
     """Solve the compiled NLP.
+
+    With ``x_start`` (a point of the same variables: the nominal optimum, for a tightened
+    margin level) step 1 is skipped: the whole program is tried from there, the exact one
+    first and the elastic one if that fails.
 
     1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
        constraints active, solved as an *elastic* program (geometry and stability groups
@@ -1381,7 +1390,9 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
                if c.groups else np.zeros(0))
     exact_iterations = 0
-    for k in range(1, c.k + 1):
+    if x_start is not None:
+        x = np.clip(np.asarray(x_start, float), lbx, ubx)
+    for k in range(1, c.k + 1 if x_start is None else 1):
         free = block_k == k
         if not free.any():
             continue
@@ -1406,7 +1417,23 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     for attempt in range(max(1, options.seeds)):
         attempts += 1
         elastic = lazy.get() if lazy.built or attempt > 0 else None
-        if attempt == 0:
+        if attempt == 0 and x_start is not None:
+            # from a neighbouring optimum: the exact program first (a few dozen iterations
+            # settle it when the tightened program is feasible nearby), else the elastic one
+            program.cap.start(STAGE_MAX_ITER)
+            sol = solver(x0=x, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+            stats = solver.stats()
+            exact_iterations += int(stats.get("iter_count", 0))
+            x_sol = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+            stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
+                             f"{stats.get('return_status')}")
+            if stats.get("success", False) and not _violations(c, report(x_sol)):
+                status = str(stats.get("return_status", ""))
+                best = (x_sol, 0.0)
+                break
+            x0 = x
+            total = lazy.exact_slack(x, report)
+        elif attempt == 0:
             x0 = x
             total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
         else:
@@ -1424,7 +1451,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         # feasible, or so nearly that the exact program is worth a try from here; from a
         # feasible point the polish only improves the objective, and one that has not
         # settled within a few dozen iterations keeps the point it started from
-        program.cap.start(STAGE_MAX_ITER if total <= SLACK_TOL else None)
+        settled = total <= SLACK_TOL and not _violations(c, report(x0))
+        program.cap.start(STAGE_MAX_ITER if settled else None)
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         exact_iterations += int(stats.get("iter_count", 0))
@@ -1451,6 +1479,25 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                        iterations=exact_iterations + lazy.iterations,
                        attempts=attempts, n_variables=int(nlp["x"].shape[0]),
                        n_constraints=ng, status=status if not violations else "infeasible")
+
+
+def start_from(source: Compiler, x: np.ndarray, target: Compiler) -> np.ndarray:
+    """A starting point for ``target`` from a solution ``x`` of ``source`` (the same
+    skeleton compiled in another mode): every variable block the two share (same keyframe and
+    name, same size) takes its value from ``x``, the others their initial guess."""
+    values: dict[str, list[np.ndarray]] = {}
+    offset = 0
+    for key, block in zip(source._xkeys, source._x, strict=True):
+        n = block.shape[0]
+        values.setdefault(key, []).append(np.asarray(x[offset:offset + n], float))
+        offset += n
+    out, used = [], {}
+    for key, block, init in zip(target._xkeys, target._x, target._x0, strict=True):
+        i = used.get(key, 0)
+        used[key] = i + 1
+        known = values.get(key, [])
+        out.append(known[i] if i < len(known) and len(known[i]) == block.shape[0] else init)
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,

@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from lgpforce import operators as ops
@@ -28,6 +28,7 @@ from lgpforce.nlp import (
     build_program,
     program_key,
     solve_compiled,
+    start_from,
 )
 from lgpforce.nlp import compile_skeleton as _compile
 from lgpforce.plan import certificate
@@ -146,6 +147,20 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     return entry
 
 
+def _nominal_start(problem: Problem, sk: Skeleton, options: SolveOptions, c: Compiler
+                   ) -> Any:
+    """Where a tightened margin level of ``sk`` starts: the nominal program's optimum for
+    this seed (solved by the margin ladder first; solved here if not, with the default
+    restarts), mapped onto the robust program's variables; None if the nominal program has
+    no feasible point."""
+    nominal_c, nominal = _compiled(problem, sk, 0.0, options)
+    if options.seed not in nominal.nominal_x:
+        solved = solve_compiled(nominal_c, replace(options, seeds=SolveOptions().seeds), nominal)
+        nominal.nominal_x[options.seed] = solved.x if solved.success else None
+    x = nominal.nominal_x[options.seed]
+    return None if x is None else start_from(nominal_c, x, c)
+
+
 def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
             ) -> SolveResult | None:
     """The stability bound (:func:`lgpforce.relax.stability_bound`): an infeasible result
@@ -214,10 +229,13 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     if pruned is not None:
         result = pruned
     else:
+        start_x = _nominal_start(problem, sk, options, c) if margin > 0 else None
         with _phase(phases, "build"):
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
-            result = solve_compiled(c, options, program, margin)
+            result = solve_compiled(c, options, program, margin, x_start=start_x)
+        if margin == 0 and result.success and program.nominal_x.get(options.seed) is None:
+            program.nominal_x[options.seed] = result.x
     with _phase(phases, "certificate"):
         plan = certificate(result)
     plan["timing"]["phases"] = phases

@@ -70,3 +70,36 @@ def test_the_iteration_cap_stops_a_solve_where_it_is_told() -> None:
     solver(**kw)
     assert solver.stats()["return_status"] != "User_Requested_Stop"
     assert solver.stats()["iter_count"] > 3
+
+
+def test_a_tightened_level_starts_from_the_nominal_optimum() -> None:
+    """The robust program shares the nominal program's variable blocks (same keyframe and
+    name) and adds its own; from the nominal optimum a tightened level is settled by the
+    exact program alone, in fewer iterations than the cold staged warm start."""
+    from lgpforce.nlp import solve_compiled, start_from
+
+    problem = load_problem(ROOT / "problems" / "bottle_robust_surfaces.yaml")
+    sk = load_skeleton(str(ROOT / "skeletons" / "bottle_red_mat_palm.txt"))
+    nominal_c, nominal = _compiled(problem, sk, 0.0, SolveOptions())
+    solved = solve_compiled(nominal_c, SolveOptions(), nominal)
+    assert solved.success
+    robust_c, robust = _compiled(problem, sk, 0.2, SolveOptions())
+    x = start_from(nominal_c, solved.x, robust_c)
+    shared = set(nominal_c._xkeys) & set(robust_c._xkeys)
+    assert shared and set(robust_c._xkeys) - shared  # the robust program has blocks of its own
+    offset = 0
+    nominal_at = {}
+    for key, block in zip(nominal_c._xkeys, nominal_c._x, strict=True):
+        nominal_at[key] = solved.x[offset:offset + block.shape[0]]
+        offset += block.shape[0]
+    offset = 0
+    for key, block, init in zip(robust_c._xkeys, robust_c._x, robust_c._x0, strict=True):
+        n = block.shape[0]
+        np.testing.assert_array_equal(x[offset:offset + n],
+                                      nominal_at[key] if key in shared else init)
+        offset += n
+    options = SolveOptions(seeds=1)
+    warm = solve_compiled(robust_c, options, robust, margin=0.2, x_start=x)
+    cold = solve_compiled(robust_c, options, robust, margin=0.2)
+    assert warm.success and cold.success
+    assert warm.iterations < cold.iterations
