@@ -1390,8 +1390,23 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
                if c.groups else np.zeros(0))
     exact_iterations = 0
+    status = "not run"
+    settled: np.ndarray | None = None
     if x_start is not None:
-        x = np.clip(np.asarray(x_start, float), lbx, ubx)
+        # from a neighbouring optimum: the exact program alone settles a tightened level
+        # that is feasible nearby within a few dozen iterations
+        program.cap.start(STAGE_MAX_ITER)
+        sol = solver(x0=np.clip(np.asarray(x_start, float), lbx, ubx), lbx=lbx, ubx=ubx,
+                     lbg=lbg, ubg=ubg)
+        stats = solver.stats()
+        exact_iterations += int(stats.get("iter_count", 0))
+        x_sol = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+        stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
+                         f"{stats.get('return_status')}")
+        if stats.get("success", False) and not _violations(c, report(x_sol)):
+            settled, status = x_sol, str(stats.get("return_status", ""))
+        else:  # the elastic program from the start decides (step 3)
+            x = np.clip(np.asarray(x_start, float), lbx, ubx)
     for k in range(1, c.k + 1 if x_start is None else 1):
         free = block_k == k
         if not free.any():
@@ -1413,27 +1428,14 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                          f"iterations, {stats.get('return_status')}), elastic "
                          f"{lazy.get().last}")
     rng = np.random.default_rng(options.seed)
-    attempts, status, best = 0, "not run", None
+    attempts, best = 0, None
     for attempt in range(max(1, options.seeds)):
         attempts += 1
         elastic = lazy.get() if lazy.built or attempt > 0 else None
-        if attempt == 0 and x_start is not None:
-            # from a neighbouring optimum: the exact program first (a few dozen iterations
-            # settle it when the tightened program is feasible nearby), else the elastic one
-            program.cap.start(STAGE_MAX_ITER)
-            sol = solver(x0=x, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-            stats = solver.stats()
-            exact_iterations += int(stats.get("iter_count", 0))
-            x_sol = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
-            stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
-                             f"{stats.get('return_status')}")
-            if stats.get("success", False) and not _violations(c, report(x_sol)):
-                status = str(stats.get("return_status", ""))
-                best = (x_sol, 0.0)
-                break
-            x0 = x
-            total = lazy.exact_slack(x, report)
-        elif attempt == 0:
+        if settled is not None:
+            best = (settled, 0.0)
+            break
+        if attempt == 0:
             x0 = x
             total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
         else:
