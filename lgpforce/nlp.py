@@ -1227,8 +1227,9 @@ class Program:
     #: the stability bound's verdict per (margin level, seed): deterministic, so a warm solve
     #: of the same program does not run it again
     bound_verdicts: dict = field(default_factory=dict)
-    #: a nominal program's feasible optimum per seed: where its tightened margin levels start
-    nominal_x: dict = field(default_factory=dict)
+    #: feasible optima per (margin level, seed), None if infeasible: where the tightened
+    #: levels of the same skeleton, and skeletons extending it, start
+    solutions: dict = field(default_factory=dict)
     _solver: Any = None
     cap: _IterationCap | None = None  # stops the exact solver early (set per call)
 
@@ -1356,12 +1357,15 @@ def program_key(options: SolveOptions) -> tuple:
 
 def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                    program: Program | None = None, margin: float = 0.0,
-                   x_start: np.ndarray | None = None) -> SolveResult:
+                   x_start: np.ndarray | None = None, solved_keyframes: int | None = None
+                   ) -> SolveResult:
     """Solve the compiled NLP.
 
-    With ``x_start`` (a point of the same variables: the nominal optimum, for a tightened
-    margin level) step 1 is skipped: the whole program is tried from there, the exact one
-    first and the elastic one if that fails.
+    With ``x_start`` (a point of the same variables) and no ``solved_keyframes`` (the nominal
+    optimum, for a tightened margin level) step 1 is skipped: the whole program is tried
+    from there, the exact one first and the elastic one if that fails. With
+    ``solved_keyframes = p`` (keyframes ``1..p`` of ``x_start`` are a solved prefix of this
+    skeleton) step 1 runs from ``x_start`` for the keyframes after ``p`` only.
 
     1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
        constraints active, solved as an *elastic* program (geometry and stability groups
@@ -1392,7 +1396,12 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     exact_iterations = 0
     status = "not run"
     settled: np.ndarray | None = None
-    if x_start is not None:
+    first_stage = 1
+    if x_start is not None and solved_keyframes is not None:
+        x = np.clip(np.asarray(x_start, float), lbx, ubx)
+        first_stage = solved_keyframes + 1
+    elif x_start is not None:
+        first_stage = c.k + 1
         # from a neighbouring optimum: the exact program alone settles a tightened level
         # that is feasible nearby within a few dozen iterations
         program.cap.start(STAGE_MAX_ITER)
@@ -1407,7 +1416,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             settled, status = x_sol, str(stats.get("return_status", ""))
         else:  # the elastic program from the start decides (step 3)
             x = np.clip(np.asarray(x_start, float), lbx, ubx)
-    for k in range(1, c.k + 1 if x_start is None else 1):
+    elastic_used = False
+    for k in range(first_stage, c.k + 1):
         free = block_k == k
         if not free.any():
             continue
@@ -1424,6 +1434,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
             continue
         x, _slack = lazy.get().solve(x, keyframe=k)
+        elastic_used = True
         stats_log.append(f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
                          f"iterations, {stats.get('return_status')}), elastic "
                          f"{lazy.get().last}")
@@ -1431,7 +1442,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     attempts, best = 0, None
     for attempt in range(max(1, options.seeds)):
         attempts += 1
-        elastic = lazy.get() if lazy.built or attempt > 0 else None
+        # (whether an earlier solve of this program built the elastic twin does not matter)
+        elastic = lazy.get() if elastic_used or attempt > 0 else None
         if settled is not None:
             best = (settled, 0.0)
             break

@@ -147,18 +147,60 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     return entry
 
 
-def _nominal_start(problem: Problem, sk: Skeleton, options: SolveOptions, c: Compiler
-                   ) -> Any:
-    """Where a tightened margin level of ``sk`` starts: the nominal program's optimum for
-    this seed (solved by the margin ladder first; solved here if not, with the default
-    restarts), mapped onto the robust program's variables; None if the nominal program has
-    no feasible point."""
-    nominal_c, nominal = _compiled(problem, sk, 0.0, options)
-    if options.seed not in nominal.nominal_x:
-        solved = solve_compiled(nominal_c, replace(options, seeds=SolveOptions().seeds), nominal)
-        nominal.nominal_x[options.seed] = solved.x if solved.success else None
-    x = nominal.nominal_x[options.seed]
-    return None if x is None else start_from(nominal_c, x, c)
+#: The forceful operators: the search solves a skeleton's prefix up to the first of them on
+#: its own (its pose bound), and the whole skeleton starts from that prefix's optimum.
+FORCEFUL = frozenset({"grasp_twist", "contact_twist", "tool_twist", "hand_twist", "slice_cut"})
+
+
+def _prefix_length(sk: Skeleton) -> int | None:
+    """The length of ``sk``'s prefix up to its first forceful action, if a proper prefix."""
+    first = next((i for i, a in enumerate(sk.actions) if a.name in FORCEFUL), None)
+    return first + 1 if first is not None and first + 1 < len(sk) else None
+
+
+def _solve_program(problem: Problem, sk: Skeleton, c: Compiler, program: Program,
+                   options: SolveOptions, margin: float) -> SolveResult:
+    """The NLP solve of a compiled skeleton that passed its stability bound, from its start
+    (:func:`_start`); the optimum is kept on the program for skeletons starting from it."""
+    x_start, solved_keyframes = _start(problem, sk, options, margin, c)
+    result = solve_compiled(c, options, program, margin, x_start=x_start,
+                            solved_keyframes=solved_keyframes)
+    program.solutions.setdefault((margin, options.seed),
+                                 result.x if result.success else None)
+    return result
+
+
+def _solution(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float
+              ) -> tuple[Compiler, Any] | None:
+    """The compiled ``sk`` and its optimum at this margin level and seed (solved on first
+    use, then kept on its program: the same point whoever asks first); None if it has no
+    feasible point."""
+    c, program = _compiled(problem, sk, margin, options)
+    key = (margin, options.seed)
+    if key not in program.solutions:
+        if bounded(c, program, options, margin) is not None:
+            program.solutions[key] = None
+        else:
+            _solve_program(problem, sk, c, program, options, margin)
+    x = program.solutions[key]
+    return None if x is None else (c, x)
+
+
+def _start(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float, c: Compiler
+           ) -> tuple[Any, int | None]:
+    """Where the solve of ``sk`` starts (``x_start``, ``solved_keyframes`` of
+    :func:`solve_compiled`): a tightened level from the nominal optimum of the same skeleton
+    and seed (with the default restarts, as the margin ladder solves it first); a nominal
+    program with a forceful action before its end from the optimum of the prefix up to that
+    action (which the search has just solved for its pose bound); else cold."""
+    if margin > 0:
+        found = _solution(problem, sk, replace(options, seeds=SolveOptions().seeds), 0.0)
+        return (None, None) if found is None else (start_from(*found, c), None)
+    prefix = _prefix_length(sk)
+    if prefix is not None:
+        found = _solution(problem, Skeleton(sk.actions[:prefix]), options, 0.0)
+        return (None, None) if found is None else (start_from(*found, c), prefix)
+    return None, None
 
 
 def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
@@ -200,7 +242,9 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     ``options.seed``). ``margin`` in [0, 1] tightens every stability constraint to that
     chance-constraint level (robust mode, docs/robustness.md). With ``paths`` (default: when
     the goal is required, i.e. not for the search's prefixes) the plan must also pass the
-    path bound (:func:`add_paths`).
+    path bound (:func:`add_paths`). The NLP starts from the optimum of the skeleton's prefix
+    up to its first forceful action (when that is not the last action), a tightened level
+    from the nominal optimum (:func:`_start`).
 
     Raises :class:`SkeletonError` for a skeleton that does not fit the problem (unknown
     action, wrong arguments); a skeleton whose symbolic preconditions break or whose NLP is
@@ -229,13 +273,10 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     if pruned is not None:
         result = pruned
     else:
-        start_x = _nominal_start(problem, sk, options, c) if margin > 0 else None
         with _phase(phases, "build"):
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
-            result = solve_compiled(c, options, program, margin, x_start=start_x)
-        if margin == 0 and result.success and program.nominal_x.get(options.seed) is None:
-            program.nominal_x[options.seed] = result.x
+            result = _solve_program(problem, sk, c, program, options, margin)
     with _phase(phases, "certificate"):
         plan = certificate(result)
     plan["timing"]["phases"] = phases

@@ -34,13 +34,10 @@ from dataclasses import dataclass, field, replace
 
 from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import PlanResult, as_skeleton, solve_skeleton
+from lgpforce.planner import FORCEFUL, PlanResult, as_skeleton, solve_skeleton
 from lgpforce.problem import Problem, root_object
 from lgpforce.robust import MarginLadder, format_cost, plan_cost
 from lgpforce.skeleton import Skeleton
-
-#: Actions that exert a task wrench (their keyframes carry forceful kinematic chains).
-FORCEFUL = frozenset({"grasp_twist", "contact_twist", "tool_twist", "hand_twist", "slice_cut"})
 
 
 @dataclass
