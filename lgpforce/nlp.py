@@ -1102,12 +1102,11 @@ class Compiler:
     # --- transcription ------------------------------------------------------------------
 
     def transcribe(self, margin_weight: float) -> tuple[dict, dict]:
+        """The NLP (``x``, ``f``, ``g``, and the margin parameter ``p`` in robust mode) and
+        its bounds and initial guess; the solvers take it through :func:`merged`."""
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*[grp.expr for grp in self.groups]) if self.groups else ca.SX(0, 1)
         f = self.cost + margin_weight * sum(self.margin_terms, ca.SX(0))
-        # merge repeated subexpressions (SX graphs keep duplicates): ~30% fewer nodes
-        g = ca.cse(g)
-        f = ca.cse(f)
         nlp = {"x": x, "f": f, "g": g}
         if self.robust:
             nlp["p"] = self.kappa
@@ -1237,7 +1236,7 @@ class Program:
     def solver(self) -> Any:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
-            self._solver = _ipopt(self.nlp, self.options, callback=self.cap,
+            self._solver = _ipopt(self.lazy.merged.get(), self.options, callback=self.cap,
                                   hessian=self.lazy.hessian.exact())
         return self._solver
 
@@ -1248,9 +1247,13 @@ class _Hessian:
     onto the exact ones (its slacks enter linearly). Generating it is most of a solver's
     build time."""
 
-    def __init__(self, nlp: dict, options: SolveOptions):
-        self.nlp, self.options = nlp, options
+    def __init__(self, merged: _Merged, options: SolveOptions):
+        self.merged, self.options = merged, options
         self._fn: Any = None
+
+    @property
+    def nlp(self) -> dict:
+        return self.merged.get()
 
     def exact(self) -> Any:
         """``hess_lag`` of the exact program, or None when Ipopt approximates it."""
@@ -1348,6 +1351,25 @@ def build_program(c: Compiler, options: SolveOptions) -> Program:
                                             if c.groups else ca.SX(0, 1)])
     return Program(nlp, bounds, options, report,
                    _LazyElastic(c, nlp, bounds, options))
+
+
+def merged(nlp: dict) -> dict:
+    """``nlp`` with repeated subexpressions merged (SX graphs keep duplicates): ~30% fewer
+    nodes for the solvers to differentiate and evaluate; the stability bound, which most
+    rejected skeletons end at, needs only a few rows and skips it."""
+    return nlp | {"f": ca.cse(nlp["f"]), "g": ca.cse(nlp["g"])}
+
+
+class _Merged:
+    """:func:`merged` of a program's NLP, computed on first use."""
+
+    def __init__(self, nlp: dict):
+        self.nlp, self._done = nlp, None
+
+    def get(self) -> dict:
+        if self._done is None:
+            self._done = merged(self.nlp)
+        return self._done
 
 
 def program_key(options: SolveOptions) -> tuple:
@@ -1546,8 +1568,9 @@ class _LazyElastic:
     """Builds the elastic program on first use (most solves never need it)."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
-        self.hessian = _Hessian(nlp, options)
-        self.args = (c, nlp, bounds, options, self.hessian)
+        self.merged = _Merged(nlp)
+        self.hessian = _Hessian(self.merged, options)
+        self.args = (c, bounds, options, self.hessian)
         self.program: _Elastic | None = None
         self.c = c
 
@@ -1569,7 +1592,8 @@ class _LazyElastic:
 
     def get(self) -> _Elastic:
         if self.program is None:
-            self.program = _Elastic(*self.args)
+            c, bounds, options, hessian = self.args
+            self.program = _Elastic(c, self.merged.get(), bounds, options, hessian)
             self.program.level = getattr(self, "level", None)
         return self.program
 
