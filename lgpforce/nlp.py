@@ -1226,7 +1226,7 @@ class Program:
     #: the stability bound's verdict per (margin level, seed): deterministic, so a warm solve
     #: of the same program does not run it again
     bound_verdicts: dict = field(default_factory=dict)
-    #: feasible optima per (margin level, seed), None if infeasible: where the tightened
+    #: feasible optima per (margin level, seed, restarts), None if infeasible: where the tightened
     #: levels of the same skeleton, and skeletons extending it, start
     solutions: dict = field(default_factory=dict)
     _solver: Any = None
@@ -1487,8 +1487,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         # feasible, or so nearly that the exact program is worth a try from here; from a
         # feasible point the polish only improves the objective, and one that has not
         # settled within a few dozen iterations keeps the point it started from
-        settled = total <= SLACK_TOL and not _violations(c, report(x0))
-        program.cap.start(STAGE_MAX_ITER if settled else None)
+        feasible_start = total <= SLACK_TOL and not _violations(c, report(x0))
+        program.cap.start(STAGE_MAX_ITER if feasible_start else None)
         sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         stats = solver.stats()
         exact_iterations += int(stats.get("iter_count", 0))

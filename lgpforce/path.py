@@ -43,10 +43,10 @@ Optimisation (one CasADi ``nlpsol`` per arm model and waypoint count, built once
     clearance next to a zone; near a free end ramping from the endpoint's own gap. Slots are
     filled at the initial guess and re-filled at the solution while some pair ends up closer
     than its bound (:data:`ACTIVATION_ROUNDS`). A guess that already meets every constraint
-    (to :data:`GUESS_TOL`) is kept without Ipopt: a straight line is the optimum of the
-    smoothness objective. Ipopt runs with the objective's (constant) Hessian as a
-    Gauss-Newton Hessian and stops at a feasible point whose objective has settled
-    (:data:`IPOPT_OPTIONS`).
+    (to :data:`GUESS_TOL`) is kept without Ipopt (a straight line is then the optimum of the
+    smoothness objective; another guess is kept unsmoothed). Ipopt runs with the objective's
+    (constant) Hessian as a Gauss-Newton Hessian and stops at a feasible point whose
+    objective has settled (:data:`IPOPT_OPTIONS`).
 
 Certification (independent of the optimiser)
     Every segment is re-checked on a dense linear interpolation of its waypoints (``dense``
@@ -405,8 +405,9 @@ class _Solver:
     def feasible(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
                  lbg: np.ndarray, ubg: np.ndarray) -> bool:
         """Whether ``x0`` already satisfies every bound and constraint of the program (to
-        :data:`GUESS_TOL`): a feasible straight-line guess is the optimum of the smoothness
-        objective without constraints, so Ipopt would only confirm it."""
+        :data:`GUESS_TOL`): such a guess is kept as it is (a straight line is then also the
+        optimum of the smoothness objective; a guess through the home configuration or along
+        an IK path is feasible but not smoothed)."""
         if self._g is None:
             self._g = self.solver.get_function("nlp_g")
         if np.any(x0 < lbx - GUESS_TOL) or np.any(x0 > ubx + GUESS_TOL):

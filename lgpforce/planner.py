@@ -165,7 +165,7 @@ def _solve_program(problem: Problem, sk: Skeleton, c: Compiler, program: Program
     x_start, solved_keyframes = _start(problem, sk, options, margin, c)
     result = solve_compiled(c, options, program, margin, x_start=x_start,
                             solved_keyframes=solved_keyframes)
-    program.solutions.setdefault((margin, options.seed),
+    program.solutions.setdefault((margin, options.seed, options.seeds),
                                  result.x if result.success else None)
     return result
 
@@ -176,7 +176,7 @@ def _solution(problem: Problem, sk: Skeleton, options: SolveOptions, margin: flo
     use, then kept on its program: the same point whoever asks first); None if it has no
     feasible point."""
     c, program = _compiled(problem, sk, margin, options)
-    key = (margin, options.seed)
+    key = (margin, options.seed, options.seeds)
     if key not in program.solutions:
         if bounded(c, program, options, margin) is not None:
             program.solutions[key] = None
