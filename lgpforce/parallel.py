@@ -41,7 +41,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from lgpforce.nlp import SolveOptions, Violation
-from lgpforce.planner import PlanResult, scene_of
+from lgpforce.planner import PlanResult, prefix_length, scene_of
 from lgpforce.problem import Problem
 from lgpforce.robust import MarginLadder, PlanEstimate
 from lgpforce.search import (
@@ -191,8 +191,9 @@ class _Replayer(_Evaluator):
                   if math.isfinite(self.threshold) else 0.0)
         keys: set[tuple] = {("key", margin, subproblem_key(self.problem, sk, i))
                             for i in forceful}
-        if forceful and forceful[0] + 1 < len(sk):
-            keys.add(("prefix", str(Skeleton(sk.actions[: forceful[0] + 1])), margin))
+        n_prefix = prefix_length(sk)
+        if n_prefix is not None:
+            keys.add(("prefix", str(Skeleton(sk.actions[:n_prefix])), margin))
         return keys
 
 

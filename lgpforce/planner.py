@@ -152,7 +152,7 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
 FORCEFUL = frozenset({"grasp_twist", "contact_twist", "tool_twist", "hand_twist", "slice_cut"})
 
 
-def _prefix_length(sk: Skeleton) -> int | None:
+def prefix_length(sk: Skeleton) -> int | None:
     """The length of ``sk``'s prefix up to its first forceful action, if a proper prefix."""
     first = next((i for i, a in enumerate(sk.actions) if a.name in FORCEFUL), None)
     return first + 1 if first is not None and first + 1 < len(sk) else None
@@ -196,7 +196,7 @@ def _start(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,
     if margin > 0:
         found = _solution(problem, sk, replace(options, seeds=SolveOptions().seeds), 0.0)
         return (None, None) if found is None else (start_from(*found, c), None)
-    prefix = _prefix_length(sk)
+    prefix = prefix_length(sk)
     if prefix is not None:
         found = _solution(problem, Skeleton(sk.actions[:prefix]), options, 0.0)
         return (None, None) if found is None else (start_from(*found, c), prefix)

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 
 from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import FORCEFUL, PlanResult, as_skeleton, solve_skeleton
+from lgpforce.planner import FORCEFUL, PlanResult, as_skeleton, prefix_length, solve_skeleton
 from lgpforce.problem import Problem, root_object
 from lgpforce.robust import MarginLadder, format_cost, plan_cost
 from lgpforce.skeleton import Skeleton
@@ -257,8 +257,9 @@ class _Evaluator:
                        if k in self.infeasible_keys), None)
         if cached is not None:
             return None, Attempt(text, "cache", False, 0.0, cached, margin=margin)
-        if forceful and forceful[0] + 1 < len(sk):
-            prefix = Skeleton(sk.actions[: forceful[0] + 1])
+        n_prefix = prefix_length(sk)
+        if n_prefix is not None:
+            prefix = Skeleton(sk.actions[:n_prefix])
             key = (str(prefix), margin)
             if key not in self.prefix_verdict:
                 pre = self._solve(prefix, False, margin)

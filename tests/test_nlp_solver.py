@@ -109,11 +109,11 @@ def test_a_skeleton_starts_from_its_solved_prefix_and_needs_fewer_iterations() -
     """The two-arm bottle: the prefix up to the twist is solved on its own (the search's pose
     bound); the whole skeleton's warm start then runs only for the keyframe after it."""
     from lgpforce.nlp import solve_compiled
-    from lgpforce.planner import _prefix_length, _start
+    from lgpforce.planner import _start, prefix_length
 
     problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
     sk = load_skeleton(str(ROOT / "skeletons" / "bottle_second_arm.txt"))
-    assert _prefix_length(sk) == 2
+    assert prefix_length(sk) == 2
     c, program = _compiled(problem, sk, 0.0, SolveOptions())
     x_start, solved = _start(problem, sk, SolveOptions(), 0.0, c)
     assert solved == 2 and x_start is not None
