@@ -1416,28 +1416,34 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
                if c.groups else np.zeros(0))
     exact_iterations = 0
+
+    def exact(x0: np.ndarray, limit: int | None, **bounds_: np.ndarray
+              ) -> tuple[np.ndarray, dict]:
+        """The exact program from ``x0`` (``bounds_``: the staged ones, else the whole
+        program's), stopped after ``limit`` iterations: its point and Ipopt's stats."""
+        nonlocal exact_iterations
+        program.cap.start(limit)
+        sol = solver(x0=x0, **({"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg} | bounds_))
+        stats = solver.stats()
+        exact_iterations += int(stats.get("iter_count", 0))
+        return np.array(sol["x"]).reshape(-1), stats
+
     status = "not run"
     settled: np.ndarray | None = None
     first_stage = 1
-    if x_start is not None and solved_keyframes is not None:
+    if x_start is not None:
         x = np.clip(np.asarray(x_start, float), lbx, ubx)
-        first_stage = solved_keyframes + 1
-    elif x_start is not None:
-        first_stage = c.k + 1
+        first_stage = c.k + 1 if solved_keyframes is None else solved_keyframes + 1
+    if x_start is not None and solved_keyframes is None:
         # from a neighbouring optimum: the exact program alone settles a tightened level
-        # that is feasible nearby within a few dozen iterations
-        program.cap.start(STAGE_MAX_ITER)
-        sol = solver(x0=np.clip(np.asarray(x_start, float), lbx, ubx), lbx=lbx, ubx=ubx,
-                     lbg=lbg, ubg=ubg)
-        stats = solver.stats()
-        exact_iterations += int(stats.get("iter_count", 0))
-        x_sol = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+        # that is feasible nearby within a few dozen iterations; else the elastic program
+        # from the start decides (step 3)
+        x_sol, stats = exact(x, STAGE_MAX_ITER)
+        x_sol = np.clip(x_sol, lbx, ubx)
         stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
                          f"{stats.get('return_status')}")
         if stats.get("success", False) and not _violations(c, report(x_sol)):
             settled, status = x_sol, str(stats.get("return_status", ""))
-        else:  # the elastic program from the start decides (step 3)
-            x = np.clip(np.asarray(x_start, float), lbx, ubx)
     elastic_used = False
     for k in range(first_stage, c.k + 1):
         free = block_k == k
@@ -1446,13 +1452,11 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         active = group_k == k
         # the exact program first, staged through bounds; the elastic one (built only when
         # needed) when a stage fails
-        program.cap.start(STAGE_MAX_ITER)
-        sol = solver(x0=x, lbx=np.where(free, lbx, x), ubx=np.where(free, ubx, x),
-                     lbg=np.where(active, lbg, -np.inf), ubg=np.where(active, ubg, np.inf))
-        stats = solver.stats()
-        exact_iterations += int(stats.get("iter_count", 0))
+        x_stage, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(free, lbx, x),
+                               ubx=np.where(free, ubx, x), lbg=np.where(active, lbg, -np.inf),
+                               ubg=np.where(active, ubg, np.inf))
         if stats.get("success", False):
-            x = np.clip(np.array(sol["x"]).reshape(-1), lbx, ubx)
+            x = np.clip(x_stage, lbx, ubx)
             stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
             continue
         x, _slack = lazy.get().solve(x, keyframe=k)
@@ -1461,14 +1465,11 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                          f"iterations, {stats.get('return_status')}), elastic "
                          f"{lazy.get().last}")
     rng = np.random.default_rng(options.seed)
-    attempts, best = 0, None
-    for attempt in range(max(1, options.seeds)):
+    attempts, best = (1, (settled, 0.0)) if settled is not None else (0, None)
+    for attempt in range(max(1, options.seeds) if settled is None else 0):
         attempts += 1
         # (whether an earlier solve of this program built the elastic twin does not matter)
         elastic = lazy.get() if elastic_used or attempt > 0 else None
-        if settled is not None:
-            best = (settled, 0.0)
-            break
         if attempt == 0:
             x0 = x
             total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
@@ -1487,20 +1488,17 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         # feasible, or so nearly that the exact program is worth a try from here; from a
         # feasible point the polish only improves the objective, and one that has not
         # settled within a few dozen iterations keeps the point it started from
-        feasible_start = total <= SLACK_TOL and not _violations(c, report(x0))
-        program.cap.start(STAGE_MAX_ITER if feasible_start else None)
-        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        stats = solver.stats()
-        exact_iterations += int(stats.get("iter_count", 0))
+        start_feasible = not _violations(c, report(x0))
+        x_sol, stats = exact(x0, STAGE_MAX_ITER if total <= SLACK_TOL and start_feasible
+                             else None)
         status = str(stats.get("return_status", ""))
-        x_sol = np.array(sol["x"]).reshape(-1)
         viol = _violations(c, report(x_sol))
         stats_log.append(f"polish {attempt}: {stats.get('iter_count')} iterations, {status}, "
                          f"{len(viol)} groups violated")
         if not viol:
             best = (x_sol, 0.0)
             break
-        if not _violations(c, report(x0)):  # the elastic point itself is feasible
+        if start_feasible:  # the elastic point itself is feasible
             best = (x0, 0.0)
             break
     if options.verbose:
@@ -1570,9 +1568,8 @@ class _LazyElastic:
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
         self.merged = _Merged(nlp)
         self.hessian = _Hessian(self.merged, options)
-        self.args = (c, bounds, options, self.hessian)
+        self.c, self.bounds, self.options = c, bounds, options
         self.program: _Elastic | None = None
-        self.c = c
 
     @property
     def built(self) -> bool:
@@ -1592,8 +1589,8 @@ class _LazyElastic:
 
     def get(self) -> _Elastic:
         if self.program is None:
-            c, bounds, options, hessian = self.args
-            self.program = _Elastic(c, self.merged.get(), bounds, options, hessian)
+            self.program = _Elastic(self.c, self.merged.get(), self.bounds, self.options,
+                                    self.hessian)
             self.program.level = getattr(self, "level", None)
         return self.program
 
@@ -1649,8 +1646,8 @@ class _Elastic:
                                        for b, k in zip(c._x, c._xk, strict=True)]
                                       ) if c._x else np.zeros(0)
         # how far each soft row exceeds its bounds (an infinite bound never binds)
-        excess = ca.fmax(pick(g, np.flatnonzero(soft)) - ca.DM(ub[soft]),
-                         ca.DM(lb[soft]) - pick(g, np.flatnonzero(soft)))
+        g_soft = pick(g, np.flatnonzero(soft))
+        excess = ca.fmax(g_soft - ca.DM(ub[soft]), ca.DM(lb[soft]) - g_soft)
         inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
         self._residual = ca.Function("soft", inputs, [excess if n else ca.SX(0, 1)])
         self.iterations = 0
