@@ -1185,6 +1185,10 @@ class SolveResult:
     n_variables: int
     n_constraints: int
     status: str
+    #: a restart drawn from the seed ran (else the result is the same for every seed)
+    seeded: bool = False
+    #: taken from an identical earlier solve of the same program (``lgpforce.planner``)
+    reused: bool = False
 
     def evaluate(self, expr: Any) -> Any:
         """Numeric value of a compiled expression at the solution."""
@@ -1223,12 +1227,16 @@ class Program:
     report: Any
     lazy: _LazyElastic
     closures: list | None = None  # the stability bound's sub-programs (lgpforce.relax)
-    #: the stability bound's verdict per (margin level, seed): deterministic, so a warm solve
-    #: of the same program does not run it again
+    #: the stability bound's verdict per (margin level, seed), the seed None when no restart
+    #: drawn from it ran: deterministic, so a warm solve of the same program does not run it
+    #: again
     bound_verdicts: dict = field(default_factory=dict)
     #: feasible optima per (margin level, seed, restarts), None if infeasible: where the tightened
     #: levels of the same skeleton, and skeletons extending it, start
     solutions: dict = field(default_factory=dict)
+    #: solve results that drew nothing from their seed, per (margin level, restarts, start):
+    #: the same for every seed, so another seed takes them (``lgpforce.planner``)
+    unseeded: dict = field(default_factory=dict)
     _solver: Any = None
     cap: _IterationCap | None = None  # stops the exact solver early (set per call)
 
@@ -1512,7 +1520,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                        seconds=time.perf_counter() - start,
                        iterations=exact_iterations + lazy.iterations,
                        attempts=attempts, n_variables=int(nlp["x"].shape[0]),
-                       n_constraints=ng, status=status if not violations else "infeasible")
+                       n_constraints=ng, status=status if not violations else "infeasible",
+                       seeded=attempts > 1)
 
 
 def start_from(source: Compiler, x: np.ndarray, target: Compiler) -> np.ndarray:

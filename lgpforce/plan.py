@@ -83,7 +83,8 @@ def certificate(result: SolveResult, timing: dict[str, Any] | None = None) -> di
                    "bounds": {"sequence": 1}, "nlp": {
                        "variables": result.n_variables, "constraints": result.n_constraints,
                        "iterations": result.iterations, "attempts": result.attempts,
-                       "ipopt_status": result.status}} | (timing or {}),
+                       "ipopt_status": result.status, "reused": result.reused}}
+        | (timing or {}),
         "skeleton": [{"action": a.name, "args": _action_args(c, a)}
                      for a in c.skeleton.actions],
         "skeleton_text": str(c.skeleton),

@@ -17,6 +17,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
+
 from lgpforce import operators as ops
 from lgpforce.nlp import (
     CompileError,
@@ -161,10 +163,23 @@ def prefix_length(sk: Skeleton) -> int | None:
 def _solve_program(problem: Problem, sk: Skeleton, c: Compiler, program: Program,
                    options: SolveOptions, margin: float) -> SolveResult:
     """The NLP solve of a compiled skeleton that passed its stability bound, from its start
-    (:func:`_start`); the optimum is kept on the program for skeletons starting from it."""
+    (:func:`_start`); the optimum is kept on the program for skeletons starting from it. A
+    solve that drew nothing from its seed is kept too, and another seed starting from the
+    same point takes it instead of solving again (the same result, ``reused`` set)."""
     x_start, solved_keyframes = _start(problem, sk, options, margin, c)
-    result = solve_compiled(c, options, program, margin, x_start=x_start,
-                            solved_keyframes=solved_keyframes)
+    t0 = time.perf_counter()
+    key = (margin, options.seeds, solved_keyframes,
+           None if x_start is None else np.asarray(x_start, float).tobytes())
+    kept = program.unseeded.get(key)
+    if kept is not None:
+        result = replace(kept, x=None if kept.x is None else kept.x.copy(),
+                         violations=list(kept.violations), reused=True,
+                         seconds=time.perf_counter() - t0)
+    else:
+        result = solve_compiled(c, options, program, margin, x_start=x_start,
+                                solved_keyframes=solved_keyframes)
+        if not result.seeded:
+            program.unseeded[key] = result
     program.solutions.setdefault((margin, options.seed, options.seeds),
                                  result.x if result.success else None)
     return result

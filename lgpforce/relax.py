@@ -120,27 +120,35 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
                     seed: int = 0) -> tuple[list[Violation], np.ndarray | None]:
     """The violations that prove the skeleton infeasible without its robot geometry, and the
     point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
-    closure is feasible. The verdict is kept on the program per level and seed."""
-    key = (level, seed)
-    if key not in program.bound_verdicts:
-        program.bound_verdicts[key] = _stability_bound(c, program, level, seed)
+    closure is feasible. The verdict is kept on the program per level, and per seed only
+    when a seeded restart decided it (else it holds for every seed)."""
+    for key in ((level, None), (level, seed)):
+        if key in program.bound_verdicts:
+            break
+    else:
+        violations, x, seeded = _stability_bound(c, program, level, seed)
+        key = (level, seed if seeded else None)
+        program.bound_verdicts[key] = (violations, x)
     violations, x = program.bound_verdicts[key]
     return list(violations), None if x is None else x.copy()
 
 
 def _stability_bound(c: Compiler, program: Program, level: float | None, seed: int
-                     ) -> tuple[list[Violation], np.ndarray | None]:
+                     ) -> tuple[list[Violation], np.ndarray | None, bool]:
+    """The verdict, its point, and whether a restart drawn from ``seed`` ran."""
     bounds = program.bounds
     lbx, ubx = bounds["lbx"], bounds["ubx"]
     x0 = np.clip(bounds["x0"], lbx, ubx)
     rng = np.random.default_rng(seed)
     report = _AtLevel(program.report, level)
+    seeded = False
     for cl in closures(c, program):
         proven = True
         for attempt in range(2):
             y0 = x0[cl.columns]
             lo, hi = lbx[cl.columns], ubx[cl.columns]
             if attempt:
+                seeded = True
                 span = np.where(np.isfinite(hi - lo), hi - lo, 2.0)
                 y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0),
                              lo, hi)
@@ -175,5 +183,5 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                         and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
                     out.append(Violation(grp.label, grp.keyframe, grp.action, v, grp.limit,
                                          "binding"))
-            return out, x
-    return [], None
+            return out, x, seeded
+    return [], None, seeded

@@ -122,3 +122,60 @@ def test_a_skeleton_starts_from_its_solved_prefix_and_needs_fewer_iterations() -
     assert warm.success and cold.success
     assert warm.iterations < cold.iterations
 
+
+
+def _solve_twice(problem_file: str, skeleton: str):
+    """Seeds 0 then 1 in one process (the program kept), then seed 1 in a fresh cache."""
+    from lgpforce.bench import _cold
+    from lgpforce.planner import solve_skeleton
+
+    problem = load_problem(ROOT / "problems" / problem_file)
+    sk = str(ROOT / "skeletons" / skeleton)
+    _cold()
+    first = solve_skeleton(problem, sk, SolveOptions(seed=0)).solve
+    second = solve_skeleton(problem, sk, SolveOptions(seed=1)).solve
+    _cold()
+    fresh = solve_skeleton(problem, sk, SolveOptions(seed=1)).solve
+    return first, second, fresh
+
+
+def test_a_solve_that_drew_nothing_from_its_seed_is_what_another_seed_would_find() -> None:
+    first, second, fresh = _solve_twice("bottle_fixturing_high_friction_table.yaml",
+                                        "bottle_grasp.txt")
+    assert first.success and not first.seeded and not first.reused
+    assert second.reused and not fresh.reused
+    # the kept result is the one seed 1 finds when it solves from scratch
+    np.testing.assert_array_equal(second.x, fresh.x)
+    assert (second.iterations, second.attempts, second.status) == (
+        fresh.iterations, fresh.attempts, fresh.status)
+
+
+def test_a_solve_that_ran_seeded_restarts_is_solved_again_for_another_seed() -> None:
+    """Fingertips on the mat: infeasible, decided by the elastic restarts, which are drawn
+    from the seed; the two seeds take different paths (iteration counts) to the verdict."""
+    first, second, fresh = _solve_twice("bottle_pushtwist_mat.yaml", "bottle_fingertips.txt")
+    assert not first.success and first.seeded and first.attempts > 1
+    assert not second.reused
+    assert second.iterations == fresh.iterations != first.iterations
+
+
+def test_the_stability_bound_verdict_is_kept_per_seed_only_where_a_restart_decided_it() -> None:
+    """A rejected skeleton's proof runs the seeded restart (kept per seed); a feasible
+    bound that every closure passed at its first try holds for every seed."""
+    from lgpforce.relax import stability_bound
+
+    for problem_file, skeleton, rejected in (("cutting_knife_top_hard.yaml", "cutting_top.txt",
+                                              True),
+                                             ("cutting_knife_top_soft.yaml", "cutting_top.txt",
+                                              False)):
+        c, program = _program(problem_file, skeleton)
+        program.bound_verdicts.clear()
+        v0, _ = stability_bound(c, program, None, 0)
+        v1, x1 = stability_bound(c, program, None, 1)
+        assert bool(v0) == bool(v1) == rejected
+        assert set(program.bound_verdicts) == ({(None, 0), (None, 1)} if rejected
+                                               else {(None, None)})
+        program.bound_verdicts.clear()
+        fresh, x_fresh = stability_bound(c, program, None, 1)
+        assert [str(v) for v in fresh] == [str(v) for v in v1]
+        assert (x1 is None and x_fresh is None) or np.array_equal(x1, x_fresh)
