@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import _PROGRAMS, solve_skeleton
+from lgpforce.planner import _PREFIXES, _PROGRAMS, solve_skeleton
 from lgpforce.problem import load_problem
 
 #: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
@@ -45,6 +45,7 @@ def _cold() -> None:
     from lgpforce import ik, path
 
     _PROGRAMS.clear()
+    _PREFIXES.clear()
     ik._SOLVED.clear()
     path._PLANNED.clear()
 
@@ -349,7 +350,7 @@ _BOUND_LOOP = """
 import json, statistics, sys, time
 from pathlib import Path
 from lgpforce import load_problem, solve_skeleton
-from lgpforce.planner import _PROGRAMS
+from lgpforce import planner
 root, repeat, cases = Path(sys.argv[1]), int(sys.argv[2]), json.loads(sys.argv[3])
 solve_skeleton(load_problem(root / "problems" / "nut_fingers.yaml"),
                "hand_twist left nut bolt top")  # first-use costs out of the way
@@ -358,7 +359,9 @@ for problem, skeleton in cases:
     sk = str(root / "skeletons" / skeleton) if skeleton.endswith(".txt") else skeleton
     times = []
     for _ in range(repeat):
-        _PROGRAMS.clear()
+        planner._PROGRAMS.clear()
+        if hasattr(planner, "_PREFIXES"):  # compiled prefixes (since 2026-12-13)
+            planner._PREFIXES.clear()
         start = time.perf_counter()
         result = solve_skeleton(p, sk)
         times.append(time.perf_counter() - start)

@@ -13,10 +13,12 @@ the moment it grasps, places or exerts its wrench, recorded with the state after
 
 from __future__ import annotations
 
+import copy
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -237,6 +239,21 @@ class Compiler:
         self.pinned: dict[str, tuple[Any, Pose]] = {}
         self._home_grasp: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._init_state()
+
+    def fork(self, skeleton: Skeleton) -> Compiler:
+        """An independent copy of this state, to be extended with more actions of
+        ``skeleton``: containers and state records copied, the symbolic expressions (which
+        CasADi never changes) shared."""
+        new = copy.copy(self)
+        for name, value in vars(self).items():
+            if isinstance(value, list | dict | set):
+                setattr(new, name, copy.copy(value))
+        new.state = {name: copy.copy(st) for name, st in self.state.items()}
+        new.robots = {name: replace(rs, pressing=list(rs.pressing),
+                                    press_points=dict(rs.press_points))
+                      for name, rs in self.robots.items()}
+        new.skeleton = skeleton
+        return new
 
     # --- variables and constraints ------------------------------------------------------
 
@@ -1200,16 +1217,56 @@ class SolveResult:
 Builder = Callable[[Compiler, Action], None]
 
 
+class Prefixes:
+    """Compiler states after each action of the skeletons compiled so far, per scene, mode
+    and (action, builder) sequence: a skeleton sharing a prefix with an earlier one (the
+    search's candidates, and the prefix each is first solved to) is compiled from a fork
+    of that state, only its remaining actions built. Builders see only the state the
+    actions before them left, so the result is the program a compile from scratch builds."""
+
+    def __init__(self, size: int = 512):
+        self.size = size
+        #: (id of the scene, mode, keys) -> the state (which holds the scene, so the id stays
+        #: its own while the entry lives)
+        self._states: OrderedDict[tuple, Compiler] = OrderedDict()
+
+    def longest(self, scene: Scene, robust: bool, keys: list[tuple]) -> tuple[int, Compiler | None]:
+        """The longest kept prefix of ``keys``: its length and its state (not to be changed:
+        fork it)."""
+        for n in range(len(keys), 0, -1):
+            key = (id(scene), robust, tuple(keys[:n]))
+            if key in self._states and self._states[key].scene is scene:
+                self._states.move_to_end(key)
+                return n, self._states[key]
+        return 0, None
+
+    def keep(self, scene: Scene, robust: bool, keys: list[tuple], c: Compiler) -> None:
+        self._states[(id(scene), robust, tuple(keys))] = c
+        while len(self._states) > self.size:
+            self._states.popitem(last=False)
+
+    def clear(self) -> None:
+        self._states.clear()
+
+
 def compile_skeleton(scene: Scene, skeleton: Skeleton,
-                     builder_of: Callable[[str], Builder], robust: bool = False) -> Compiler:
+                     builder_of: Callable[[str], Builder], robust: bool = False,
+                     prefixes: Prefixes | None = None) -> Compiler:
     """Run every action's builder in order; raises :class:`CompileError` on a broken
     symbolic precondition. ``robust``: add the tightened constraints of robust mode, at a
-    margin level given per solve."""
-    c = Compiler(scene, skeleton, robust)
-    for action in skeleton.actions:
+    margin level given per solve. ``prefixes``: start from the longest prefix compiled
+    before, and keep the state after each action built here."""
+    builders = [builder_of(a.name) for a in skeleton.actions]
+    keys = [(str(a), b) for a, b in zip(skeleton.actions, builders, strict=True)]
+    done, kept = prefixes.longest(scene, robust, keys) if prefixes else (0, None)
+    c = Compiler(scene, skeleton, robust) if kept is None else kept.fork(skeleton)
+    for i in range(done, len(keys)):
+        action = skeleton.actions[i]
         c.begin(action)
-        builder_of(action.name)(c, action)
+        builders[i](c, action)
         c.end()
+        if prefixes is not None:
+            prefixes.keep(scene, robust, keys[:i + 1], c.fork(Skeleton(skeleton.actions[:i + 1])))
     return c
 
 

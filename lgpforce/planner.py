@@ -24,6 +24,7 @@ from lgpforce.nlp import (
     CompileError,
     Compiler,
     Held,
+    Prefixes,
     Program,
     SolveOptions,
     SolveResult,
@@ -115,6 +116,9 @@ def compile_skeleton(problem: Problem, skeleton: Skeleton | str) -> Compiler:
 _PROGRAMS: OrderedDict[tuple, tuple[Compiler, Program]] = OrderedDict()
 #: Compiled skeletons kept for reuse (least recently used dropped first).
 PROGRAM_CACHE = 16
+#: Compiler states after each action compiled so far: a candidate sharing a prefix with an
+#: earlier one builds only its remaining actions.
+_PREFIXES = Prefixes()
 
 
 @contextmanager
@@ -140,7 +144,7 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     phases = {} if phases is None else phases
     with _phase(phases, "compile"):
         c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
-                     robust)
+                     robust, _PREFIXES)
     with _phase(phases, "build"):
         entry = (c, build_program(c, options))
     _PROGRAMS[key] = entry
