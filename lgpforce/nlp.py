@@ -562,11 +562,12 @@ class Compiler:
                 axes.append(np.linspace(lo, hi, 5) if hi > lo else np.array([lo]))
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
         ignore = set(self.assembly(self.scene.root(obj))) | set(self.assembly(obj))
+        obstacles = self._obstacles_numeric(ignore)
         best, best_score = fam.initial(), -np.inf
         for params in grid:
             R_g, p_g = fam.pose(params)
             R_t, p_t = R_obj @ R_g, R_obj @ p_g + p_obj
-            gap = self._hand_gap_numeric(robot, R_t, p_t, ignore)
+            gap = self._hand_gap_numeric(robot, R_t, p_t, obstacles)
             score = 5.0 * min(gap, 0.02) - self.hand_turn(robot, R_t, p_t)
             if score > best_score:
                 best, best_score = params, score
@@ -583,10 +584,9 @@ class Compiler:
             return R, np.asarray(p, float).reshape(3)
         return np.array(self.guess(R)), np.array(self.guess(p)).reshape(3)
 
-    def _hand_gap_numeric(self, robot: str, R_t: np.ndarray, p_t: np.ndarray,
-                          ignore: set[str]) -> float:
-        """Smallest clearance of the hand spheres, with the grasp frame at (R_t, p_t), to the
-        table, the vises and every object not in ``ignore`` (at their guessed poses)."""
+    def _obstacles_numeric(self, ignore: set[str]) -> tuple[float, list[tuple]]:
+        """The table top's height and the solids (pose, height, half sizes or radius) of the
+        vises and every object not in ``ignore``, at their guessed poses."""
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         solids = []
         for o in self.state:
@@ -601,6 +601,13 @@ class Compiler:
         for _part, T, size in self.vise_segments(ignore):
             solids.append((T[:3, :3], T[:3, 3] - T[:3, :3] @ [0, 0, size[2] / 2], size[2],
                            (size[0] / 2, size[1] / 2), 0.0))
+        return table_top, solids
+
+    def _hand_gap_numeric(self, robot: str, R_t: np.ndarray, p_t: np.ndarray,
+                          obstacles: tuple[float, list[tuple]]) -> float:
+        """Smallest clearance of the hand spheres, with the grasp frame at (R_t, p_t), to the
+        ``obstacles`` of :meth:`_obstacles_numeric`."""
+        table_top, solids = obstacles
         spheres = np.array(self.hand_spheres(robot))
         centres = (R_t @ (spheres[:, :3] - [0.0, 0.0, TCP_OFFSET]).T).T + p_t
         radii = spheres[:, 3]
