@@ -1248,7 +1248,9 @@ class Prefixes:
         return 0, None
 
     def keep(self, scene: Scene, robust: bool, keys: list[tuple], c: Compiler) -> None:
-        self._states[(id(scene), robust, tuple(keys))] = c
+        key = (id(scene), robust, tuple(keys))
+        self._states[key] = c
+        self._states.move_to_end(key)
         while len(self._states) > self.size:
             self._states.popitem(last=False)
 

@@ -176,17 +176,24 @@ def _solve_program(problem: Problem, sk: Skeleton, c: Compiler, program: Program
            None if x_start is None else np.asarray(x_start, float).tobytes())
     kept = program.unseeded.get(key)
     if kept is not None:
-        result = replace(kept, x=None if kept.x is None else kept.x.copy(),
-                         violations=list(kept.violations), reused=True,
-                         seconds=time.perf_counter() - t0)
+        result = _copy(kept, reused=True, seconds=time.perf_counter() - t0)
+        if options.verbose:
+            print(f"the result of an identical solve that drew nothing from its seed, "
+                  f"{kept.iterations} iterations")
     else:
         result = solve_compiled(c, options, program, margin, x_start=x_start,
                                 solved_keyframes=solved_keyframes)
         if not result.seeded:
-            program.unseeded[key] = result
+            program.unseeded[key] = _copy(result)
     program.solutions.setdefault((margin, options.seed, options.seeds),
                                  result.x if result.success else None)
     return result
+
+
+def _copy(result: SolveResult, **changes: Any) -> SolveResult:
+    """A copy of ``result`` whose point and violations a caller may change."""
+    return replace(result, x=None if result.x is None else result.x.copy(),
+                   violations=list(result.violations), **changes)
 
 
 def _solution(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float

@@ -69,12 +69,16 @@ def _summary(c: Compiler) -> tuple:
     ("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt", False),
     ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", True),
     ("bottle_pushtwist_mat_tool.yaml", "bottle_pusher.txt", False),
+    ("bottle_fixturing_two_arms.yaml", "pushin_rcontact left palm bottle; grasp_twist right cap "
+     "bottle top; pushout_rcontact left palm bottle; remove_cap right cap bottle top", False),
+    ("cutting_vise_block.yaml", "cutting_vise_side.txt", False),  # vise, place, slice
 ])
 def test_a_skeleton_compiled_from_a_kept_prefix_is_the_one_compiled_from_scratch(
         problem_file: str, skeleton: str, robust: bool) -> None:
     problem = load_problem(ROOT / "problems" / problem_file)
     scene = scene_of(problem)
-    sk = load_skeleton(str(ROOT / "skeletons" / skeleton))
+    sk = load_skeleton(str(ROOT / "skeletons" / skeleton) if skeleton.endswith(".txt")
+                       else skeleton)
     assert len(sk) >= 3
 
     def builder(name: str):

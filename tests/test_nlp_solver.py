@@ -124,24 +124,33 @@ def test_a_skeleton_starts_from_its_solved_prefix_and_needs_fewer_iterations() -
 
 
 
-def _solve_twice(problem_file: str, skeleton: str):
+def _solve_twice(problem_file: str, skeleton: str, margin: float = 0.0):
     """Seeds 0 then 1 in one process (the program kept), then seed 1 in a fresh cache."""
     from lgpforce.bench import _cold
     from lgpforce.planner import solve_skeleton
 
     problem = load_problem(ROOT / "problems" / problem_file)
     sk = str(ROOT / "skeletons" / skeleton)
+
+    def solve(seed: int):
+        return solve_skeleton(problem, sk, SolveOptions(seed=seed, seeds=1 if margin else 2),
+                              margin=margin).solve
+
     _cold()
-    first = solve_skeleton(problem, sk, SolveOptions(seed=0)).solve
-    second = solve_skeleton(problem, sk, SolveOptions(seed=1)).solve
+    first, second = solve(0), solve(1)
     _cold()
-    fresh = solve_skeleton(problem, sk, SolveOptions(seed=1)).solve
-    return first, second, fresh
+    return first, second, solve(1)
 
 
-def test_a_solve_that_drew_nothing_from_its_seed_is_what_another_seed_would_find() -> None:
-    first, second, fresh = _solve_twice("bottle_fixturing_high_friction_table.yaml",
-                                        "bottle_grasp.txt")
+@pytest.mark.parametrize(("problem_file", "skeleton", "margin"), [
+    # from the solved prefix up to the twist (x_start and solved keyframes)
+    ("bottle_fixturing_high_friction_table.yaml", "bottle_grasp.txt", 0.0),
+    # a tightened level, from the nominal optimum (x_start, the whole program)
+    ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3),
+])
+def test_a_solve_that_drew_nothing_from_its_seed_is_what_another_seed_would_find(
+        problem_file: str, skeleton: str, margin: float) -> None:
+    first, second, fresh = _solve_twice(problem_file, skeleton, margin)
     assert first.success and not first.seeded and not first.reused
     assert second.reused and not fresh.reused
     # the kept result is the one seed 1 finds when it solves from scratch

@@ -235,7 +235,7 @@ def test_certify_command(tmp_path, surfaces):
 def test_reused_program_gives_the_same_plans(surfaces):
     """A compiled skeleton is built once and reused (other seeds, other margin levels); the
     reuse must not leak state from one solve into the next."""
-    from lgpforce.planner import _PROGRAMS
+    from lgpforce.bench import _cold
 
     sk = "pick left bottle side; place left bottle blue_mat; " + TABLE
 
@@ -243,9 +243,9 @@ def test_reused_program_gives_the_same_plans(surfaces):
         rob = {k: v for k, v in plan["robustness"].items() if k != "seconds"}
         return {"keyframes": plan["keyframes"], "ops": plan["forceful_operations"], "rob": rob}
 
-    _PROGRAMS.clear()
+    _cold()  # compiled and built from scratch
     fresh = solve_skeleton(surfaces, sk, margin=0.5)
-    _PROGRAMS.clear()
+    _cold()
     solve_skeleton(surfaces, sk, margin=0.2)  # builds the robust program at another level
     reused = solve_skeleton(surfaces, sk, margin=0.5)
     assert fresh.solved and reused.solved
