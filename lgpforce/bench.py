@@ -112,10 +112,11 @@ def skeleton_table(rows: list[SkeletonRow], repeat: int) -> str:
     lines = [f"Measured on {platform.machine()} / Python {platform.python_version()}, "
              f"median of {repeat} runs of `solve_skeleton` (compile + build + warm start + "
              "Ipopt + certificate + verification + Monte Carlo + path level, seed 0). "
-             "*Cold*: the program cache cleared, everything built; *warm*: the same "
-             "skeleton solved again, its "
-             "built program reused (another seed, another margin level, a repeated sweep) "
-             "and, the plan being identical, its path results too. "
+             "*Cold*: the program and prefix caches cleared, everything compiled and "
+             "built; *warm*: the same skeleton solved again in the same process, as another "
+             "seed of a sweep would be: its built program reused, its result too where the "
+             "solve drew nothing from its seed (a solve that ran seeded restarts, like the "
+             "fingertips', runs again), and its path results. "
              "The phase columns split the last cold run.", "",
              "| problem | skeleton | actions | verdict | cold s | warm s | compile | build | "
              "solve | verify + MC | paths | variables | constraints | Ipopt iterations |",
