@@ -477,7 +477,6 @@ def build_parser() -> argparse.ArgumentParser:
     cert.set_defaults(func=_cmd_certify)
 
     from lgpforce.execution import add_export_parser
-    from lgpforce.simulate import add_simulate_parser
 
     add_export_parser(sub)  # lgpforce export PLAN: impedance setpoints + joint trajectory
     add_simulate_parser(sub)  # lgpforce simulate PLAN: open-loop validation in MuJoCo
@@ -513,6 +512,33 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_cmd_bench)
     return parser
+
+
+def add_simulate_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lgpforce simulate`` on an ``argparse`` sub-parser collection (MuJoCo is
+    imported only when the command runs)."""
+    p = sub.add_parser("simulate", help="open-loop MuJoCo validation of a solved plan: does each "
+                                        "fixturing chain hold (nominal and perturbed)")
+    p.add_argument("plan", metavar="PLAN.json")
+    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    p.add_argument("--perturb", type=int, default=0, metavar="N",
+                   help="also simulate N parameter sets of the robustness model per operator")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--drive", choices=["wrench", "impedance"], default="wrench",
+                   help="nominal run: apply the planned wrench (default) or run the exported "
+                        "Cartesian impedance program")
+    p.add_argument("--mjcf", metavar="DIR", help="also write each operator's scene as MJCF here")
+    p.add_argument("--track", action="store_true",
+                   help="also play the exported joint trajectories on MuJoCo's Panda")
+    p.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    p.set_defaults(func=_cmd_simulate)
+    return p
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from lgpforce.simulate import cmd_simulate
+
+    return cmd_simulate(args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -64,7 +64,6 @@ __all__ = [
     "OperatorResult",
     "SimOptions",
     "SimulationReport",
-    "add_simulate_parser",
     "arm_statics",
     "cmd_simulate",
     "scene_xml",
@@ -1521,6 +1520,8 @@ def main(argv: list[str] | None = None) -> int:
     paper.add_argument("--seed", type=int, default=0)
     paper.add_argument("--root", default=".")
     paper.add_argument("--out", metavar="FILE.md")
+    from lgpforce.cli import add_simulate_parser
+
     add_simulate_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "simulate":
@@ -1543,26 +1544,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # --- command line -------------------------------------------------------------------------------
-
-
-def add_simulate_parser(sub: Any) -> argparse.ArgumentParser:
-    """Register ``lgpforce simulate`` on an ``argparse`` sub-parser collection."""
-    p = sub.add_parser("simulate", help="open-loop MuJoCo validation of a solved plan: does each "
-                                        "fixturing chain hold (nominal and perturbed)")
-    p.add_argument("plan", metavar="PLAN.json")
-    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
-    p.add_argument("--perturb", type=int, default=0, metavar="N",
-                   help="also simulate N parameter sets of the robustness model per operator")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--drive", choices=["wrench", "impedance"], default="wrench",
-                   help="nominal run: apply the planned wrench (default) or run the exported "
-                        "Cartesian impedance program")
-    p.add_argument("--mjcf", metavar="DIR", help="also write each operator's scene as MJCF here")
-    p.add_argument("--track", action="store_true",
-                   help="also play the exported joint trajectories on MuJoCo's Panda")
-    p.add_argument("--json", metavar="FILE", help="write the report as JSON")
-    p.set_defaults(func=cmd_simulate)
-    return p
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ import pytest
 
 from lgpforce import mechanics as mech
 from lgpforce import simulate as sim
+from lgpforce.cli import add_simulate_parser
 from lgpforce.nlp import SolveOptions
 from lgpforce.problem import load_problem
 from lgpforce.search import solve_within
@@ -193,7 +194,7 @@ def test_cli_simulate(red, tmp_path, capsys):
     path = tmp_path / "plan.json"
     path.write_text(json.dumps(plan))
     parser = argparse.ArgumentParser()
-    sim.add_simulate_parser(parser.add_subparsers(dest="command"))
+    add_simulate_parser(parser.add_subparsers(dest="command"))
     out = tmp_path / "report.json"
     args = parser.parse_args(["simulate", str(path), "--perturb", "3", "--json", str(out)])
     assert args.func(args) == 0
