@@ -303,6 +303,11 @@ class SceneCollisionChecker:
         self._request.enable_contact = True
         self._request.num_max_contacts = 1
         self._request.security_margin = -self.tolerance
+        # what a query recomputed each time from the (fixed) problem: objects at their
+        # initial poses, vise jaws per opening, the allowed-pair masks
+        self._initial: dict[str, np.ndarray] = {}
+        self._jaws: dict[tuple[str, float], list[np.ndarray]] = {}
+        self._allowed: dict[tuple, np.ndarray] = {}
 
     # --- construction -------------------------------------------------------------------
 
@@ -435,17 +440,27 @@ class SceneCollisionChecker:
                 T[rg.first_geom + k] = rg.base @ oMg.homogeneous
         for name, g in self._object_geom.items():
             pose = object_poses.get(name)
-            pose = world_pose(self.problem, name) if pose is None else np.asarray(pose, float)
+            if pose is None:
+                if name not in self._initial:
+                    self._initial[name] = world_pose(self.problem, name) @ self._geoms[g].offset
+                T[g] = self._initial[name]
+                continue
+            pose = np.asarray(pose, float)
             if pose.shape != (4, 4):
                 raise ValueError(f"object {name!r}: expected a 4x4 pose, got shape {pose.shape}")
             T[g] = pose @ self._geoms[g].offset
         for g in self._surface_geom.values():
             T[g] = self._geoms[g].offset
         for vise in self.problem.vises:
-            opening = float(vise_openings.get(vise.name, self._default_opening(vise)))
-            for g, (_part, _size, pose) in zip(self._vise_geoms[vise.name],
-                                               vise_boxes(self.problem, vise, opening),
-                                               strict=True):
+            opening = vise_openings.get(vise.name)
+            key = (vise.name, None if opening is None else float(opening))
+            if key not in self._jaws:
+                if len(self._jaws) > 256:
+                    self._jaws.clear()
+                gap = self._default_opening(vise) if opening is None else float(opening)
+                self._jaws[key] = [pose for _part, _size, pose
+                                   in vise_boxes(self.problem, vise, gap)]
+            for g, pose in zip(self._vise_geoms[vise.name], self._jaws[key], strict=True):
                 T[g] = pose
         return T
 
@@ -481,17 +496,7 @@ class SceneCollisionChecker:
         i, j = self._pairs_i, self._pairs_j
         mask = self._aabb_overlap(T, i, j)
         if allowed:
-            ok = np.zeros((len(self.bodies), len(self.bodies)), dtype=bool)
-            for pair in allowed:
-                names = list(pair)
-                if len(names) == 1:
-                    names = names * 2
-                if len(names) != 2:
-                    raise ValueError(f"allowed pair {pair!r}: expected two names")
-                a, b = self._resolve_ids(names[0]), self._resolve_ids(names[1])
-                ok[np.ix_(a, b)] = True
-                ok[np.ix_(b, a)] = True
-            mask &= ~ok[self._body_of[i], self._body_of[j]]
+            mask &= ~self._allowed_mask(allowed)
         i, j = i[mask], j[mask]
         tfs: dict[int, coal.Transform3s] = {}
         deepest: dict[tuple[int, int], float] = {}
@@ -509,6 +514,27 @@ class SceneCollisionChecker:
                     deepest[key] = max(depth, deepest.get(key, 0.0))
         found = [Collision(self.bodies[a], self.bodies[b], d) for (a, b), d in deepest.items()]
         return sorted(found, key=lambda c: (-c.depth, c.a, c.b))
+
+    def _allowed_mask(self, allowed: Iterable[Iterable[str]]) -> np.ndarray:
+        """Which candidate geometry pairs ``allowed`` (see :meth:`check`) exempts."""
+        allowed = list(allowed)
+        pairs = [tuple(pair) for pair in allowed]
+        key = tuple(sorted(tuple(sorted(p)) for p in pairs))
+        if key not in self._allowed:
+            if len(self._allowed) > 256:
+                self._allowed.clear()
+            ok = np.zeros((len(self.bodies), len(self.bodies)), dtype=bool)
+            for pair, names in zip(allowed, pairs, strict=True):
+                names = list(names)
+                if len(names) == 1:
+                    names = names * 2
+                if len(names) != 2:
+                    raise ValueError(f"allowed pair {pair!r}: expected two names")
+                a, b = self._resolve_ids(names[0]), self._resolve_ids(names[1])
+                ok[np.ix_(a, b)] = True
+                ok[np.ix_(b, a)] = True
+            self._allowed[key] = ok[self._body_of[self._pairs_i], self._body_of[self._pairs_j]]
+        return self._allowed[key]
 
     def distance(self, a: str, b: str, configurations: Mapping[str, np.ndarray] | None = None,
                  object_poses: Mapping[str, np.ndarray] | None = None,

@@ -353,11 +353,19 @@ def test_allowed_robot_object_contacts(scene: SceneCollisionChecker) -> None:
     found = scene.check({"left": NEUTRAL_Q}, poses,
                         allowed=resting_pairs(scene.problem, {"bottle": "left"}))
     assert not [c for c in found if "object/bottle" in (c.a, c.b)]
+    # the masks of allowed pairs are kept per set: a generator of the same pairs, a repeated
+    # query and a fresh checker agree
+    kept = scene.check({"left": NEUTRAL_Q}, poses, allowed=base_allowed)
+    again = scene.check({"left": NEUTRAL_Q}, poses, allowed=(p for p in base_allowed))
+    fresh = SceneCollisionChecker(scene.problem).check({"left": NEUTRAL_Q}, poses,
+                                                       allowed=base_allowed)
+    assert kept == again == fresh and {c.a for c in fresh if c.b == "object/bottle"} == with_hand
 
 
 def test_unknown_names_are_errors(scene: SceneCollisionChecker) -> None:
-    with pytest.raises(ValueError, match="unknown body"):
-        scene.check(allowed={frozenset({"object/botle", "robot/left"})})
+    for _ in range(2):  # a bad pair is not kept as a mask
+        with pytest.raises(ValueError, match="unknown body"):
+            scene.check(allowed={frozenset({"object/botle", "robot/left"})})
     with pytest.raises(ValueError, match="unknown robot"):
         scene.check({"lfet": NEUTRAL_Q})
     with pytest.raises(ValueError, match="shape"):
