@@ -1645,10 +1645,7 @@ class _LazyElastic:
         self.hessian = _Hessian(self.merged, options)
         self.c, self.bounds, self.options = c, bounds, options
         self.program: _Elastic | None = None
-
-    @property
-    def built(self) -> bool:
-        return self.program is not None
+        self.level: float | None = None  # the margin level of the current solve
 
     @property
     def iterations(self) -> int:
@@ -1666,7 +1663,7 @@ class _LazyElastic:
         if self.program is None:
             self.program = _Elastic(self.c, self.merged.get(), self.bounds, self.options,
                                     self.hessian)
-            self.program.level = getattr(self, "level", None)
+            self.program.level = self.level
         return self.program
 
     def exact_slack(self, x: np.ndarray, report: Any) -> float:
