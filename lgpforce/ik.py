@@ -7,6 +7,7 @@ the NLP imposes the real constraints.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 
 import numpy as np
@@ -16,6 +17,8 @@ import pinocchio as pin
 #: for the same guesses): key -> (model kept alive, configuration, residual).
 _SOLVED: OrderedDict[tuple, tuple[pin.Model, np.ndarray, float]] = OrderedDict()
 SOLVED_CACHE = 4096
+#: Damping of the least-squares step.
+_DAMPING = 1e-4 * np.eye(6)
 
 
 def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
@@ -47,6 +50,8 @@ def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
 def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
               q0: np.ndarray, offset: np.ndarray | None, axis_only: bool, restarts: int,
               iterations: int, seed: int, tol: float) -> tuple[np.ndarray, float]:
+    """The restarts of :func:`solve_ik` (its loop written with scalar and preallocated
+    operations: about a millisecond per restart that does not converge)."""
     data = model.createData()
     fid = model.getFrameId(frame)
     base_inv = np.linalg.inv(base)
@@ -54,33 +59,42 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
     offset = np.zeros(3) if offset is None else np.asarray(offset, float)
     lower, upper = model.lowerPositionLimit, model.upperPositionLimit
     rng = np.random.default_rng(seed)
-    best_q, best_err = np.clip(q0, lower, upper), np.inf
+    start = np.minimum(np.maximum(q0, lower), upper)
+    best_q, best_err = start, np.inf
+    goal_p, goal_z, goal_R = goal[:3, 3], goal[:3, 2], goal[:3, :3]
+    Jfull = np.empty((6, model.nv))
     for attempt in range(restarts):
-        q = (np.clip(q0, lower, upper) if attempt == 0
-             else rng.uniform(lower, upper) * 0.8 + 0.2 * np.clip(q0, lower, upper))
+        q = (start.copy() if attempt == 0
+             else rng.uniform(lower, upper) * 0.8 + 0.2 * start)
         err_norm = np.inf
         for _ in range(iterations):
             pin.framesForwardKinematics(model, data, q)
             M = data.oMf[fid]
-            point = M.translation + M.rotation @ offset
+            R = M.rotation
+            point = M.translation + R @ offset
             J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
-            # the Jacobian of the offset point: v_point = v_frame + w x (R offset)
-            arm = M.rotation @ offset
-            Jp = J[:3] - pin.skew(arm) @ J[3:]
-            e_pos = goal[:3, 3] - point
+            arm = R @ offset
+            e_pos = goal_p - point
             if axis_only:
-                e_rot = np.cross(M.rotation[:, 2], goal[:3, 2])
+                e_rot = _cross(R[:, 2], goal_z)
             else:
-                e_rot = M.rotation @ pin.log3(M.rotation.T @ goal[:3, :3])
+                e_rot = R @ pin.log3(R.T @ goal_R)
             e = np.concatenate([e_pos, e_rot])
-            err_norm = float(np.linalg.norm(e))
+            err_norm = math.sqrt(e @ e)
             if err_norm < tol:
                 break
-            Jfull = np.vstack([Jp, J[3:]])
-            step = Jfull.T @ np.linalg.solve(Jfull @ Jfull.T + 1e-4 * np.eye(6), e)
-            q = np.clip(q + np.clip(step, -0.4, 0.4), lower, upper)
+            Jfull[:3] = J[:3] - pin.skew(arm) @ J[3:]
+            Jfull[3:] = J[3:]
+            step = Jfull.T @ np.linalg.solve(Jfull @ Jfull.T + _DAMPING, e)
+            q = np.minimum(np.maximum(q + np.minimum(np.maximum(step, -0.4), 0.4), lower), upper)
         if err_norm < best_err:
             best_q, best_err = q.copy(), err_norm
         if best_err < tol:
             break
     return best_q, best_err
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, the same operations without its ~40 us of overhead."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
