@@ -90,29 +90,29 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
 
 def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.ndarray,
                     bounds: dict) -> Any:
-    """Ipopt over ``x[columns]`` and one slack per row: minimise the total slack."""
-    y = ca.vertcat(*[x[int(j)] for j in columns]) if len(columns) else ca.SX(0, 1)
-    sub = ca.vertcat(*[g[int(r)] for r in rows])
+    """Ipopt over ``x[columns]`` and one slack per row: minimise the total slack. A row with
+    a finite upper bound becomes ``g - s <= ub``, one with a finite lower bound ``g + s >= lb``
+    (both, in that order, for a two-sided or equality row)."""
+    y = x[columns.tolist()] if len(columns) else ca.SX(0, 1)
+    sub = g[rows.tolist()]
     s = ca.SX.sym("s", len(rows))
     lbg, ubg = bounds["lbg"][rows], bounds["ubg"][rows]
-    parts, lo, hi = [], [], []
-    for i in range(len(rows)):
-        if np.isfinite(ubg[i]):
-            parts.append(sub[i] - s[i])
-            lo.append(-np.inf)
-            hi.append(ubg[i])
-        if np.isfinite(lbg[i]):
-            parts.append(sub[i] + s[i])
-            lo.append(lbg[i])
-            hi.append(np.inf)
-    problem = {"x": ca.vertcat(y, s), "f": ca.sum1(s), "g": ca.vertcat(*parts)}
+    upper, lower = np.flatnonzero(np.isfinite(ubg)), np.flatnonzero(np.isfinite(lbg))
+    # each row's upper part before its lower part
+    order = np.lexsort((np.r_[np.zeros(len(upper)), np.ones(len(lower))],
+                        np.r_[upper, lower])).tolist()
+    parts = ca.vertcat(sub[upper.tolist()] - s[upper.tolist()],
+                       sub[lower.tolist()] + s[lower.tolist()])[order]
+    lo = np.r_[np.full(len(upper), -np.inf), lbg[lower]][order]
+    hi = np.r_[ubg[upper], np.full(len(lower), np.inf)][order]
+    problem = {"x": ca.vertcat(y, s), "f": ca.sum1(s), "g": parts}
     if "p" in nlp:
         problem["p"] = nlp["p"]
     solver = ca.nlpsol("stability_bound", "ipopt", problem, {
         "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
                   "mu_strategy": "adaptive"},
         "print_time": False, "error_on_fail": False})
-    solver.lo, solver.hi = np.array(lo), np.array(hi)
+    solver.lo, solver.hi = lo, hi
     return solver
 
 

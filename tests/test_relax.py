@@ -140,3 +140,25 @@ def test_the_wrist_row_is_joint_7_torque_at_a_solved_twist() -> None:
     assert abs(abs(about_axis) - 3.0) < 1e-6  # the whole twist goes through the wrist
     assert abs(abs(tau[6]) - abs(about_axis)) <= carried + 1e-6
     assert 0.0 < carried < 0.1  # the Panda hand's centre of mass sits close to the axis
+
+
+def test_elastic_closure_relaxes_each_bound_by_its_slack() -> None:
+    """The closure program: rows ``x >= 1``, ``x <= 0`` and ``2 x == 1`` need a total slack of
+    min_x max(0, 1 - x) + max(0, x) + |2 x - 1| = 1, reached only at x = 0.5 (by hand); a
+    slack entering a lower bound with the wrong sign would make it 2. Each row's upper part
+    comes before its lower part."""
+    import casadi as ca
+
+    from lgpforce.relax import _elastic_solver
+
+    x = ca.SX.sym("x")
+    g = ca.vertcat(x, x, 2 * x)
+    bounds = {"lbg": np.array([1.0, -np.inf, 1.0]), "ubg": np.array([np.inf, 0.0, 1.0])}
+    solver = _elastic_solver({"x": x, "g": g}, x, g, np.array([0]), np.array([0, 1, 2]),
+                             bounds)
+    assert solver.lo.tolist() == [1.0, -np.inf, -np.inf, 1.0]
+    assert solver.hi.tolist() == [np.inf, 0.0, 1.0, np.inf]
+    sol = solver(x0=np.array([3.0, 1.0, 1.0, 1.0]), lbx=np.r_[-np.inf, np.zeros(3)],
+                 ubx=np.full(4, np.inf), lbg=solver.lo, ubg=solver.hi)
+    assert float(sol["f"]) == pytest.approx(1.0, abs=1e-6)
+    assert float(sol["x"][0]) == pytest.approx(0.5, abs=1e-4)
