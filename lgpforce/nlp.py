@@ -234,6 +234,8 @@ class Compiler:
         self.carry_joints: list[tuple[int, ChainJoint]] = []
         self._fk_cache: dict[tuple[str, int, str], tuple[Pose, Any]] = {}
         self._sphere_cache: dict[tuple[str, int], list[tuple[Any, float]]] = {}
+        #: every variable block joined, with the block count it was joined at
+        self._x_joined: tuple[int, Any] = (0, ca.SX(0, 1))
         #: held objects whose pose at a configuration is pinned to an expression free of the
         #: arm's joints (:meth:`pin`): name -> (configuration, pose)
         self.pinned: dict[str, tuple[Any, Pose]] = {}
@@ -288,7 +290,9 @@ class Compiler:
         """Value of ``expr`` at the current initial guess (for choosing good guesses)."""
         if isinstance(expr, np.ndarray):
             return expr
-        x = ca.vertcat(*self._x) if self._x else ca.SX(0, 1)
+        if self._x_joined[0] != len(self._x):  # blocks are only ever appended
+            self._x_joined = (len(self._x), ca.vertcat(*self._x))
+        x = self._x_joined[1]
         x0 = np.concatenate(self._x0) if self._x0 else np.zeros(0)
         f = ca.Function("guess", [x], [ca.SX(expr)], {"allow_free": True})
         return np.array(f(x0))
@@ -628,12 +632,13 @@ class Compiler:
         if key in self._sphere_cache:
             return self._sphere_cache[key]
         R, p = self.fk(robot, HAND_FRAME)
-        out = [(R @ ca.DM([x, y, z]) + p, r) for x, y, z, r in self.hand_spheres(robot)]
+        hand = np.array(self.hand_spheres(robot))
+        out = _spheres_at(R, p, hand[:, :3], hand[:, 3])
         for link in fit_link_spheres(links=ARM_SPHERE_LINKS):
             R_l, p_l = self.fk(robot, link.frame)
-            for centre, radius in zip(link.centres, link.radii, strict=True):
-                if radius > 0.015:
-                    out.append((R_l @ ca.DM(centre) + p_l, float(radius)))
+            big = np.asarray(link.radii) > 0.015
+            out += _spheres_at(R_l, p_l, np.asarray(link.centres)[big],
+                               np.asarray(link.radii)[big])
         self._sphere_cache[key] = out
         return out
 
@@ -763,6 +768,7 @@ class Compiler:
         c1, r1 = footprint_discs(mine)
         z1 = self._numeric_z(pose)
         h1 = height(mine)
+        mine_centres = _disc_centres(pose, c1)
         for other in self.state:
             if other == obj or other in ignore or other in self.removed:
                 continue
@@ -773,10 +779,9 @@ class Compiler:
                                                       or z2 + height(o2) <= z1 + 1e-6):
                 continue
             c2, r2 = footprint_discs(o2)
-            for i, a in enumerate(c1):
-                pa = pose[0] @ ca.DM([a[0], a[1], 0.0]) + pose[1]
-                for j, b in enumerate(c2):
-                    pb = pose2[0] @ ca.DM([b[0], b[1], 0.0]) + pose2[1]
+            theirs = _disc_centres(pose2, c2)
+            for i, pa in enumerate(mine_centres):
+                for j, pb in enumerate(theirs):
                     gap = ca.sumsqr(pa[:2] - pb[:2]) - (r1 + r2 + CLEARANCE) ** 2
                     self.add(f"{label}: {obj} clear of {other} ({i},{j})", gap, 0.0, np.inf,
                              "geometry")
@@ -1151,6 +1156,22 @@ class Compiler:
 def op_object(op: ForcefulOperation, c: Compiler) -> str:
     """The object a forceful operation acts on (from the task spec)."""
     return c.problem.task.operations[op.name].object
+
+
+def _disc_centres(pose: Pose, discs: Any) -> list[Any]:
+    """World centres (3-vectors) of footprint discs (their local x, y) of a solid at
+    ``pose``."""
+    return [pose[0] @ ca.DM([d[0], d[1], 0.0]) + pose[1] for d in discs]
+
+
+def _spheres_at(R: Any, p: Any, centres: np.ndarray, radii: np.ndarray
+                ) -> list[tuple[Any, float]]:
+    """Spheres (world centre expression, radius) with ``centres`` (n x 3) in the frame at
+    (``R``, ``p``): one matrix product for all (the same elements as one product each)."""
+    if not len(centres):
+        return []
+    C = R @ ca.DM(np.asarray(centres, float).T) + ca.repmat(p, 1, len(centres))
+    return [(C[:, j], float(r)) for j, r in enumerate(radii)]
 
 
 def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,
