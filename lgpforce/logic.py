@@ -141,11 +141,12 @@ Holds = Callable[[set[Atom] | frozenset[Atom], dict[str, str]], bool]
 
 @dataclass
 class _Compiled:
-    """A task's derived predicates (name, variables, groundings, condition) and its actions
-    (name, action, variables, groundings, precondition), formulas compiled."""
+    """A task's derived predicates (every ground atom with its binding, condition) and its actions
+    (name, action, variables, the groundings applicable in given facts), formulas compiled."""
 
-    derived: list[tuple[str, tuple[str, ...], list[tuple[str, ...]], Holds]]
-    actions: list[tuple[str, SymbolicAction, tuple[str, ...], list[tuple[str, ...]], Holds]]
+    derived: list[tuple[list[tuple[Atom, dict[str, str]]], Holds]]
+    actions: list[tuple[str, SymbolicAction, tuple[str, ...],
+                        Callable[[frozenset[Atom]], list[tuple[str, ...]]]]]
 
 
 KIND_PREDICATES = {"weight", "beam", "pusher", "spanner", "knife", "vegetable", "cap", "bottle",
@@ -225,11 +226,9 @@ class SymbolicTask:
         added = True
         while added:
             added = False
-            for name, variables, groundings, holds in derived:
-                for values in groundings:
-                    atom = (name, *values)
-                    if atom not in facts and holds(
-                            facts, dict(zip(variables, values, strict=True))):
+            for groundings, holds in derived:
+                for atom, binding in groundings:
+                    if atom not in facts and holds(facts, binding):
                         facts.add(atom)
                         added = True
         out = self._closures[state] = frozenset(facts)
@@ -241,23 +240,60 @@ class SymbolicTask:
             derived = []
             for dp in self.domain.derived:
                 terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
-                derived.append((dp.predicate.name, tuple(v for v, _t in terms),
-                                self._groundings([t for _v, t in terms]),
+                variables = tuple(v for v, _t in terms)
+                derived.append(([((dp.predicate.name, *values),
+                                  dict(zip(variables, values, strict=True)))
+                                 for values in self._groundings([t for _v, t in terms])],
                                 self._compile(dp.condition)))
             actions = []
             for name in sorted(self.domain.actions):
                 if name in self.forbid:
                     continue
                 a = self.domain.actions[name]
-                actions.append((name, a, tuple(v for v, _t in a.params),
-                                self._groundings([t for _v, t in a.params]),
-                                self._compile(a.precondition)))
+                variables = tuple(v for v, _t in a.params)
+                actions.append((name, a, variables,
+                                self._applicable(variables, [t for _v, t in a.params],
+                                                 a.precondition)))
             self._compiled_formulas = _Compiled(derived, actions)
         return self._compiled_formulas
 
     def _groundings(self, types: list[str]) -> list[tuple[str, ...]]:
         """Every tuple of objects of these types, in sorted order."""
         return list(itertools.product(*(sorted(self.objects.get(t, ())) for t in types)))
+
+    def _applicable(self, variables: tuple[str, ...], types: list[str], precondition: object
+                    ) -> Callable[[frozenset[Atom]], list[tuple[str, ...]]]:
+        """The groundings of ``variables`` (in :meth:`_groundings` order) under which
+        ``precondition`` holds in given facts. A conjunct is tested as soon as its variables
+        are bound, so a false one prunes every grounding that extends the binding: the same
+        groundings as testing each in turn, as the facts do not change meanwhile."""
+        conjuncts = precondition.operands if isinstance(precondition, And) else (precondition,)
+        position = {v: i for i, v in enumerate(variables)}
+        stage: list[list[Holds]] = [[] for _ in range(len(variables) + 1)]
+        for f in conjuncts:
+            used = [position[v] for v in _mentions(f) if v in position]
+            stage[max(used) + 1 if used else 0].append(self._compile(f))
+        domains = [sorted(self.objects.get(t, ())) for t in types]
+
+        def applicable(facts: frozenset[Atom]) -> list[tuple[str, ...]]:
+            out: list[tuple[str, ...]] = []
+            binding: dict[str, str] = {}
+
+            def extend(i: int) -> None:
+                if i == len(variables):
+                    out.append(tuple(binding[v] for v in variables))
+                    return
+                for value in domains[i]:
+                    binding[variables[i]] = value
+                    if all(test(facts, binding) for test in stage[i + 1]):
+                        extend(i + 1)
+                binding.pop(variables[i], None)
+
+            if all(test(facts, binding) for test in stage[0]):
+                extend(0)
+            return out
+
+        return applicable
 
     def _compile(self, f: object) -> Holds:
         """A PDDL formula as a function of the facts and a variable binding (names not bound
@@ -305,11 +341,10 @@ class SymbolicTask:
         """Every applicable ground action (name and all its arguments) and its next state."""
         facts = self.closure(state)
         out = []
-        for name, a, variables, groundings, holds in self._compiled().actions:
-            for values in groundings:
+        for name, a, variables, applicable in self._compiled().actions:
+            for values in applicable(facts):
                 b = dict(zip(variables, values, strict=True))
-                if holds(facts, b):
-                    out.append(((name, *values), self._apply(a.effect, state, b)))
+                out.append(((name, *values), self._apply(a.effect, state, b)))
         return out
 
     def reached(self, state: frozenset[Atom]) -> bool:
@@ -415,6 +450,21 @@ def enumerate_skeletons(task: SymbolicTask, max_length: int,
         out.append(sk)
     return Enumeration(out, len(graph.edges), graph.dead_ends, graph.dist.get(graph.init),
                        truncated)
+
+
+def _mentions(f: object) -> set[str]:
+    """Every term name a PDDL formula mentions (its free variables among them)."""
+    if isinstance(f, Predicate):
+        return {str(t.name) for t in f.terms}
+    if isinstance(f, EqualTo):
+        return {str(f.left.name), str(f.right.name)}
+    if isinstance(f, Not):
+        return _mentions(f.argument)
+    if isinstance(f, ExistsCondition | ForallCondition):
+        return _mentions(f.condition)
+    if isinstance(f, And | Or | Imply):
+        return set().union(*(_mentions(o) for o in f.operands))
+    raise DomainError(f"unsupported PDDL formula {f!r}")
 
 
 def _ancestors(domain: SymbolicDomain, t: str) -> list[str]:

@@ -110,7 +110,7 @@ def _reference_holds(task: SymbolicTask, f: object, facts: frozenset, b: dict) -
 def test_compiled_formulas_agree_with_a_plain_reading(problem_file: str) -> None:
     """On every reachable state of a domain: the derived facts are the fixpoint of the plain
     reading of their conditions, and the applicable actions are those whose preconditions
-    hold in that reading."""
+    hold in that reading, in search order."""
     import itertools
 
     from lgpforce.logic import state_graph
@@ -127,14 +127,17 @@ def test_compiled_formulas_agree_with_a_plain_reading(problem_file: str) -> None
                 b = {v: val for (v, _t), val in zip(terms, values, strict=True)}
                 atom = (dp.predicate.name, *values)
                 assert (atom in facts) == _reference_holds(task, dp.condition, facts, b), atom
-        applicable = {a for a, _t in task.successors(state)}
-        expected = set()
-        for name, action in task.domain.actions.items():
+        # the same ground actions in the same order (actions by name, then their groundings
+        # in product order: the search order of the skeletons)
+        applicable = [a for a, _t in task.successors(state)]
+        expected = []
+        for name in sorted(task.domain.actions):
             if name in task.forbid:
                 continue
+            action = task.domain.actions[name]
             for values in itertools.product(*(sorted(task.objects.get(t, ()))
                                               for _v, t in action.params)):
                 b = {v: val for (v, _t), val in zip(action.params, values, strict=True)}
                 if _reference_holds(task, action.precondition, facts, b):
-                    expected.add((name, *values))
+                    expected.append((name, *values))
         assert applicable == expected
