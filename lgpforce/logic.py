@@ -241,7 +241,7 @@ class SymbolicTask:
             for dp in self.domain.derived:
                 terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
                 variables = tuple(v for v, _t in terms)
-                derived.append(([((dp.predicate.name, *values),
+                derived.append(([((str(dp.predicate.name), *values),
                                   dict(zip(variables, values, strict=True)))
                                  for values in self._groundings([t for _v, t in terms])],
                                 self._compile(dp.condition)))
@@ -299,7 +299,8 @@ class SymbolicTask:
         """A PDDL formula as a function of the facts and a variable binding (names not bound
         stand for themselves: constants)."""
         if isinstance(f, Predicate):
-            name, terms = f.name, tuple(str(t.name) for t in f.terms)
+            # plain strings: the parser's name type hashes in Python, ~5x slower
+            name, terms = str(f.name), tuple(str(t.name) for t in f.terms)
             return lambda facts, b: (name, *map(b.get, terms, terms)) in facts
         if isinstance(f, And | Or):
             parts = [self._compile(o) for o in f.operands]
@@ -317,11 +318,11 @@ class SymbolicTask:
             return lambda facts, b: b.get(*left) == b.get(*right)
         if isinstance(f, ExistsCondition | ForallCondition):
             names = tuple(str(v.name) for v in f.variables)
-            combos = self._groundings([next(iter(v.type_tags)) for v in f.variables])
+            combos = [dict(zip(names, c, strict=True)) for c in
+                      self._groundings([next(iter(v.type_tags)) for v in f.variables])]
             inner = self._compile(f.condition)
             test = any if isinstance(f, ExistsCondition) else all
-            return lambda facts, b: test(
-                inner(facts, {**b, **dict(zip(names, c, strict=True))}) for c in combos)
+            return lambda facts, b: test(inner(facts, {**b, **c}) for c in combos)
         raise DomainError(f"unsupported PDDL formula {f!r}")
 
     def _apply(self, effect: object, state: frozenset[Atom], b: dict[str, str]
@@ -331,9 +332,9 @@ class SymbolicTask:
         for lit in literals:
             if isinstance(lit, Not):
                 p = lit.argument
-                dels.add((p.name, *(b[str(t.name)] for t in p.terms)))
+                dels.add((str(p.name), *(b[str(t.name)] for t in p.terms)))
             else:
-                adds.add((lit.name, *(b[str(t.name)] for t in lit.terms)))
+                adds.add((str(lit.name), *(b[str(t.name)] for t in lit.terms)))
         return frozenset((state - dels) | adds)
 
     def successors(self, state: frozenset[Atom]) -> list[tuple[tuple[str, ...],
