@@ -568,11 +568,12 @@ class Compiler:
         ignore = set(self.assembly(self.scene.root(obj))) | set(self.assembly(obj))
         obstacles = self._obstacles_numeric(ignore)
         best, best_score = fam.initial(), -np.inf
-        for params in grid:
-            R_g, p_g = fam.pose(params)
-            R_t, p_t = R_obj @ R_g, R_obj @ p_g + p_obj
-            gap = self._hand_gap_numeric(robot, R_t, p_t, obstacles)
-            score = 5.0 * min(gap, 0.02) - self.hand_turn(robot, R_t, p_t)
+        poses = [fam.pose(params) for params in grid]
+        R_ts = np.array([R_obj @ R_g for R_g, _p in poses])
+        p_ts = np.array([R_obj @ p_g + p_obj for _R, p_g in poses])
+        gaps = self._hand_gaps_numeric(robot, R_ts, p_ts, obstacles)
+        for params, R_t, p_t, gap in zip(grid, R_ts, p_ts, gaps, strict=True):
+            score = 5.0 * min(float(gap), 0.02) - self.hand_turn(robot, R_t, p_t)
             if score > best_score:
                 best, best_score = params, score
         return np.asarray(best, float)
@@ -607,19 +608,22 @@ class Compiler:
                            (size[0] / 2, size[1] / 2), 0.0))
         return table_top, solids
 
-    def _hand_gap_numeric(self, robot: str, R_t: np.ndarray, p_t: np.ndarray,
-                          obstacles: tuple[float, list[tuple]]) -> float:
-        """Smallest clearance of the hand spheres, with the grasp frame at (R_t, p_t), to the
-        ``obstacles`` of :meth:`_obstacles_numeric`."""
+    def _hand_gaps_numeric(self, robot: str, R_ts: np.ndarray, p_ts: np.ndarray,
+                           obstacles: tuple[float, list[tuple]]) -> np.ndarray:
+        """Smallest clearance of the hand spheres to the ``obstacles`` of
+        :meth:`_obstacles_numeric`, for each grasp-frame pose (``R_ts[i]``, ``p_ts[i]``)."""
         table_top, solids = obstacles
         spheres = np.array(self.hand_spheres(robot))
-        centres = (R_t @ (spheres[:, :3] - [0.0, 0.0, TCP_OFFSET]).T).T + p_t
+        hand = (spheres[:, :3] - [0.0, 0.0, TCP_OFFSET]).T
+        centres = np.transpose(R_ts @ hand, (0, 2, 1)) + p_ts[:, None, :]  # poses x spheres x 3
         radii = spheres[:, 3]
-        worst = float(np.min(centres[:, 2] - table_top - radii))
+        worst = np.min(centres[:, :, 2] - table_top - radii, axis=1)
+        poses, n = centres.shape[:2]
         for R_o, p_o, h, half, rad in solids:
-            local = (centres - p_o) @ R_o
+            local = ((centres - p_o) @ R_o).reshape(poses * n, 3)
             radial = None if half is not None else np.hypot(local[:, 0], local[:, 1]) - rad
-            worst = min(worst, float(np.min(_solid_gap(local.T, radii, h, half, radial))))
+            gap = _solid_gap(local.T, np.tile(radii, poses), h, half, radial)
+            worst = np.minimum(worst, np.min(gap.reshape(poses, n), axis=1))
         return worst
 
     def robot_spheres(self, robot: str) -> list[tuple[Any, float]]:
