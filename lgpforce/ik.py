@@ -50,8 +50,8 @@ def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
 def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
               q0: np.ndarray, offset: np.ndarray | None, axis_only: bool, restarts: int,
               iterations: int, seed: int, tol: float) -> tuple[np.ndarray, float]:
-    """The restarts of :func:`solve_ik` (its loop written with scalar and preallocated
-    operations: about a millisecond per restart that does not converge)."""
+    """The restarts of :func:`solve_ik` (the loop written with scalar and preallocated
+    operations: about 50 us an iteration on this project's machine)."""
     data = model.createData()
     fid = model.getFrameId(frame)
     base_inv = np.linalg.inv(base)
