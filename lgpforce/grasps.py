@@ -18,6 +18,7 @@ For tools the position along x (or the height for an upright tool) is limited to
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,6 +51,13 @@ class GraspFamily:
         """A central parameter value (the midpoint; yaw 0)."""
         return np.array([0.0 if n == "yaw" else 0.5 * (lo + hi)
                          for n, lo, hi in zip(self.names, self.lower, self.upper, strict=True)])
+
+    def max_offset(self) -> float:
+        """The largest distance of the grasp frame's origin from the object frame's origin
+        over the parameter box: the position is affine in the parameters other than the yaw
+        and does not depend on the yaw, so the largest is at a corner of the box."""
+        corners = itertools.product(*zip(self.lower, self.upper, strict=True))
+        return max(float(np.linalg.norm(self.pose(np.array(c, float))[1])) for c in corners)
 
     def pose(self, params: Any) -> tuple[Any, Any]:
         """Pose (R, p) of the grasp frame in the object frame (numpy or CasADi)."""

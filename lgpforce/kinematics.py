@@ -502,6 +502,28 @@ def _numeric_q(model: pin.Model, q: Any) -> np.ndarray:
     return arr
 
 
+def reach_sphere(model: pin.Model, frame: str) -> tuple[np.ndarray, float] | None:
+    """A sphere that the origin of ``frame`` never leaves, whatever the joints do: centred at
+    the origin of the chain's first joint (in the model's base frame; a revolute joint turns
+    about an axis through it), of radius the sum of the distances between consecutive joint
+    origins along the chain plus the frame's offset from its joint (the triangle inequality:
+    a revolute joint changes directions, never these distances). None when a joint of the
+    chain is not revolute."""
+    f = model.frames[_frame_id(model, frame)]
+    chain = []
+    j = int(f.parentJoint)
+    while j > 0:
+        chain.append(j)
+        j = int(model.parents[j])
+    chain.reverse()
+    if not chain or any(not model.joints[j].shortname().startswith("JointModelR")
+                        for j in chain):
+        return None
+    radius = sum(float(np.linalg.norm(model.jointPlacements[j].translation)) for j in chain[1:])
+    radius += float(np.linalg.norm(f.placement.translation))
+    return np.array(model.jointPlacements[chain[0]].translation, float), radius
+
+
 def numeric_frame_pose(
     model: pin.Model, q: Any, frame: str, base: pin.SE3 | np.ndarray | None = None
 ) -> pin.SE3:

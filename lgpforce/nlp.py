@@ -26,6 +26,7 @@ import numpy as np
 
 from lgpforce import mechanics as mech
 from lgpforce.grasps import GraspFamily, grasp_family
+from lgpforce.kinematics import reach_sphere
 from lgpforce.robust import Perturbation, edge_distance
 from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
@@ -236,6 +237,8 @@ class Compiler:
         self._sphere_cache: dict[tuple[str, int], list[tuple[Any, float]]] = {}
         #: every variable block joined, with the block count it was joined at
         self._x_joined: tuple[int, Any] = (0, ca.SX(0, 1))
+        #: grasps no configuration reaches (:meth:`_reach_bound`): the reach bound
+        self.unreachable: list[Violation] = []
         #: held objects whose pose at a configuration is pinned to an expression free of the
         #: arm's joints (:meth:`pin`): name -> (configuration, pose)
         self.pinned: dict[str, tuple[Any, Pose]] = {}
@@ -550,9 +553,29 @@ class Compiler:
         params = self.var(f"grasp_{obj}", len(fam.names), fam.lower, fam.upper, init)
         R_g, p_g = fam.pose(params)
         target = (R_o @ R_g, R_o @ p_g + p_o)
-        self.reach(robot, target, f"{robot} hand at {family} grasp on {obj}")
+        label = f"{robot} hand at {family} grasp on {obj}"
+        self._reach_bound(robot, fam, p_o, label)
+        self.reach(robot, target, label)
         self.robots[robot].grasp_pose = (self.robots[robot].q, target)
         return fam, params
+
+    def _reach_bound(self, robot: str, fam: GraspFamily, p_obj: Any, label: str) -> None:
+        """Record the grasp as unreachable when every grasp of the family on the object (at
+        its numeric position ``p_obj``) lies outside the sphere the robot's grasp frame
+        never leaves (:func:`lgpforce.kinematics.reach_sphere`): farther from its centre
+        than the radius by more than the object's largest grasp offset."""
+        if not isinstance(p_obj, np.ndarray):
+            return  # an object placed or carried earlier: its position is a variable
+        info = self.scene.robots[robot]
+        sphere = reach_sphere(info.kin.model, GRASP_FRAME)
+        if sphere is None:
+            return
+        centre = info.base[:3, :3] @ sphere[0] + info.base[:3, 3]
+        nearest = float(np.linalg.norm(p_obj.reshape(3) - centre)) - fam.max_offset()
+        if nearest > sphere[1] + 1e-9:
+            self.unreachable.append(Violation(
+                f"{label} (reach bound: out of reach whatever the joints do)", self.k,
+                str(self.action), nearest, sphere[1], "kinematics"))
 
     def _grasp_guess(self, robot: str, obj: str, fam: GraspFamily, R_obj: np.ndarray,
                      p_obj: np.ndarray) -> np.ndarray:

@@ -231,17 +231,24 @@ def _start(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,
 
 def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
             ) -> SolveResult | None:
-    """The stability bound (:func:`lgpforce.relax.stability_bound`): an infeasible result
-    when a stability condition fails whatever the arms do, else None."""
+    """The bounds before the NLP: an infeasible result when a stability condition fails
+    whatever the arms do (:func:`lgpforce.relax.stability_bound`), or else when a grasp lies
+    out of its robot's reach whatever the joints do (``Compiler.unreachable``); None when
+    neither proves the skeleton infeasible."""
     start = time.perf_counter()
     violations, x = stability_bound(c, program, margin if c.robust else None, options.seed)
+    status = "infeasible (stability bound)"
+    if not violations and c.unreachable:
+        bounds = program.bounds
+        violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
+        status = "infeasible (reach bound)"
     if not violations:
         return None
     nlp = program.nlp
     return SolveResult(success=False, compiler=c, x=x, violations=violations,
                        seconds=time.perf_counter() - start, iterations=0, attempts=0,
                        n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
-                       status="infeasible (stability bound)")
+                       status=status)
 
 
 def goal_reached(c: Compiler) -> list[str]:

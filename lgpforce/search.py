@@ -13,7 +13,9 @@ Bounds, in order, for each candidate skeleton:
 
    both NLP bounds start with the *stability bound* (:mod:`lgpforce.relax`): a stability
    condition that fails whatever the arms do rejects the candidate in milliseconds, before
-   any whole-program work (its reason ends in "(stability bound: whatever the arms do)");
+   any whole-program work (its reason ends in "(stability bound: whatever the arms do)"),
+   and then the *reach bound*: a grasp on an object farther from the arm than the arm can
+   stretch ("(reach bound: out of reach whatever the joints do)");
 4. **path bound**: collision-free joint trajectories between the keyframes and along every
    forceful motion (:mod:`lgpforce.path`), run on whole skeletons only.
 

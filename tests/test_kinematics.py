@@ -454,3 +454,25 @@ def test_unknown_frame_and_bad_inputs_raise(panda: pin.Model) -> None:
         ArmKinematics(panda, np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(KinematicsError, match="params"):
         kin.gravity_function([Payload("panda_hand", cs.SX.sym("m"))])
+
+
+def test_reach_sphere_holds_every_configuration(panda: pin.Model) -> None:
+    """No configuration takes the grasp frame out of the reach sphere (Pinocchio's forward
+    kinematics at 5,000 random configurations within the joint limits, and at the zero
+    configuration, outside joint 4's limits: the sphere holds for any angles), and the sphere
+    is not loose: the farthest sampled point is within 15 % of its radius. A chain with a
+    prismatic joint has no such sphere."""
+    from lgpforce.kinematics import reach_sphere
+
+    centre, radius = reach_sphere(panda, "panda_hand_tcp")
+    data = panda.createData()
+    fid = panda.getFrameId("panda_hand_tcp")
+    far = 0.0
+    for q in [*random_configs(panda, 5000, seed=5), np.zeros(panda.nq)]:
+        pin.framesForwardKinematics(panda, data, q)
+        far = max(far, float(np.linalg.norm(data.oMf[fid].translation - centre)))
+    assert far <= radius
+    assert far >= 0.85 * radius
+    # the Panda's first joint sits 0.333 m above its base, on the base's z axis
+    np.testing.assert_allclose(centre, [0.0, 0.0, 0.333], atol=1e-12)
+    assert reach_sphere(load_urdf_model("panda"), "panda_leftfinger") is None

@@ -119,6 +119,66 @@ def test_twisting_beyond_the_wrist_torque_limit_is_infeasible() -> None:
     assert "value 1.04 > 1" in result.reasons[0]  # 12.5 / 12
 
 
+def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
+    """The spanner lies 1.4 m from the right arm's shoulder: no top grasp on it is within
+    the arm's reach, whatever its joints do. The reach bound says so with the distance
+    computed here by hand (the problem's base and spanner poses, the Panda's link offsets
+    from Pinocchio's model, the grasp offsets at the corners of the family's box), and no
+    Ipopt iteration runs; the same pick by the left arm, 0.5 m away, is not rejected by it."""
+    import itertools
+
+    from lgpforce.grasps import grasp_family
+    from lgpforce.robots import load_arm
+
+    problem, result = solve("nut_second_arm.yaml", "pick left beam top; pick right spanner "
+                            "top; tool_twist right spanner nut bolt")
+    assert not result.solved and result.solve.iterations == 0
+    assert result.solve.status == "infeasible (reach bound)"
+    (violation,) = result.solve.violations
+    assert violation.label.startswith("right hand at top grasp on spanner (reach bound")
+    assert violation.keyframe == 2 and violation.kind == "kinematics"
+    model = load_arm("panda", problem.robot("right").finger_opening)
+    tcp = model.frames[model.getFrameId("panda_hand_tcp")]
+    radius = (sum(np.linalg.norm(model.jointPlacements[j].translation) for j in range(2, 8))
+              + np.linalg.norm(tcp.placement.translation))
+    base = problem.robot("right").base.matrix()
+    shoulder = base[:3, :3] @ model.jointPlacements[1].translation + base[:3, 3]
+    spanner = problem.object("spanner")
+    family = grasp_family(spanner, "top", 0.08)
+    offset = max(np.linalg.norm(family.pose(np.array(c))[1])
+                 for c in itertools.product(*zip(family.lower, family.upper, strict=True)))
+    expected = np.linalg.norm(spanner.pose.matrix()[:3, 3] - shoulder) - offset
+    assert violation.limit == pytest.approx(radius, abs=1e-12)
+    assert violation.value == pytest.approx(expected, abs=1e-9)
+    assert violation.value > violation.limit
+    _problem, left = solve("nut_second_arm.yaml", "pick left spanner top", require_goal=False)
+    assert left.solved
+
+
+def test_no_grasp_lies_farther_from_its_object_than_the_reach_bound_assumes() -> None:
+    """``GraspFamily.max_offset`` (from the corners of the parameter box) bounds the grasp
+    frame's distance from the object's origin at 2,000 random parameters of every family on
+    every object of every problem, and is reached at a corner."""
+    from lgpforce.grasps import GraspError, grasp_family
+
+    rng = np.random.default_rng(2)
+    checked = 0
+    for path in sorted(PROBLEMS.glob("*.yaml")):
+        for obj in load_problem(path).objects:
+            for family in obj.grasps:
+                try:
+                    fam = grasp_family(obj, family, 0.08)
+                except GraspError:
+                    continue
+                bound = fam.max_offset()
+                params = rng.uniform(fam.lower, fam.upper, size=(2000, len(fam.names)))
+                far = max(np.linalg.norm(fam.pose(p)[1]) for p in params)
+                assert far <= bound + 1e-12
+                assert far >= bound - 0.05  # the corners are where it is attained
+                checked += 1
+    assert checked >= 20
+
+
 @pytest.mark.parametrize(("skeleton", "message"), [
     ("pick left bottle; fly left", "unknown action 'fly'"),
     ("pick left", "expected pick <robot> <object> [<grasp>]"),
