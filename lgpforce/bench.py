@@ -339,6 +339,8 @@ BOUND_CASES: list[tuple[str, str]] = [
     ("nut_second_arm", "hand_twist left nut bolt top"),
     ("nut_second_arm", "pick left spanner top; tool_twist left spanner nut bolt"),
     ("nut_second_arm", "pick right beam top; hand_twist left nut bolt top"),
+    ("nut_second_arm", "pick left beam top; pick right spanner top; "
+                       "tool_twist right spanner nut bolt"),  # the reach bound
     ("nut_three_weights", "pick left weight_heavy side; place left weight_heavy beam; "
                           "hand_twist left nut bolt top"),
     ("cutting_vise_block", "pick left knife side; slice_cut left knife cucumber"),

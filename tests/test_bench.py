@@ -31,13 +31,16 @@ def test_against_rejects_a_directory_without_lgpforce(tmp_path: Path, capsys) ->
     assert "expected a checkout of lgpforce" in capsys.readouterr().err
 
 
-def test_bound_cases_are_rejected_by_the_stability_bound() -> None:
+def test_bound_cases_are_rejected_by_the_stability_or_reach_bound() -> None:
     from lgpforce.bench import bench_bound, bound_table
 
     rows = bench_bound(ROOT, repeat=1)
     by_skeleton = {r.skeleton: r for r in rows}
     # the fingertip push-twist fails in the arm's torques, which only the whole NLP sees
     assert "stability bound" not in by_skeleton["bottle_fingertips.txt"].reason
+    # the right arm cannot stretch to the spanner
+    reach = "pick left beam top; pick right spanner top; tool_twist right spanner nut bolt"
+    assert "right hand at top grasp on spanner (reach bound" in by_skeleton[reach].reason
     assert all("stability bound" in r.reason for r in rows
-               if r.skeleton != "bottle_fingertips.txt"), [r.reason for r in rows]
+               if r.skeleton not in ("bottle_fingertips.txt", reach)), [r.reason for r in rows]
     assert "| nut_second_arm | `hand_twist left nut bolt top` |" in bound_table(rows, 1, None)
