@@ -13,6 +13,8 @@ from collections import OrderedDict
 import numpy as np
 import pinocchio as pin
 
+from lgpforce.spatial import cross3
+
 #: Solved IK problems (the search compiles many skeletons sharing a prefix, whose actions ask
 #: for the same guesses): key -> (model kept alive, configuration, residual).
 _SOLVED: OrderedDict[tuple, tuple[pin.Model, np.ndarray, float]] = OrderedDict()
@@ -76,7 +78,7 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
             arm = R @ offset
             e_pos = goal_p - point
             if axis_only:
-                e_rot = _cross(R[:, 2], goal_z)
+                e_rot = cross3(R[:, 2], goal_z)
             else:
                 e_rot = R @ pin.log3(R.T @ goal_R)
             e = np.concatenate([e_pos, e_rot])
@@ -93,8 +95,3 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
             break
     return best_q, best_err
 
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of two 3-vectors, the same operations without its ~40 us of overhead."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])

@@ -58,7 +58,7 @@ import numpy as np
 from lgpforce import mechanics as mech
 from lgpforce.problem import Box, Cylinder, Problem, shape_height
 from lgpforce.robust import Perturbation, edge_distance, wilson_interval
-from lgpforce.spatial import inverse, list_to_pose, rot_z
+from lgpforce.spatial import cross3, inverse, list_to_pose, rot_z
 
 __all__ = [
     "OperatorResult",
@@ -104,12 +104,6 @@ class SimOptions:
 
 
 # --- small geometry helpers ----------------------------------------------------------------
-
-
-def _cross(a: Any, b: Any) -> np.ndarray:
-    """3-vector cross product (numpy's is ~20x slower on single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
 
 
 def _mjquat(R: np.ndarray) -> list[float]:
@@ -217,7 +211,7 @@ def arm_statics(finger_opening: float, q: np.ndarray, base: np.ndarray,
     R_b, p_b = base[:3, :3], base[:3, 3]
     tcp_w = R_b @ d.site_xpos[0] + p_b
     f = np.asarray(wrench_world[:3], float)
-    tau_tcp = np.asarray(wrench_world[3:], float) - _cross(tcp_w, f)
+    tau_tcp = np.asarray(wrench_world[3:], float) - cross3(tcp_w, f)
     jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     mujoco.mj_jacSite(m, d, jp, jr, 0)
     # base axes: the model stands at the origin
@@ -723,7 +717,7 @@ def _build(ctx: _Ctx, k: int, sample: Sample, options: SimOptions,
                 obj = problem.object(part)
                 com = T_tool[:3, :3] @ obj.centre_of_mass() + T_tool[:3, 3]
                 f = np.array([0.0, 0.0, obj.mass * problem.gravity])
-                tool_load[robot] = np.concatenate([f, _cross(com, f)])
+                tool_load[robot] = np.concatenate([f, cross3(com, f)])
             F = list_to_pose(grasp_j["frame"])
             width = _extent(problem.object(part).shape, ctx.pose(k, part), F[:3, 1])
             r, delta = B.radius_of(grasp_j, problem.robot(robot).grasp.pad_radius, part)
@@ -791,7 +785,7 @@ def _build(ctx: _Ctx, k: int, sample: Sample, options: SimOptions,
             if term.get("kind") == "press":
                 point = np.asarray(term["point"], float)
                 f = np.array([0.0, 0.0, -float(term["force"])])
-                w = np.concatenate([f, _cross(point, f)])
+                w = np.concatenate([f, cross3(point, f)])
                 if not any(np.allclose(w, x) for x in press):
                     press.append(w)
                     press_body.append(ctx.root(k, j["parameters"].get("body") or acted[0]))
@@ -835,7 +829,7 @@ def _apply_at_com(d: mujoco.MjData, m: mujoco.MjModel, bid: int, W: np.ndarray) 
     """Add a world wrench (about the world origin) to a body's ``xfrc_applied`` (at its CoM)."""
     c = d.xipos[bid]
     d.xfrc_applied[bid, :3] += W[:3]
-    d.xfrc_applied[bid, 3:] += W[3:] - _cross(c, W[:3])
+    d.xfrc_applied[bid, 3:] += W[3:] - cross3(c, W[:3])
 
 
 def _pair_wrench(m: mujoco.MjModel, d: mujoco.MjData, on_geoms: set[int],
@@ -857,7 +851,7 @@ def _pair_wrench(m: mujoco.MjModel, d: mujoco.MjData, on_geoms: set[int],
         R = c.frame.reshape(3, 3)  # rows: normal, tangent1, tangent2
         f = R.T @ f6[:3]
         t = R.T @ f6[3:]
-        W += sign * np.concatenate([f, t + _cross(c.pos, f)])
+        W += sign * np.concatenate([f, t + cross3(c.pos, f)])
     return W
 
 
@@ -930,7 +924,7 @@ def _simulate_operator(plan: dict[str, Any], problem: Problem, keyframe: int,
         W = (ex - task) + s * task
         shift = built.line_shift.get(o.robot)
         if shift is not None:
-            W = np.concatenate([W[:3], W[3:] + _cross(shift, W[:3])])
+            W = np.concatenate([W[:3], W[3:] + cross3(shift, W[:3])])
         commands[o.index] = W
         windows.append((o, t, t + options.ramp, t + options.ramp + options.hold))
         t += options.ramp + options.hold
@@ -970,7 +964,7 @@ def _simulate_operator(plan: dict[str, Any], problem: Problem, keyframe: int,
         T_K = _body_pose(d, eff[robot]) @ prog.ee_T_K
         F_K = d.qfrc_passive[spring_dof[robot]]
         f = T_K[:3, :3] @ F_K[:3]
-        return np.concatenate([f, T_K[:3, :3] @ F_K[3:] + _cross(T_K[:3, 3], f)])
+        return np.concatenate([f, T_K[:3, :3] @ F_K[3:] + cross3(T_K[:3, 3], f)])
 
     steps = int(round(total / options.timestep))
     settle_pose: dict[str, np.ndarray] = {}
@@ -1005,12 +999,12 @@ def _simulate_operator(plan: dict[str, Any], problem: Problem, keyframe: int,
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, e_id, vel, 0)
         w_E = vel[:3]
-        v_c = vel[3:] + _cross(w_E, c - d.xpos[e_id])
+        v_c = vel[3:] + cross3(w_E, c - d.xpos[e_id])
         f = kt * (E0[robot][:3, 3] - c) - dt_ * v_c
         E = E0[robot][:3, :3] @ R.T  # small-angle rotation error (the spring is weak anyway)
         tau = kr * 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) \
             - dr_ * w_E
-        return np.concatenate([f, tau + _cross(c, f)])
+        return np.concatenate([f, tau + cross3(c, f)])
 
     def relative_pairs() -> dict[str, np.ndarray]:
         out = {}

@@ -21,6 +21,13 @@ def rot_z(yaw: Any) -> Any:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def cross3(a: Any, b: Any) -> np.ndarray:
+    """The cross product of two numeric 3-vectors: ``np.cross``'s operations, bit for bit,
+    without its overhead on single vectors (~40 us, about 20x this)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def rot_x(angle: float) -> np.ndarray:
     """Rotation about x (numeric)."""
     c, s = np.cos(angle), np.sin(angle)

@@ -91,7 +91,9 @@ def test_answers_repeated_questions_from_the_cache(model: pin.Model) -> None:
 
 
 def test_cross_is_numpys_bit_for_bit() -> None:
+    from lgpforce.spatial import cross3
+
     rng = np.random.default_rng(0)
     for _ in range(200):
         a, b = rng.normal(size=3), rng.normal(size=3)
-        assert np.array_equal(ik._cross(a, b), np.cross(a, b))
+        assert np.array_equal(cross3(a, b), np.cross(a, b))
