@@ -322,81 +322,135 @@ class _Solver:
             ca.vec(Cw), ca.vec(Rtw), ptw, tau))])
         self.radii = np.array(radii)
 
-        Q = ca.SX.sym("Q", nq, n + 1)
-        P = ca.SX.sym("P", 18, n * s * slots)
-        Off = ca.SX.sym("Off", s, n * slots)
-        T = ca.SX.sym("T", 12, n)
-        lim = ca.SX.sym("lim", nq)
-        zt = ca.SX.sym("zt")
-        Offz = ca.SX.sym("Offz", s, n)
+        # The program is assembled from two functions mapped over the waypoints, so that it
+        # is differentiated once for a generic waypoint instead of once per waypoint in one
+        # large graph: the sphere centres of a configuration with their Jacobian, and one
+        # waypoint's rows (clearances, torques, grasp-frame tracking) from its configuration
+        # and the centres at it and at its neighbours (at the last waypoint the next one is
+        # itself: that chord is exactly zero, and so are its derivatives).
+        C = ca.cse(ca.vec(Cw))
+        centres = ca.Function("path_centres", [q, Rb, pb, Hc], [C])
+        centres_jac = ca.Function("path_centres_jac", [q, Rb, pb, Hc], [C, ca.jacobian(C, q)])
+        ca_v, cb_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Cb", "Cc"))
+        Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, cb_v, cc_v))
+        qb = ca.SX.sym("q", nq)
+        zt, lim = ca.SX.sym("zt"), ca.SX.sym("lim", nq)
+        sw_i, P_i = ca.SX.sym("sw"), ca.SX.sym("P", 18, s * slots)
+        Off_i, Offz_i, T_i = ca.SX.sym("Off", s, slots), ca.SX.sym("Offz", s), ca.SX.sym("T", 12)
         rad = ca.vertcat(ca.DM(self.radii), Hr)
         rrep = ca.repmat(rad.T, 1, slots)
-        sw = ca.SX.sym("sw", n)
-        gaps, taus, tracks = [], [], []
-        outs = [fk(Q[:, i], Rb, pb, gl, Hc, L) for i in range(n + 1)]
-        cs_ = [ca.reshape(out[:3 * s], 3, s) for out in outs]
+        out = fk(qb, Rb, pb, gl, Hc, L)
 
         def step2(a: ca.SX, b: ca.SX) -> ca.SX:  # per sphere: its squared move (1 x s)
             return ca.sum1((b - a) ** 2)
 
-        for i in range(1, n + 1):
-            out = outs[i]
-            Ci = cs_[i]
-            # swept margin: a sphere's chord to a neighbouring waypoint stays clear when both
-            # ends keep half its length (distance functions are 1-Lipschitz); the root of the
-            # sum of both squared chords bounds the larger one, smoothly
-            moves = step2(cs_[i - 1], Ci)
-            if i < n:
-                moves = moves + step2(Ci, cs_[i + 1])
-            sweep = 0.5 * sw[i - 1] * ca.sqrt(moves + 1e-12).T
-            Ri = ca.reshape(out[3 * s:3 * s + 9], 3, 3)
-            pi = out[3 * s + 9:3 * s + 12]
-            taui = out[3 * s + 12:]
-            Pi = P[:, (i - 1) * s * slots:i * s * slots]
-            d = ca.repmat(Ci, 1, slots) - Pi[9:12, :]
-            lx = Pi[0, :] * d[0, :] + Pi[1, :] * d[1, :] + Pi[2, :] * d[2, :]
-            ly = Pi[3, :] * d[0, :] + Pi[4, :] * d[1, :] + Pi[5, :] * d[2, :]
-            lz = Pi[6, :] * d[0, :] + Pi[7, :] * d[1, :] + Pi[8, :] * d[2, :]
-            hx, hy, hz, ro, box, rnd = (Pi[12 + k, :] for k in range(6))
-            cyl = ca.sqrt(lx**2 + ly**2 + 1e-12) - ro
-            c1 = box * (ca.fabs(lx) - hx) + (1 - box) * cyl
-            c2 = box * (ca.fabs(ly) - hy) - (1 - box)
-            c3 = ca.fabs(lz) - hz
-            dist = ca.sqrt(ca.fmax(c1, 0) ** 2 + ca.fmax(c2, 0) ** 2 + ca.fmax(c3, 0) ** 2
-                           + 1e-10) - 1e-5
-            inside = ca.fmin(ca.fmax(c1, ca.fmax(c2, c3)), 0)
-            gap = dist + inside - rnd - rrep
-            # the slots and the floor (half-space above the standing surface's top), merged
-            E = ca.horzcat(ca.reshape(gap, s, slots) - Off[:, (i - 1) * slots:i * slots],
-                           Ci[2, :].T - rad - zt - Offz[:, i - 1]) - ca.repmat(sweep, 1,
-                                                                                 slots + 1)
-            low = E[:, 0]
-            for k in range(1, slots + 1):
-                low = ca.fmin(low, E[:, k])
-            acc = 0
-            for k in range(slots + 1):
-                acc = acc + ca.exp(-(E[:, k] - low) / SOFTMIN_TAU)
-            gaps.append(low - SOFTMIN_TAU * ca.log(acc))
-            taus.append(taui / lim)
-            Rg = ca.reshape(T[:9, i - 1], 3, 3)
-            Er = Rg.T @ Ri
-            tracks.append(ca.vertcat(pi - T[9:12, i - 1],
-                                     0.5 * ca.vertcat(Er[2, 1] - Er[1, 2], Er[0, 2] - Er[2, 0],
-                                                      Er[1, 0] - Er[0, 1])))
-        g = ca.vertcat(*gaps, *taus, *tracks)
-        x = ca.vec(Q)
+        # swept margin: a sphere's chord to a neighbouring waypoint stays clear when both ends
+        # keep half its length (distance functions are 1-Lipschitz); the root of the sum of
+        # both squared chords bounds the larger one, smoothly
+        moves = step2(Ca, Ci) + step2(Ci, Cc)
+        sweep = 0.5 * sw_i * ca.sqrt(moves + 1e-12).T
+        Ri = ca.reshape(out[3 * s:3 * s + 9], 3, 3)
+        pi = out[3 * s + 9:3 * s + 12]
+        taui = out[3 * s + 12:]
+        d = ca.repmat(Ci, 1, slots) - P_i[9:12, :]
+        lx = P_i[0, :] * d[0, :] + P_i[1, :] * d[1, :] + P_i[2, :] * d[2, :]
+        ly = P_i[3, :] * d[0, :] + P_i[4, :] * d[1, :] + P_i[5, :] * d[2, :]
+        lz = P_i[6, :] * d[0, :] + P_i[7, :] * d[1, :] + P_i[8, :] * d[2, :]
+        hx, hy, hz, ro, box, rnd = (P_i[12 + k, :] for k in range(6))
+        cyl = ca.sqrt(lx**2 + ly**2 + 1e-12) - ro
+        c1 = box * (ca.fabs(lx) - hx) + (1 - box) * cyl
+        c2 = box * (ca.fabs(ly) - hy) - (1 - box)
+        c3 = ca.fabs(lz) - hz
+        dist = ca.sqrt(ca.fmax(c1, 0) ** 2 + ca.fmax(c2, 0) ** 2 + ca.fmax(c3, 0) ** 2
+                       + 1e-10) - 1e-5
+        inside = ca.fmin(ca.fmax(c1, ca.fmax(c2, c3)), 0)
+        gap = dist + inside - rnd - rrep
+        # the slots and the floor (half-space above the standing surface's top), merged
+        E = ca.horzcat(ca.reshape(gap, s, slots) - Off_i,
+                       Ci[2, :].T - rad - zt - Offz_i) - ca.repmat(sweep, 1, slots + 1)
+        low = E[:, 0]
+        for k in range(1, slots + 1):
+            low = ca.fmin(low, E[:, k])
+        acc = 0
+        for k in range(slots + 1):
+            acc = acc + ca.exp(-(E[:, k] - low) / SOFTMIN_TAU)
+        clear = low - SOFTMIN_TAU * ca.log(acc)
+        Rg = ca.reshape(T_i[:9], 3, 3)
+        Er = Rg.T @ Ri
+        track = ca.vertcat(pi - T_i[9:12], 0.5 * ca.vertcat(Er[2, 1] - Er[1, 2],
+                                                             Er[0, 2] - Er[2, 0],
+                                                             Er[1, 0] - Er[0, 1]))
+        arm = ca.vertcat(taui / lim, track)  # the rows that depend on q directly
+        # the Jacobian by (qa, q, qc): a clearance depends on its sphere's three centres only,
+        # so reverse mode takes all of them in one sweep; chained with the centres' Jacobians
+        ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
+        j_clear = ca.jacobian(clear, ca.vertcat(ca_v, cb_v, cc_v),
+                              {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
+        jac_r = ca.vertcat(
+            ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
+                       j_clear[:, 6 * s:] @ jc),
+            ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
+        w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
+        shared = [1 + k for k in range(8)]  # the base, load, held spheres, limits and floor
+        rows = ca.Function("path_rows", [ca_v, cb_v, cc_v] + w_mid,
+                           [ca.vertcat(clear, arm)]).map("path_rows_n", "serial", n,
+                                                         [3 + k for k in shared], [])
+        rows_jac = ca.Function("path_rows_jac", [ca_v, cb_v, cc_v, ja, jb, jc] + w_mid,
+                               [ca.densify(jac_r)]).map("path_rows_jac_n", "serial", n,
+                                                        [6 + k for k in shared], [])
+        centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
+        centres_jac_n = centres_jac.map("path_centres_jac_n", "serial", n + 1, [1, 2, 3], [])
+
+        # the program: x = vec(Q), Q the waypoints (nq x n+1); p the parameters in this order
+        sizes = [("Rb", 9), ("pb", 3), ("gl", 3), ("Hc", 3 * HELD_SPHERES), ("Hr", HELD_SPHERES),
+                 ("L", 21), ("lim", nq), ("zt", 1), ("sw", n), ("P", 18 * n * s * slots),
+                 ("Off", s * n * slots), ("Offz", s * n), ("T", 12 * n)]
+        x = ca.MX.sym("x", nq * (n + 1))
+        p = ca.MX.sym("p", sum(k for _, k in sizes))
+        cut = np.cumsum([0] + [k for _, k in sizes]).tolist()
+        part = {name: p[a:b] for (name, _), a, b in zip(sizes, cut, cut[1:], strict=False)}
+        Q = ca.reshape(x, nq, n + 1)
+        Rb_, Hc_ = ca.reshape(part["Rb"], 3, 3), ca.reshape(part["Hc"], 3, HELD_SPHERES)
+
+        def around(M: ca.MX, w: int) -> list[ca.MX]:
+            """Per waypoint 1..n, the blocks (``w`` columns each) of M at its previous
+            configuration, its own and its next (its own at the last)."""
+            return [M[:, :w * n], M[:, w:], ca.horzcat(M[:, 2 * w:], M[:, w * n:])]
+
+        Cs = centres_n(Q, Rb_, part["pb"], Hc_)  # 3s x n+1
+        Cj, JCs = centres_jac_n(Q, Rb_, part["pb"], Hc_)  # the same, and 3s x nq (n+1)
+        rest = [Q[:, 1:], Rb_, part["pb"], part["gl"], Hc_, part["Hr"], part["L"], part["lim"],
+                part["zt"], part["sw"].T, ca.reshape(part["P"], 18, n * s * slots),
+                ca.reshape(part["Off"], s, n * slots), ca.reshape(part["Offz"], s, n),
+                ca.reshape(part["T"], 12, n)]
+        R = rows(*around(Cs, 1), *rest)  # n_rows x n: waypoint i's rows in column i
+        g = ca.vertcat(ca.vec(R[:s, :]), ca.vec(R[s:s + nq, :]), ca.vec(R[s + nq:, :]))
+        # the constraints' Jacobian by x assembled from the waypoints' blocks; the parameters
+        # are data the solver never differentiates by (Ipopt's lam_p is off), so that block is
+        # declared empty
+        jac_sparsity, scatter = _scatter(jac_r.sparsity(), n, s, nq)
+        jac_x = ca.MX(jac_sparsity,
+                      ca.mtimes(scatter, ca.vec(rows_jac(*around(Cj, 1), *around(JCs, nq), *rest))))
+        out_g = ca.MX.sym("out_g", g.shape[0])
+        jac = ca.Function("jac_path_g", [x, p, out_g], [jac_x, ca.MX(g.shape[0], p.shape[0])],
+                          ["x", "p", "out_g"], ["jac_g_x", "jac_g_p"])
+        g_fn = ca.Function("path_g", [x, p], [g], ["x", "p"], ["g"],
+                           {"custom_jacobian": jac, "jac_penalty": 0, "never_inline": True})
+        g = g_fn(x, p)
         f = ca.sumsqr(Q[:, 1:] - Q[:, :-1])
-        p = ca.vertcat(ca.vec(Rb), pb, gl, ca.vec(Hc), Hr, L, lim, zt, sw, ca.vec(P),
-                       ca.vec(Off), ca.vec(Offz), ca.vec(T))
+        xs = ca.SX.sym("x", nq * (n + 1))
+        Qs = ca.reshape(xs, nq, n + 1)
+        ps = ca.SX.sym("p", p.shape[0])
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
-        hess = ca.Function("path_gn_hessian", [x, p, lam_f, lam_g],
-                           [ca.triu(lam_f * ca.hessian(f, x)[0])],
+        hess = ca.Function("path_gn_hessian", [xs, ps, lam_f, lam_g],
+                           [ca.triu(lam_f * ca.hessian(ca.sumsqr(Qs[:, 1:] - Qs[:, :-1]),
+                                                       xs)[0])],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
                  "max_iter": options.max_iter} | IPOPT_OPTIONS
         self.solver = ca.nlpsol("path", "ipopt", {"x": x, "p": p, "f": f, "g": g},
                                 {"ipopt": ipopt, "print_time": False, "error_on_fail": False,
-                                 "hess_lag": hess})
+                                 "hess_lag": hess, "calc_lam_p": False})
         self.ng = (s * n, nq * n, 6 * n)
         self.nq = nq
         self._g: Any = None  # the constraint function, for checking a guess
@@ -421,6 +475,35 @@ class _Solver:
         stats = self.solver.stats()
         x = np.array(sol["x"]).reshape(self.n + 1, self.nq)  # column-major vec of (nq, n+1)
         return x, str(stats.get("return_status", "")), int(stats.get("iter_count", 0))
+
+
+def _scatter(block: ca.Sparsity, n: int, s: int, nq: int) -> tuple[ca.Sparsity, ca.DM]:
+    """The path constraints' Jacobian by x from the waypoints' dense blocks: its sparsity and
+    the 0/1 matrix that takes the mapped blocks' entries (``vec`` of ``n_rows x 3 nq n``) to its
+    nonzeros. Waypoint ``i`` (0-based) has rows ``i s ..`` (clearances), ``n s + i nq ..``
+    (torques) and ``n (s + nq) + 6 i ..`` (tracking), its three configurations columns
+    ``nq i .. nq (i + 3)``. The last waypoint's third configuration is its own, where the chord
+    and its derivatives are exactly zero: those entries are left out."""
+    n_rows = s + nq + 6
+    r0, c0 = (np.array(v) for v in block.get_triplet())
+    rows, cols, src = [], [], []
+    for i in range(n):
+        keep = c0 < (2 * nq if i == n - 1 else 3 * nq)
+        r, c = r0[keep], c0[keep]
+        rows.append(np.where(r < s, i * s + r,
+                             np.where(r < s + nq, n * s + i * nq + r - s,
+                                      n * (s + nq) + 6 * i + r - s - nq)))
+        cols.append(nq * i + c)
+        src.append((3 * nq * i + c) * n_rows + r)  # the entry in vec of the mapped blocks
+    rows, cols, src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
+    sp = ca.Sparsity.triplet(n * n_rows, nq * (n + 1), rows.tolist(), cols.tolist())
+    # sp's nonzeros are column-major: nonzero k is the k-th (col, row) pair in sorted order
+    order = np.argsort(cols * (n * n_rows) + rows, kind="stable")
+    assert len(order) == sp.nnz()  # each entry its own nonzero
+    scatter = ca.DM(ca.Sparsity.triplet(sp.nnz(), 3 * nq * n * n_rows,
+                                        np.arange(len(order)).tolist(), src[order].tolist()),
+                    1.0)
+    return sp, scatter
 
 
 _SOLVERS: dict[tuple, _Solver] = {}

@@ -435,3 +435,30 @@ def test_the_same_plan_is_planned_once_and_a_changed_one_again() -> None:
     third = plan_paths(moved, problem, dense=DENSE)
     assert "reused" not in third.trajectory
     assert np.allclose(third.trajectory["robots"]["left"][-1], _sweep(0.5), atol=1e-9)
+
+
+def test_the_path_programs_jacobian_is_the_derivative_of_its_constraints() -> None:
+    """The path program's constraint Jacobian is assembled by hand from per-waypoint blocks
+    (the neighbours enter through their sphere centres, the last waypoint's next
+    configuration is folded onto its own): Ipopt's ``nlp_jac_g`` against central differences
+    of ``nlp_g``, every column, at random waypoints and parameters."""
+    from lgpforce.path import _solver
+
+    n = 3
+    solver = _solver("panda", 0.04, n, PathOptions()).solver
+    g, jac_g = solver.get_function("nlp_g"), solver.get_function("nlp_jac_g")
+    rng = np.random.default_rng(7)
+    nx, n_p = solver.size1_in(0), solver.size1_in(1)
+    for _ in range(2):
+        x = rng.uniform(-1.5, 1.5, nx)
+        p = rng.uniform(0.2, 1.0, n_p)
+        J = np.array(jac_g(x, p)[1].full())
+        h = 1e-6
+        fd = np.column_stack([(np.array(g(x + h * e, p)) - np.array(g(x - h * e, p))).ravel()
+                              / (2 * h) for e in np.eye(nx)])
+        assert J.shape == fd.shape == (solver.size1_out(2), nx)  # out 2: g
+        np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
+        # the last waypoint's rows reach back to its predecessor and depend on its own
+        # configuration: both column blocks are there
+        last = slice((n - 1) * 7 + 7, n * 7 + 7)
+        assert np.abs(J[:, last]).max() > 1e-3
