@@ -231,17 +231,18 @@ def _start(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,
 
 def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
             ) -> SolveResult | None:
-    """The bounds before the NLP: an infeasible result when a stability condition fails
-    whatever the arms do (:func:`lgpforce.relax.stability_bound`), or else when a grasp lies
-    out of its robot's reach whatever the joints do (``Compiler.unreachable``); None when
-    neither proves the skeleton infeasible."""
+    """The bounds before the NLP: an infeasible result when a grasp lies out of its robot's
+    reach whatever the joints do (``Compiler.unreachable``, known from compiling), or else when
+    a stability condition fails whatever the arms do (:func:`lgpforce.relax.stability_bound`,
+    a few small solves); None when neither proves the skeleton infeasible."""
     start = time.perf_counter()
-    violations, x = stability_bound(c, program, margin if c.robust else None, options.seed)
-    status = "infeasible (stability bound)"
-    if not violations and c.unreachable:
+    if c.unreachable:
         bounds = program.bounds
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
         status = "infeasible (reach bound)"
+    else:
+        violations, x = stability_bound(c, program, margin if c.robust else None, options.seed)
+        status = "infeasible (stability bound)"
     if not violations:
         return None
     nlp = program.nlp

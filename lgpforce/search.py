@@ -11,11 +11,11 @@ Bounds, in order, for each candidate skeleton:
    (its verdict is cached by the prefix; every longer skeleton contains its constraints);
 3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification;
 
-   both NLP bounds start with the *stability bound* (:mod:`lgpforce.relax`): a stability
-   condition that fails whatever the arms do rejects the candidate in milliseconds, before
-   any whole-program work (its reason ends in "(stability bound: whatever the arms do)"),
-   and then the *reach bound*: a grasp on an object farther from the arm than the arm can
-   stretch ("(reach bound: out of reach whatever the joints do)");
+   both NLP bounds start with the *reach bound*: a grasp on an object farther from the arm
+   than the arm can stretch ("(reach bound: out of reach whatever the joints do)"), known
+   from compiling; then the *stability bound* (:mod:`lgpforce.relax`): a stability condition
+   that fails whatever the arms do rejects the candidate in milliseconds, before any
+   whole-program work (its reason ends in "(stability bound: whatever the arms do)");
 4. **path bound**: collision-free joint trajectories between the keyframes and along every
    forceful motion (:mod:`lgpforce.path`), run on whole skeletons only.
 
