@@ -84,7 +84,7 @@ from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_g
 from lgpforce.nlp import TWIST_ANGLE
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, rpy_to_matrix, shape_height
 from lgpforce.robots import load_arm
-from lgpforce.spatial import homogeneous, inverse, list_to_pose, pose_to_list
+from lgpforce.spatial import cross3, homogeneous, inverse, list_to_pose, pose_to_list
 from lgpforce.spheres import fit_link_spheres
 
 __all__ = ["PathOptions", "PathResult", "plan_paths"]
@@ -617,8 +617,8 @@ class _Load:
         """The wrench at the grasp-frame origin (world axes) with the hand at ``T``."""
         R, p = T[:3, :3], T[:3, 3]
         force = self.Wc[:3] + self.f_ex + self.f_g
-        moment = (self.Wc[3:] - np.cross(p, self.Wc[:3]) + self.t_ex
-                  + np.cross(R @ self.a_ex, self.f_ex) + np.cross(R @ self.com, self.f_g))
+        moment = (self.Wc[3:] - cross3(p, self.Wc[:3]) + self.t_ex
+                  + cross3(R @ self.a_ex, self.f_ex) + cross3(R @ self.com, self.f_g))
         return np.concatenate([force, moment])
 
 
