@@ -279,7 +279,9 @@ def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray
 
 
 class _Solver:
-    """The path NLP of one arm model for ``n`` waypoint intervals (see the module docstring)."""
+    """The path NLP of one arm model for ``n`` waypoint intervals (see the module docstring
+    and docs/path.md, *Assembly*). Its derivatives by the parameters ``p`` are not provided:
+    they evaluate to zero."""
 
     def __init__(self, model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
                  n: int, slots: int, options: PathOptions):
@@ -331,8 +333,8 @@ class _Solver:
         C = ca.cse(ca.vec(Cw))
         centres = ca.Function("path_centres", [q, Rb, pb, Hc], [C])
         centres_jac = ca.Function("path_centres_jac", [q, Rb, pb, Hc], [C, ca.jacobian(C, q)])
-        ca_v, cb_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Cb", "Cc"))
-        Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, cb_v, cc_v))
+        ca_v, ci_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Ci", "Cc"))
+        Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, ci_v, cc_v))
         qb = ca.SX.sym("q", nq)
         zt, lim = ca.SX.sym("zt"), ca.SX.sym("lim", nq)
         sw_i, P_i = ca.SX.sym("sw"), ca.SX.sym("P", 18, s * slots)
@@ -384,7 +386,7 @@ class _Solver:
         # the Jacobian by (qa, q, qc): a clearance depends on its sphere's three centres only,
         # so reverse mode takes all of them in one sweep; chained with the centres' Jacobians
         ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
-        j_clear = ca.jacobian(clear, ca.vertcat(ca_v, cb_v, cc_v),
+        j_clear = ca.jacobian(clear, ca.vertcat(ca_v, ci_v, cc_v),
                               {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
         jac_r = ca.vertcat(
             ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
@@ -392,10 +394,10 @@ class _Solver:
             ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
         shared = [1 + k for k in range(8)]  # the base, load, held spheres, limits and floor
-        rows = ca.Function("path_rows", [ca_v, cb_v, cc_v] + w_mid,
+        rows = ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
                            [ca.vertcat(clear, arm)]).map("path_rows_n", "serial", n,
                                                          [3 + k for k in shared], [])
-        rows_jac = ca.Function("path_rows_jac", [ca_v, cb_v, cc_v, ja, jb, jc] + w_mid,
+        rows_jac = ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc] + w_mid,
                                [ca.densify(jac_r)]).map("path_rows_jac_n", "serial", n,
                                                         [6 + k for k in shared], [])
         centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
@@ -425,9 +427,10 @@ class _Solver:
                 ca.reshape(part["T"], 12, n)]
         R = rows(*around(Cs, 1), *rest)  # n_rows x n: waypoint i's rows in column i
         g = ca.vertcat(ca.vec(R[:s, :]), ca.vec(R[s:s + nq, :]), ca.vec(R[s + nq:, :]))
-        # the constraints' Jacobian by x assembled from the waypoints' blocks; the parameters
-        # are data the solver never differentiates by (Ipopt's lam_p is off), so that block is
-        # declared empty
+        # the constraints' Jacobian by x assembled from the waypoints' blocks. Its block by
+        # the parameters is declared empty: nothing differentiates by them (Ipopt's lam_p is
+        # off), and any derivative by p of this program is therefore silently zero, so do
+        # not switch on calc_lam_p or ask it for parametric sensitivities
         jac_sparsity, scatter = _scatter(jac_r.sparsity(), n, s, nq)
         jac_x = ca.MX(jac_sparsity,
                       ca.mtimes(scatter, ca.vec(rows_jac(*around(Cj, 1), *around(JCs, nq), *rest))))
@@ -499,7 +502,8 @@ def _scatter(block: ca.Sparsity, n: int, s: int, nq: int) -> tuple[ca.Sparsity, 
     sp = ca.Sparsity.triplet(n * n_rows, nq * (n + 1), rows.tolist(), cols.tolist())
     # sp's nonzeros are column-major: nonzero k is the k-th (col, row) pair in sorted order
     order = np.argsort(cols * (n * n_rows) + rows, kind="stable")
-    assert len(order) == sp.nnz()  # each entry its own nonzero
+    if len(order) != sp.nnz():  # each entry must be its own nonzero
+        raise RuntimeError(f"path Jacobian: {len(order)} entries for {sp.nnz()} nonzeros")
     scatter = ca.DM(ca.Sparsity.triplet(sp.nnz(), 3 * nq * n * n_rows,
                                         np.arange(len(order)).tolist(), src[order].tolist()),
                     1.0)

@@ -439,9 +439,8 @@ def test_the_same_plan_is_planned_once_and_a_changed_one_again() -> None:
 
 def test_the_path_programs_jacobian_is_the_derivative_of_its_constraints() -> None:
     """The path program's constraint Jacobian is assembled by hand from per-waypoint blocks
-    (the neighbours enter through their sphere centres, the last waypoint's next
-    configuration is folded onto its own): Ipopt's ``nlp_jac_g`` against central differences
-    of ``nlp_g``, every column, at random waypoints and parameters."""
+    (the neighbours enter through their sphere centres): Ipopt's ``nlp_jac_g`` against central
+    differences of ``nlp_g``, every column, at random waypoints and parameters."""
     from lgpforce.path import _solver
 
     n = 3
@@ -457,8 +456,54 @@ def test_the_path_programs_jacobian_is_the_derivative_of_its_constraints() -> No
         fd = np.column_stack([(np.array(g(x + h * e, p)) - np.array(g(x - h * e, p))).ravel()
                               / (2 * h) for e in np.eye(nx)])
         assert J.shape == fd.shape == (solver.size1_out(2), nx)  # out 2: g
-        np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
-        # the last waypoint's rows reach back to its predecessor and depend on its own
-        # configuration: both column blocks are there
-        last = slice((n - 1) * 7 + 7, n * 7 + 7)
-        assert np.abs(J[:, last]).max() > 1e-3
+        np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-6)
+        # the last waypoint's clearance rows depend on its predecessor and on itself
+        last_clear = slice((n - 1) * 32, n * 32)
+        assert np.abs(J[last_clear, 7 * (n - 1):7 * n]).max() > 1e-3
+        assert np.abs(J[last_clear, 7 * n:]).max() > 1e-3
+
+
+def test_the_path_programs_clearances_against_pinocchio() -> None:
+    """With every obstacle slot far away, a waypoint's clearance row is its floor term: the
+    sphere centre's height (Pinocchio forward kinematics of the fitted link spheres) minus
+    its radius and half its swept chord to both neighbouring waypoints (the next one is the
+    waypoint itself at the end)."""
+    from lgpforce.path import HELD_SPHERES, _link_spheres, _solver
+
+    n, nq = 3, 7
+    path_solver = _solver("panda", 0.04, n, PathOptions())
+    s, m = path_solver.s, path_solver.m
+    model = load_arm("panda", 0.04)
+    data = model.createData()
+    spheres = _link_spheres("panda", 0.04)
+
+    def centres(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pin.framesForwardKinematics(model, data, q)
+        cs, rs = [], []
+        for frame, cents, radii in spheres:
+            M = data.oMf[model.getFrameId(frame)]
+            cs.extend(M.rotation @ c + M.translation for c in cents)
+            rs.extend(radii)
+        return np.array(cs), np.array(rs)
+
+    rng = np.random.default_rng(3)
+    Q = rng.uniform(model.lowerPositionLimit, model.upperPositionLimit, (n + 1, nq))
+    far = np.zeros(18)
+    far[[0, 4, 8]] = 1.0  # axes
+    far[9:12] = 1e3  # a box a kilometre away
+    far[12:15] = 0.01
+    far[16] = 1.0
+    p = np.concatenate([np.eye(3).ravel(), np.zeros(3), [0.0, 0.0, -9.81],
+                        np.zeros(3 * HELD_SPHERES), np.zeros(HELD_SPHERES), np.zeros(21),
+                        np.ones(nq), [0.0], np.ones(n), np.tile(far, n * s * m),
+                        np.zeros(s * n * m), np.zeros(s * n), np.zeros(12 * n)])
+    g = np.array(path_solver.solver.get_function("nlp_g")(Q.reshape(-1), p)).ravel()
+    C = [centres(q) for q in Q]
+    n_link = len(C[0][1])
+    for i in range(1, n + 1):
+        c, r = C[i]
+        before, after = C[i - 1][0], C[min(i + 1, n)][0]
+        chord = np.sqrt(np.sum((c - before) ** 2, axis=1) + np.sum((after - c) ** 2, axis=1)
+                        + 1e-12)
+        expected = c[:, 2] - r - 0.5 * chord
+        np.testing.assert_allclose(g[(i - 1) * s:(i - 1) * s + n_link], expected, atol=1e-9)
