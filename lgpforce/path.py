@@ -393,7 +393,7 @@ class _Solver:
                        j_clear[:, 6 * s:] @ jc),
             ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
-        shared = [1 + k for k in range(8)]  # the base, load, held spheres, limits and floor
+        shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
         rows = ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
                            [ca.vertcat(clear, arm)]).map("path_rows_n", "serial", n,
                                                          [3 + k for k in shared], [])
@@ -440,14 +440,16 @@ class _Solver:
         g_fn = ca.Function("path_g", [x, p], [g], ["x", "p"], ["g"],
                            {"custom_jacobian": jac, "jac_penalty": 0, "never_inline": True})
         g = g_fn(x, p)
-        f = ca.sumsqr(Q[:, 1:] - Q[:, :-1])
+        # the objective, smoothness, once in SX: the program calls it, and its constant
+        # Hessian is the Gauss-Newton Hessian of the Lagrangian
         xs = ca.SX.sym("x", nq * (n + 1))
         Qs = ca.reshape(xs, nq, n + 1)
+        smooth = ca.sumsqr(Qs[:, 1:] - Qs[:, :-1])
+        f = ca.Function("path_smoothness", [xs], [smooth])(x)
         ps = ca.SX.sym("p", p.shape[0])
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
         hess = ca.Function("path_gn_hessian", [xs, ps, lam_f, lam_g],
-                           [ca.triu(lam_f * ca.hessian(ca.sumsqr(Qs[:, 1:] - Qs[:, :-1]),
-                                                       xs)[0])],
+                           [ca.triu(lam_f * ca.hessian(smooth, xs)[0])],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
                  "max_iter": options.max_iter} | IPOPT_OPTIONS
