@@ -343,7 +343,11 @@ def _describe(err: dict) -> str:
     return f"{err['msg']}{shown}"
 
 
-class _Loader(yaml.SafeLoader):
+#: libyaml's parser when PyYAML was built with it (about 8x faster than the pure-Python one)
+_SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Loader(_SafeLoader):  # type: ignore[misc, valid-type]
     """YAML 1.2 booleans: only true/false. YAML 1.1 would read the key ``on:`` as True."""
 
 
