@@ -955,7 +955,6 @@ class Compiler:
     def patch_joint(self, op: ForcefulOperation | None, name: str, body: str,
                     transmitted: Load, mu: float) -> ChainJoint:
         """Corner-contact patch under a box: equilibrium with polyhedral friction cones."""
-        mech.prefetch_nnls()  # the numeric checks of a solved plan need NNLS
         R, p = self.pose(body)
         corners = box_corners(self.scene.object(body))
         pts = [R @ ca.DM(c) + p for c in corners]
