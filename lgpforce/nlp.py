@@ -120,6 +120,17 @@ class Group:
     kind: str  # "geometry", "kinematics", "stability", "limits"
 
 
+@dataclass(frozen=True)
+class LiftedCentre:
+    """A sphere centre of ``robot`` that is a variable ``var`` (3), tied by an equality row
+    to sphere ``sphere`` of :meth:`Compiler.robot_spheres` at configuration ``q``."""
+
+    robot: str
+    q: Any
+    sphere: int
+    var: Any
+
+
 @dataclass
 class Load:
     """A world wrench (about the origin) as a signed sum of named terms.
@@ -235,6 +246,9 @@ class Compiler:
         self.carry_joints: list[tuple[int, ChainJoint]] = []
         self._fk_cache: dict[tuple[str, int, str], tuple[Pose, Any]] = {}
         self._sphere_cache: dict[tuple[str, int], list[tuple[Any, float]]] = {}
+        #: sphere centres lifted to variables (:meth:`_lifted_centres`), per (robot,
+        #: configuration, sphere)
+        self.lifted: dict[tuple[str, int, int], LiftedCentre] = {}
         #: every variable block joined, with the block count it was joined at
         self._x_joined: tuple[int, Any] = (0, ca.SX(0, 1))
         #: grasps no configuration reaches (:meth:`_reach_bound`): the reach bound
@@ -716,7 +730,11 @@ class Compiler:
             dist = np.linalg.norm(centres[:k, None, :] - guess2[None, :, :], axis=2)
             ii, jj = np.nonzero(dist <= radii[:k, None] + r2[None, :] + PAIR_CUTOFF)
             if ii.size:
-                D = C[:, ii.tolist()] - C2[:, jj.tolist()]
+                # the pair rows on lifted centres: quadratic in them, so each arm's
+                # kinematics is differentiated once per sphere instead of once per pair
+                Ci = self._lifted_centres(robot, C, np.unique(ii))
+                Cj = self._lifted_centres(other, C2, np.unique(jj))
+                D = Ci[:, ii.tolist()] - Cj[:, jj.tolist()]
                 self.add(f"{label}: clear of {other}",
                          ca.sum1(D ** 2).T - (radii[ii] + r2[jj]) ** 2, 0.0, np.inf, "geometry")
         self.add(f"{label}: hand above the table", C[2, :].T - table_top, radii, np.inf,
@@ -741,6 +759,24 @@ class Compiler:
                      + ca.repmat(ca.DM(shift), 1, near.size))
             gap = _solid_gap(local, radii[near], size[2], half, None)
             self.add(f"{label}: hand clear of {part}", gap.T, 0.0, np.inf, "geometry")
+
+    def _lifted_centres(self, robot: str, C: Any, used: np.ndarray) -> Any:
+        """``C`` (3 x n sphere centres of ``robot`` at its current configuration) with the
+        columns ``used`` replaced by variables tied to them by equality rows (one block per
+        sphere, shared by every pair row of this configuration); constant centres stay."""
+        q = self.robots[robot].q
+        if not isinstance(q, ca.SX):
+            return C
+        cols = [C[:, j] for j in range(C.shape[1])]
+        for j in used.tolist():
+            key = (robot, id(q), j)
+            if key not in self.lifted:
+                v = self.var(f"{robot}_sphere{j}_centre", 3, -np.inf, np.inf,
+                             self.guess(cols[j]).reshape(-1))
+                self.equal(f"{robot} sphere {j} centre", v - cols[j])
+                self.lifted[key] = LiftedCentre(robot, q, j, v)
+            cols[j] = self.lifted[key].var
+        return ca.horzcat(*cols)
 
     def _numeric_object_gap(self, obj: str, centres: np.ndarray, radii: np.ndarray
                             ) -> np.ndarray:

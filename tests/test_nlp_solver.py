@@ -188,3 +188,78 @@ def test_the_stability_bound_verdict_is_kept_per_seed_only_where_a_restart_decid
         fresh, x_fresh = stability_bound(c, program, None, 1)
         assert [str(v) for v in fresh] == [str(v) for v in v1]
         assert (x1 is None and x_fresh is None) or np.array_equal(x1, x_fresh)
+
+
+def _pinocchio_sphere_centres(c, robot: str, q: np.ndarray) -> np.ndarray:
+    """World centres (n, 3) of ``Compiler.robot_spheres(robot)`` at ``q``, by Pinocchio:
+    the hand spheres in the hand frame, then the fitted spheres of links 7, 6, 5."""
+    import pinocchio as pin
+
+    from lgpforce.nlp import ARM_SPHERE_LINKS, HAND_FRAME
+    from lgpforce.spheres import fit_link_spheres
+
+    info = c.scene.robots[robot]
+    model = info.kin.model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    base = pin.SE3(info.base[:3, :3], info.base[:3, 3])
+    hand = base * data.oMf[model.getFrameId(HAND_FRAME)]
+    out = [hand.act(np.array(s[:3])) for s in c.hand_spheres(robot)]
+    for link in fit_link_spheres(links=ARM_SPHERE_LINKS):
+        frame = base * data.oMf[model.getFrameId(link.frame)]
+        out += [frame.act(np.asarray(p, float)) for p, r in zip(link.centres, link.radii,
+                                                                 strict=True) if r > 0.015]
+    return np.array(out)
+
+
+def test_the_arm_pair_rows_stand_on_centres_tied_to_pinocchios_sphere_centres() -> None:
+    """The two arms' clearance rows are written on sphere centres lifted to variables: at
+    random configurations with those variables set to Pinocchio's sphere centres, every
+    tying equality row holds, and the pair rows are squared distances of those centres
+    minus the squared radius sums; the pair rows depend on no configuration."""
+    c, program = _program("bottle_fixturing_two_arms.yaml", "bottle_second_arm.txt")
+    assert c.lifted, "the two-arm skeleton has arm pairs"
+    x_sym = ca.vertcat(*c._x)
+    offsets = np.concatenate([[0], np.cumsum([b.shape[0] for b in c._x])]).astype(int)
+    block = {id(b): slice(offsets[i], offsets[i + 1]) for i, b in enumerate(c._x)}
+    bounds = program.bounds
+    rng = np.random.default_rng(3)
+    ties = [g for g in c.groups if " sphere " in g.label and g.label.endswith(" centre")]
+    pairs = [g for g in c.groups if ": clear of " in g.label and g.label.split()[-1]
+             in c.scene.robots]
+    assert len(ties) == len(c.lifted) and pairs
+    # the pair rows see the arms through the lifted centres only (no configuration): each
+    # arm's kinematics enters the Hessian once per sphere, not once per pair
+    configurations = [b for b, name in zip(c._x, c._xnames, strict=True)
+                      if name.startswith("q_")]
+    assert not any(ca.depends_on(g.expr, q) for g in pairs for q in configurations)
+
+    def values(groups, x):
+        return np.array(ca.Function("v", [x_sym], [ca.vertcat(*[g.expr for g in groups])])(x)
+                        ).reshape(-1)
+
+    radii = {r: np.array([rad for _, rad in c.robot_spheres(r)]) for r in c.scene.robots}
+    for _ in range(2):
+        x = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"]).copy()
+        lo, hi = bounds["lbx"], bounds["ubx"]
+        for b, name in zip(c._x, c._xnames, strict=True):
+            if name.startswith("q_"):
+                s = block[id(b)]
+                x[s] = rng.uniform(lo[s], hi[s])
+        known = {}
+        for lc in c.lifted.values():
+            q = x[block[id(lc.q)]]
+            known.setdefault(lc.robot, []).append(_pinocchio_sphere_centres(c, lc.robot, q)
+                                                  [lc.sphere])
+            x[block[id(lc.var)]] = known[lc.robot][-1]
+        np.testing.assert_allclose(values(ties, x), 0.0, atol=1e-12)
+        # every pair row is |c_a - c_b|^2 - (r_a + r_b)^2 of two of the lifted centres
+        mine, theirs = (np.array(known[r]) for r in ("left", "right"))
+        r_mine = np.array([radii["left"][lc.sphere] for lc in c.lifted.values()
+                           if lc.robot == "left"])
+        r_theirs = np.array([radii["right"][lc.sphere] for lc in c.lifted.values()
+                             if lc.robot == "right"])
+        table = (np.sum((mine[:, None] - theirs[None]) ** 2, axis=2)
+                 - (r_mine[:, None] + r_theirs[None]) ** 2).reshape(-1)
+        rows = values(pairs, x)
+        assert np.min(np.abs(rows[:, None] - table[None]), axis=1).max() < 1e-12
