@@ -768,14 +768,15 @@ class Compiler:
         if not isinstance(q, ca.SX):
             return C
         cols = [C[:, j] for j in range(C.shape[1])]
-        for j in used.tolist():
-            key = (robot, id(q), j)
-            if key not in self.lifted:
-                v = self.var(f"{robot}_sphere{j}_centre", 3, -np.inf, np.inf,
-                             self.guess(cols[j]).reshape(-1))
+        new = [j for j in used.tolist() if (robot, id(q), j) not in self.lifted]
+        if new:
+            start = np.array(self.guess(ca.horzcat(*[cols[j] for j in new])))  # 3 x len(new)
+            for i, j in enumerate(new):
+                v = self.var(f"{robot}_sphere{j}_centre", 3, -np.inf, np.inf, start[:, i])
                 self.equal(f"{robot} sphere {j} centre", v - cols[j])
-                self.lifted[key] = LiftedCentre(robot, q, j, v)
-            cols[j] = self.lifted[key].var
+                self.lifted[(robot, id(q), j)] = LiftedCentre(robot, q, j, v)
+        for j in used.tolist():
+            cols[j] = self.lifted[(robot, id(q), j)].var
         return ca.horzcat(*cols)
 
     def _numeric_object_gap(self, obj: str, centres: np.ndarray, radii: np.ndarray
