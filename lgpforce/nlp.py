@@ -732,8 +732,8 @@ class Compiler:
             if ii.size:
                 # the pair rows on lifted centres: quadratic in them, so each arm's
                 # kinematics is differentiated once per sphere instead of once per pair
-                Ci = self._lifted_centres(robot, C, np.unique(ii))
-                Cj = self._lifted_centres(other, C2, np.unique(jj))
+                Ci = self._lifted_centres(robot, C, np.unique(ii), centres)
+                Cj = self._lifted_centres(other, C2, np.unique(jj), guess2)
                 D = Ci[:, ii.tolist()] - Cj[:, jj.tolist()]
                 self.add(f"{label}: clear of {other}",
                          ca.sum1(D ** 2).T - (radii[ii] + r2[jj]) ** 2, 0.0, np.inf, "geometry")
@@ -760,23 +760,24 @@ class Compiler:
             gap = _solid_gap(local, radii[near], size[2], half, None)
             self.add(f"{label}: hand clear of {part}", gap.T, 0.0, np.inf, "geometry")
 
-    def _lifted_centres(self, robot: str, C: Any, used: np.ndarray) -> Any:
-        """``C`` (3 x n sphere centres of ``robot`` at its current configuration) with the
-        columns ``used`` replaced by variables tied to them by equality rows (one block per
-        sphere, shared by every pair row of this configuration); constant centres stay."""
+    def _lifted_centres(self, robot: str, C: Any, used: np.ndarray, start: np.ndarray
+                        ) -> Any:
+        """``C`` (3 x n sphere centres of ``robot`` at its current configuration; ``start``
+        (n, 3) their values at the initial guess) with the columns ``used`` replaced by
+        variables tied to them by equality rows (one block per sphere and configuration,
+        shared by every pair row there); constant centres stay."""
         q = self.robots[robot].q
         if not isinstance(q, ca.SX):
             return C
+        at = self._xnames[next(i for i, b in enumerate(self._x) if b is q)]  # "q_right_turned"
         cols = [C[:, j] for j in range(C.shape[1])]
-        new = [j for j in used.tolist() if (robot, id(q), j) not in self.lifted]
-        if new:
-            start = np.array(self.guess(ca.horzcat(*[cols[j] for j in new])))  # 3 x len(new)
-            for i, j in enumerate(new):
-                v = self.var(f"{robot}_sphere{j}_centre", 3, -np.inf, np.inf, start[:, i])
-                self.equal(f"{robot} sphere {j} centre", v - cols[j])
-                self.lifted[(robot, id(q), j)] = LiftedCentre(robot, q, j, v)
         for j in used.tolist():
-            cols[j] = self.lifted[(robot, id(q), j)].var
+            key = (robot, id(q), j)
+            if key not in self.lifted:
+                v = self.var(f"centre{j}_{at}", 3, -np.inf, np.inf, start[j])
+                self.equal(f"{robot} sphere {j} centre at {at}", v - cols[j])
+                self.lifted[key] = LiftedCentre(robot, q, j, v)
+            cols[j] = self.lifted[key].var
         return ca.horzcat(*cols)
 
     def _numeric_object_gap(self, obj: str, centres: np.ndarray, radii: np.ndarray

@@ -224,10 +224,28 @@ def test_the_arm_pair_rows_stand_on_centres_tied_to_pinocchios_sphere_centres() 
     block = {id(b): slice(offsets[i], offsets[i + 1]) for i, b in enumerate(c._x)}
     bounds = program.bounds
     rng = np.random.default_rng(3)
-    ties = [g for g in c.groups if " sphere " in g.label and g.label.endswith(" centre")]
+    ties = [g for g in c.groups if " sphere " in g.label and " centre at q_" in g.label]
     pairs = [g for g in c.groups if ": clear of " in g.label and g.label.split()[-1]
              in c.scene.robots]
-    assert len(ties) == len(c.lifted) and pairs
+    assert len(ties) == len(c.lifted) and len(pairs) == 3  # twist, turned twist, uncapping
+    # each pair group's centres are tied to the configurations of its own keyframe: the
+    # acting arm's (turned, for the turned twist), the other arm's latest
+    latest = {}
+    for b, name, k in zip(c._x, c._xnames, c._xk, strict=True):
+        if name.startswith("q_"):
+            latest.setdefault((name, k), b)
+
+    def configuration(name: str, k: int):
+        return latest[max((n, kk) for n, kk in latest if n == name and kk <= k)]
+
+    for g in pairs:
+        acting, other = g.label.split()[0], g.label.split()[-1]
+        used = [lc for lc in c.lifted.values() if ca.depends_on(g.expr, lc.var)]
+        assert {lc.robot for lc in used} == {acting, other}
+        for lc in used:
+            name = (f"q_{acting}_turned" if lc.robot == acting and " turned:" in g.label
+                    else f"q_{lc.robot}")
+            assert lc.q is configuration(name, g.keyframe), (g.label, lc)
     # the pair rows see the arms through the lifted centres only (no configuration): each
     # arm's kinematics enters the Hessian once per sphere, not once per pair
     configurations = [b for b, name in zip(c._x, c._xnames, strict=True)
