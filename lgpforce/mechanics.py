@@ -40,6 +40,8 @@ non-negativity conditions (``N >= 0``, ``f_n >= 0``, ``lam >= 0``) are stated pe
 from __future__ import annotations
 
 import math
+import sys
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -83,6 +85,7 @@ __all__ = [
     "patch_scale_margin",
     "point_force_wrench",
     "point_force_wrench_ca",
+    "prefetch_nnls",
     "tangent_basis",
     "torque_limit_residuals_ca",
     "torque_limit_value",
@@ -575,6 +578,37 @@ class PatchResult:
     iterations: int = 1
 
 
+#: The thread importing ``scipy.optimize`` ahead of its first use (:func:`prefetch_nnls`).
+_SCIPY_IMPORT: threading.Thread | None = None
+
+
+def _import_scipy_optimize() -> None:
+    import scipy.optimize  # noqa: F401 - imported for its side effect (sys.modules)
+
+
+def prefetch_nnls() -> None:
+    """Start importing ``scipy.optimize`` (NNLS; 0.4-0.6 s, mostly ``scipy.linalg``) in a
+    background thread, once per process. The planner calls it as it starts building the
+    solver of a skeleton with a patch joint, whose numeric checks after the solve need NNLS:
+    CasADi releases the GIL while it builds and solves, so the import overlaps that work
+    instead of delaying verification (started while the compiler runs, a Python-bound
+    phase, it would take the GIL from it). :func:`_nnls` waits for it."""
+    global _SCIPY_IMPORT
+    if _SCIPY_IMPORT is None and "scipy.optimize" not in sys.modules:
+        _SCIPY_IMPORT = threading.Thread(target=_import_scipy_optimize, daemon=True,
+                                         name="lgpforce-import-scipy")
+        _SCIPY_IMPORT.start()
+
+
+def _nnls() -> Callable[..., tuple[np.ndarray, float]]:
+    """``scipy.optimize.nnls``, after any import :func:`prefetch_nnls` started has ended."""
+    if _SCIPY_IMPORT is not None:
+        _SCIPY_IMPORT.join()
+    from scipy.optimize import nnls
+
+    return nnls
+
+
 def _feasible_tol(w_ext: np.ndarray, rtol: float) -> float:
     return rtol * float(np.linalg.norm(w_ext)) + 1e-12
 
@@ -589,9 +623,7 @@ def _solve_polyhedral(
 ) -> PatchResult:
     dirs = _pyramid_dirs_np(n, m, tangents)
     G = _columns_np(np.repeat(c, 4, axis=0), dirs.reshape(-1, 3))
-    from scipy.optimize import nnls  # imported on first use: scipy.optimize takes 0.4 s
-
-    lam, _ = nnls(G, -w, maxiter=50 * G.shape[1])
+    lam, _ = _nnls()(G, -w, maxiter=50 * G.shape[1])
     res = float(np.linalg.norm(G @ lam + w))  # nnls' own rnorm can be 0 when it is not
     forces = np.einsum("ij,ijk->ik", lam.reshape(-1, 4), dirs)
     return PatchResult(bool(res <= _feasible_tol(w, rtol)), forces, float(res), lam, 1)
@@ -619,8 +651,7 @@ def _solve_soc(
     cosine) would be added. ``pool``: extra starting directions ``(dirs (k,3), owner (k,))``.
     Returns the result and the directions/owners with positive weight (a warm-start pool).
     """
-    from scipy.optimize import nnls
-
+    nnls = _nnls()
     k = c.shape[0]
     D = _pyramid_dirs_np(n, m, tangents).reshape(-1, 3)
     own = np.repeat(np.arange(k), 4)
@@ -725,8 +756,7 @@ def patch_feasible_batch(
     pts = np.broadcast_to(P[:, :, None, :], dirs.shape)
     G = np.concatenate([dirs, np.cross(pts, dirs)], axis=-1).reshape(B, -1, 6)
     G = np.swapaxes(G, 1, 2)  # (B, 6, 4k)
-    from scipy.optimize import nnls
-
+    nnls = _nnls()
     out = np.empty(B, bool)
     for b in range(B):
         lam, _ = nnls(G[b], -w[b], maxiter=50 * G.shape[2])

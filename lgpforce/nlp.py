@@ -257,6 +257,8 @@ class Compiler:
         #: arm's joints (:meth:`pin`): name -> (configuration, pose)
         self.pinned: dict[str, tuple[Any, Pose]] = {}
         self._home_grasp: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        #: a patch joint was compiled (its plan's numeric checks need NNLS)
+        self.patched = False
         self._init_state()
 
     def fork(self, skeleton: Skeleton) -> Compiler:
@@ -993,6 +995,7 @@ class Compiler:
     def patch_joint(self, op: ForcefulOperation | None, name: str, body: str,
                     transmitted: Load, mu: float) -> ChainJoint:
         """Corner-contact patch under a box: equilibrium with polyhedral friction cones."""
+        self.patched = True
         R, p = self.pose(body)
         corners = box_corners(self.scene.object(body))
         pts = [R @ ca.DM(c) + p for c in corners]

@@ -620,3 +620,32 @@ def test_torque_limits() -> None:
     Jm, wm, gm = ca.MX.sym("J", 6, nq), ca.MX.sym("w", 6), ca.MX.sym("g", nq)
     mx = ca.Function("tau_mx", [Jm, wm, gm], [joint_torques_ca(Jm, wm, gm)])
     np.testing.assert_allclose(_dm(mx(J[0], w[0], g[0])).ravel(), tau[0], atol=TOL)
+
+
+def test_building_a_solver_with_a_patch_joint_imports_nnls_in_the_background() -> None:
+    """scipy.optimize (NNLS of the numeric patch check) is imported by a background thread
+    that the planner starts as it builds the solver of a skeleton with a patch joint (not
+    while compiling, a Python-bound phase it would slow); the check then uses scipy's nnls."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = (
+        "import sys\n"
+        "from lgpforce import mechanics as mech, planner\n"
+        "from lgpforce.problem import load_problem\n"
+        "problem = load_problem('problems/nut_fingers.yaml')\n"
+        "skeleton = 'hand_twist left nut bolt top'\n"
+        "c = planner.compile_skeleton(problem, skeleton)\n"
+        "assert c.patched and mech._SCIPY_IMPORT is None\n"
+        "assert 'scipy.optimize' not in sys.modules\n"
+        "result = planner.solve_skeleton(problem, skeleton, paths=False)\n"
+        "assert result.solved, result.reasons\n"
+        "assert mech._SCIPY_IMPORT is not None and not mech._SCIPY_IMPORT.is_alive()\n"
+        "import scipy.optimize\n"
+        "assert mech._nnls() is scipy.optimize.nnls\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
