@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import difflib
 import re
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -44,6 +45,10 @@ __all__ = [
 
 #: Gravity acceleration in the world frame (m/s^2).
 GRAVITY_WORLD = np.array([0.0, 0.0, -9.81])
+#: Entries per joint in a joint chain vector: vec(R) (column-major), then p.
+CHAIN_STRIDE = 12
+#: Symbolic configurations whose joint chain is kept (least recently used dropped first).
+CHAIN_CACHE = 1024
 
 _REVOLUTE_ALIGNED = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 _PRISMATIC_ALIGNED = {"JointModelPX": 0, "JointModelPY": 1, "JointModelPZ": 2}
@@ -214,6 +219,10 @@ class ArmKinematics:
         self._nq = int(model.nq)
         self._q = cs.SX.sym("q", self._nq)
         self._build_joint_placements()
+        #: the joint chain of each symbolic configuration seen (by the id of the object
+        #: passed, kept alive here): every frame, Jacobian and gravity torque at the same q
+        #: is built on one chain instead of each inlining its own
+        self._chains: OrderedDict[int, tuple[Any, cs.SX]] = OrderedDict()
         self._pose_funs: dict[int, cs.Function] = {}
         self._jac_funs: dict[int, cs.Function] = {}
         self._point_jac_funs: dict[int, cs.Function] = {}
@@ -319,58 +328,96 @@ class ArmKinematics:
                 poss.append(p_place + cs.mtimes(r_place, cs.DM(joint.axis)) * qi)
         self._rots = rots
         self._poss = poss
+        # the same placements as one vector (each joint's vec(R) then p) and, for the
+        # functions below, as symbols of that vector: a frame's pose, Jacobian or gravity
+        # torque is a function of the chain, which is built once per configuration
+        self._chain_fun = cs.Function(
+            "chain", [q], [cs.vertcat(*[cs.vertcat(cs.vec(r), p) for r, p in zip(rots, poss,
+                                                                                strict=True)])],
+            ["q"], ["chain"])
+        self._chain_sym = cs.SX.sym("chain", CHAIN_STRIDE * len(rots))
+        at = [CHAIN_STRIDE * j for j in range(len(rots))]
+        self._chain_rots = [cs.reshape(self._chain_sym[a:a + 9], 3, 3) for a in at]
+        self._chain_poss = [self._chain_sym[a + 9:a + 12] for a in at]
 
-    def _point_jacobian_expr(self, joint_id: int, point_world: cs.SX) -> cs.SX:
-        """6 x nq Jacobian of a point rigidly attached to ``joint_id`` (world axes)."""
+    def _chain(self, q: Any) -> Any:
+        """The joint chain at ``q`` (a checked configuration): built once per symbolic
+        configuration object, so the frames at the same configuration share it."""
+        qc = self._check_q(q)
+        if not isinstance(q, cs.SX):
+            return self._chain_fun(qc)
+        key = id(q)
+        if key in self._chains:
+            self._chains.move_to_end(key)
+        else:
+            self._chains[key] = (q, self._chain_fun(qc))
+            while len(self._chains) > CHAIN_CACHE:
+                self._chains.popitem(last=False)
+        return self._chains[key][1]
+
+    def _point_jacobian_expr(self, joint_id: int, point_world: cs.SX,
+                             rots: list[cs.SX], poss: list[cs.SX]) -> cs.SX:
+        """6 x nq Jacobian of a point rigidly attached to ``joint_id`` (world axes), from the
+        joint placements ``rots``, ``poss``."""
         jac = cs.SX.zeros(6, self._nq)
         for jid in list(self._model.supports[joint_id])[1:]:
             joint = self._joints[jid]
             assert joint is not None
-            axis_world = cs.mtimes(self._rots[jid], cs.DM(joint.axis))
+            axis_world = cs.mtimes(rots[jid], cs.DM(joint.axis))
             col = joint.idx_q
             if joint.kind == "R":
-                jac[0:3, col] = cs.cross(axis_world, point_world - self._poss[jid])
+                jac[0:3, col] = cs.cross(axis_world, point_world - poss[jid])
                 jac[3:6, col] = axis_world
             else:
                 jac[0:3, col] = axis_world
         return jac
 
-    def _frame_expr(self, fid: int) -> tuple[cs.SX, cs.SX]:
+    def _frame_expr(self, fid: int, rots: list[cs.SX], poss: list[cs.SX]
+                    ) -> tuple[cs.SX, cs.SX]:
         frame = self._model.frames[fid]
         jid = int(frame.parentJoint)
-        rot = cs.mtimes(self._rots[jid], cs.DM(frame.placement.rotation))
-        pos = self._poss[jid] + cs.mtimes(self._rots[jid], cs.DM(frame.placement.translation))
+        rot = cs.mtimes(rots[jid], cs.DM(frame.placement.rotation))
+        pos = poss[jid] + cs.mtimes(rots[jid], cs.DM(frame.placement.translation))
         return rot, pos
 
     def _pose_fun(self, fid: int) -> cs.Function:
+        """chain -> (R, p) of frame ``fid``."""
         if fid not in self._pose_funs:
-            rot, pos = self._frame_expr(fid)
+            rot, pos = self._frame_expr(fid, self._chain_rots, self._chain_poss)
             name = f"pose_{_safe(self._model.frames[fid].name)}"
-            self._pose_funs[fid] = cs.Function(name, [self._q], [rot, pos], ["q"], ["R", "p"])
+            self._pose_funs[fid] = cs.Function(name, [self._chain_sym], [rot, pos], ["chain"],
+                                               ["R", "p"])
         return self._pose_funs[fid]
 
     def _jac_fun(self, fid: int) -> cs.Function:
+        """chain -> the LOCAL_WORLD_ALIGNED Jacobian of frame ``fid``."""
         if fid not in self._jac_funs:
-            _, pos = self._frame_expr(fid)
-            jac = self._point_jacobian_expr(int(self._model.frames[fid].parentJoint), pos)
+            rots, poss = self._chain_rots, self._chain_poss
+            _, pos = self._frame_expr(fid, rots, poss)
+            jac = self._point_jacobian_expr(int(self._model.frames[fid].parentJoint), pos,
+                                            rots, poss)
             name = f"frame_jac_{_safe(self._model.frames[fid].name)}"
-            self._jac_funs[fid] = cs.Function(name, [self._q], [jac], ["q"], ["J"])
+            self._jac_funs[fid] = cs.Function(name, [self._chain_sym], [jac], ["chain"], ["J"])
         return self._jac_funs[fid]
 
     def _point_jac_fun(self, fid: int) -> cs.Function:
+        """(chain, point in frame ``fid``) -> its linear Jacobian."""
         if fid not in self._point_jac_funs:
             point = cs.SX.sym("point", 3)
-            rot, pos = self._frame_expr(fid)
+            rots, poss = self._chain_rots, self._chain_poss
+            rot, pos = self._frame_expr(fid, rots, poss)
             jid = int(self._model.frames[fid].parentJoint)
-            jac = self._point_jacobian_expr(jid, pos + cs.mtimes(rot, point))[0:3, :]
+            jac = self._point_jacobian_expr(jid, pos + cs.mtimes(rot, point), rots, poss)[0:3, :]
             name = f"point_jac_{_safe(self._model.frames[fid].name)}"
             self._point_jac_funs[fid] = cs.Function(
-                name, [self._q, point], [jac], ["q", "point"], ["J"]
+                name, [self._chain_sym, point], [jac], ["chain", "point"], ["J"]
             )
         return self._point_jac_funs[fid]
 
     def _robot_gravity_fun(self) -> cs.Function:
+        """chain -> the arm's own gravity torque."""
         if self._gravity_fun is None:
+            rots, poss = self._chain_rots, self._chain_poss
             weight_dir = cs.DM(-self._gravity)
             tau = cs.SX.zeros(self._nq, 1)
             for jid in range(1, self._model.njoints):
@@ -378,10 +425,11 @@ class ArmKinematics:
                 mass = float(inertia.mass)
                 if mass == 0.0:
                     continue
-                com = self._poss[jid] + cs.mtimes(self._rots[jid], cs.DM(inertia.lever))
-                jac = self._point_jacobian_expr(jid, com)[0:3, :]
+                com = poss[jid] + cs.mtimes(rots[jid], cs.DM(inertia.lever))
+                jac = self._point_jacobian_expr(jid, com, rots, poss)[0:3, :]
                 tau += cs.mtimes(jac.T, mass * weight_dir)
-            self._gravity_fun = cs.Function("gravity", [self._q], [tau], ["q"], ["tau"])
+            self._gravity_fun = cs.Function("gravity", [self._chain_sym], [tau], ["chain"],
+                                            ["tau"])
         return self._gravity_fun
 
     # ------------------------------------------------------------------ helpers
@@ -407,23 +455,23 @@ class ArmKinematics:
     def frame_pose(self, q: Any, frame: str) -> tuple[Any, Any]:
         """World placement of ``frame``: ``(R (3x3), p (3x1))`` as CasADi expressions of q."""
         fid = self.frame_id(frame)
-        rot, pos = self._pose_fun(fid)(self._check_q(q))
+        rot, pos = self._pose_fun(fid)(self._chain(q))
         return rot, pos
 
     def frame_jacobian(self, q: Any, frame: str) -> Any:
         """6 x nq frame Jacobian in LOCAL_WORLD_ALIGNED: ``[v_origin; omega]`` in world axes."""
         fid = self.frame_id(frame)
-        return self._jac_fun(fid)(self._check_q(q))
+        return self._jac_fun(fid)(self._chain(q))
 
     def point_jacobian(self, q: Any, frame: str, point_in_frame: Any) -> Any:
         """3 x nq linear Jacobian (world axes) of a point fixed in ``frame`` (frame coords)."""
         fid = self.frame_id(frame)
-        return self._point_jac_fun(fid)(self._check_q(q), _as_point(point_in_frame))
+        return self._point_jac_fun(fid)(self._chain(q), _as_point(point_in_frame))
 
     def gravity_torque(self, q: Any, payloads: Sequence[Payload] = ()) -> Any:
         """Static gravity torque (nq x 1), Pinocchio's sign, including point-mass payloads."""
-        qc = self._check_q(q)
-        tau = self._robot_gravity_fun()(qc)
+        chain = self._chain(q)
+        tau = self._robot_gravity_fun()(chain)
         weight_dir = cs.DM(-self._gravity)
         for payload in payloads:
             if not isinstance(payload, Payload):
@@ -433,7 +481,7 @@ class ArmKinematics:
                 )
             fid = self.frame_id(payload.frame)
             mass = _as_mass(payload.mass)
-            jac = self._point_jac_fun(fid)(qc, _as_point(payload.com))
+            jac = self._point_jac_fun(fid)(chain, _as_point(payload.com))
             tau = tau + cs.mtimes(jac.T, weight_dir) * mass
         return tau
 
@@ -441,13 +489,14 @@ class ArmKinematics:
     def fk_function(self, frame: str) -> cs.Function:
         """``casadi.Function`` q -> 4x4 homogeneous world placement of ``frame``."""
         fid = self.frame_id(frame)
-        rot, pos = self._frame_expr(fid)
+        rot, pos = self._frame_expr(fid, self._rots, self._poss)
         hom = cs.vertcat(cs.horzcat(rot, pos), cs.DM([[0.0, 0.0, 0.0, 1.0]]))
         return cs.Function(f"fk_{_safe(frame)}", [self._q], [hom], ["q"], ["T"])
 
     def jacobian_function(self, frame: str) -> cs.Function:
         """``casadi.Function`` q -> 6 x nq LOCAL_WORLD_ALIGNED Jacobian of ``frame``."""
-        return self._jac_fun(self.frame_id(frame))
+        jac = self._jac_fun(self.frame_id(frame))(self._chain_fun(self._q))
+        return cs.Function(f"frame_jac_{_safe(frame)}", [self._q], [jac], ["q"], ["J"])
 
     def gravity_function(
         self, payloads: Sequence[Payload] = (), params: Sequence[cs.SX] = ()

@@ -302,6 +302,50 @@ def test_symbolic_derivative_equals_jacobian(panda: pin.Model) -> None:
             np.testing.assert_allclose(omega, jv[3:, i], atol=TOL)
 
 
+def test_frames_at_one_symbolic_configuration_share_one_chain(panda: pin.Model) -> None:
+    """Poses, Jacobians and gravity at the same symbolic q are built on one joint chain (one
+    cosine per joint in the whole graph, not one per frame), still equal Pinocchio's, and a
+    new configuration symbol with the same name gets its own chain."""
+    kin = ArmKinematics(panda, BASES["rotated"])
+    ref = reference_model(panda, BASES["rotated"])
+    data = ref.createData()
+
+    def outputs(q: cs.SX) -> list[cs.SX]:
+        out = []
+        for frame in FRAMES:
+            rot, pos = kin.frame_pose(q, frame)
+            out += [rot, pos, kin.frame_jacobian(q, frame)]
+        return [*out, kin.gravity_torque(q, [Payload("panda_hand_tcp", 1.5, [0.0, 0.0, 0.05])])]
+
+    q = cs.SX.sym("q", 7)
+    fun = cs.Function("all", [q], outputs(q))
+    cosines = sum(fun.instruction_id(k) == cs.OP_COS for k in range(fun.n_instructions()))
+    assert cosines == panda.nq
+    # the same configuration symbol, again from scratch: its own chain, and the right values
+    q_again = cs.SX.sym("q", 7)
+    fun_again = cs.Function("again", [q_again], outputs(q_again))
+    heavy = ref.copy()
+    fid = heavy.getFrameId("panda_hand_tcp")
+    frame = heavy.frames[fid]
+    heavy.appendBodyToJoint(frame.parentJoint, pin.Inertia.FromSphere(1.5, 1e-9).se3Action(
+        frame.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.05]))), pin.SE3.Identity())
+    heavy_data = heavy.createData()
+    for qv in random_configs(panda, 5, seed=81):
+        values = [np.array(v) for v in fun_again(qv)]
+        pin.framesForwardKinematics(ref, data, qv)
+        pin.computeJointJacobians(ref, data, qv)
+        pin.updateFramePlacements(ref, data)
+        for i, name in enumerate(FRAMES):
+            fid = ref.getFrameId(name)
+            np.testing.assert_allclose(values[3 * i], data.oMf[fid].rotation, atol=TOL)
+            np.testing.assert_allclose(values[3 * i + 1].ravel(), data.oMf[fid].translation,
+                                       atol=TOL)
+            np.testing.assert_allclose(values[3 * i + 2], pin.getFrameJacobian(
+                ref, data, fid, pin.LOCAL_WORLD_ALIGNED), atol=TOL)
+        np.testing.assert_allclose(values[-1].ravel(),
+                                   pin.computeGeneralizedGravity(heavy, heavy_data, qv), atol=TOL)
+
+
 def test_mx_input_gives_same_values(panda: pin.Model) -> None:
     kin = ArmKinematics(panda, BASES["rotated"])
     q = cs.MX.sym("q", 7)
