@@ -115,7 +115,9 @@ class Group:
     expr: Any
     lb: np.ndarray
     ub: np.ndarray
-    value: Any  # scalar report expression
+    #: scalar report expression, or None for the default: the rows' worst excess over their
+    #: bounds, computed numerically from the rows (:class:`Report`)
+    value: Any
     limit: float  # the condition holds iff value <= limit (+ tolerance)
     kind: str  # "geometry", "kinematics", "stability", "limits"
 
@@ -295,13 +297,14 @@ class Compiler:
 
     def add(self, label: str, expr: Any, lb: Any, ub: Any, kind: str,
             value: Any = None, limit: float = 0.0) -> None:
-        """Constraint ``lb <= expr <= ub``; ``value <= limit`` is what a report shows."""
+        """Constraint ``lb <= expr <= ub``; ``value <= limit`` is what a report shows (by
+        default the rows' worst excess over their bounds, and ``limit`` 0)."""
         expr = ca.vec(ca.SX(expr))
         n = expr.shape[0]
         lb = np.broadcast_to(np.asarray(lb, float).reshape(-1), (n,)).copy()
         ub = np.broadcast_to(np.asarray(ub, float).reshape(-1), (n,)).copy()
-        if value is None:  # default report: the worst violation
-            value, limit = _excess(expr, lb, ub), 0.0
+        if value is None:
+            limit = 0.0
         self.groups.append(Group(label, self.k, str(self.action) if self.action else "initial",
                                  expr, lb, ub, value, limit, kind))
 
@@ -1379,7 +1382,7 @@ class Program:
     nlp: dict
     bounds: dict
     options: SolveOptions
-    report: Any
+    report: Report
     lazy: _LazyElastic
     closures: list | None = None  # the stability bound's sub-programs (lgpforce.relax)
     #: the stability bound's verdict per (margin level, seed), the seed None when no restart
@@ -1510,10 +1513,52 @@ def build_program(c: Compiler, options: SolveOptions) -> Program:
     """Transcribe ``c`` and build its exact solver (the elastic one is built on first use)."""
     nlp, bounds = c.transcribe(options.margin_weight)
     inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
-    report = ca.Function("report", inputs, [ca.vertcat(*[g.value for g in c.groups])
-                                            if c.groups else ca.SX(0, 1)])
-    return Program(nlp, bounds, options, report,
+    return Program(nlp, bounds, options, Report(c.groups, inputs),
                    _LazyElastic(c, nlp, bounds, options))
+
+
+class Report:
+    """Every group's report value at a point (``report(x)`` or ``report(x, p)``, like a
+    CasADi function): a group's own report expression, else the worst excess of its rows over
+    their finite bounds (0 with none), computed numerically from the rows, so compiling adds
+    no report expressions. A row that is not a number gives its group a NaN value, which
+    counts as violated."""
+
+    def __init__(self, groups: list[Group], inputs: list[Any]):
+        custom = [g.value for g in groups if g.value is not None]
+        rows = [g.expr for g in groups]
+        self.fn = ca.Function("report", inputs, [
+            ca.vertcat(*rows) if rows else ca.SX(0, 1),
+            ca.vertcat(*[ca.SX(v) for v in custom]) if custom else ca.SX(0, 1)])
+        lb = np.concatenate([g.lb for g in groups]) if groups else np.zeros(0)
+        ub = np.concatenate([g.ub for g in groups]) if groups else np.zeros(0)
+        self.lb = np.where(np.isfinite(lb), lb, np.nan)  # NaN: no bound on that side
+        self.ub = np.where(np.isfinite(ub), ub, np.nan)
+        sizes = np.array([g.expr.shape[0] for g in groups], int)
+        self.custom = np.array([g.value is not None for g in groups], bool)
+        default = ~self.custom & (sizes > 0)
+        self.default = np.flatnonzero(default)
+        # the rows of those groups, and where each group starts among them
+        self.rows = np.repeat(default, sizes)
+        self.starts = (np.cumsum(sizes[default]) - sizes[default]).astype(int)
+        self.n = len(groups)
+
+    def __call__(self, *args: Any) -> np.ndarray:
+        rows, custom = self.fn(*args)
+        r = np.array(rows, float).reshape(-1)
+        # per row the larger of (r - ub) and (lb - r) over the finite bounds; -inf with none
+        r, lb, ub = r[self.rows], self.lb[self.rows], self.ub[self.rows]
+        excess = np.fmax(r - ub, lb - r)
+        excess = np.where(np.isnan(excess) & ~np.isnan(r), -np.inf, excess)
+        values = np.zeros(self.n)
+        values[self.custom] = np.array(custom, float).reshape(-1)
+        if self.default.size:
+            worst = np.maximum.reduceat(excess, self.starts)
+            values[self.default] = np.where(np.isneginf(worst), 0.0, worst)
+        return values
+
+    def stats(self) -> dict:
+        return self.fn.stats()
 
 
 def merged(nlp: dict) -> dict:
@@ -1854,18 +1899,6 @@ class _Elastic:
                 out.append(Violation(grp.label, grp.keyframe, grp.action, float(v),
                                      grp.limit, "binding"))
         return out
-
-
-def _excess(expr: Any, lb: np.ndarray, ub: np.ndarray) -> Any:
-    """How far the rows of ``lb <= expr <= ub`` exceed their bounds (max over rows)."""
-    lb, ub = np.asarray(lb, float).reshape(-1), np.asarray(ub, float).reshape(-1)
-    above, below = np.flatnonzero(np.isfinite(ub)), np.flatnonzero(np.isfinite(lb))
-    parts = []
-    if len(above):
-        parts.append(expr[above.tolist()] - ca.DM(ub[above]))
-    if len(below):
-        parts.append(ca.DM(lb[below]) - expr[below.tolist()])
-    return ca.mmax(ca.vertcat(*parts)) if parts else ca.SX(0)
 
 
 #: Tolerances when judging a constraint group at a returned point.

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lgpforce import load_problem
-from lgpforce.nlp import SolveOptions
+from lgpforce.nlp import Group, Report, SolveOptions
 from lgpforce.planner import _compiled
 from lgpforce.skeleton import load_skeleton
 
@@ -281,3 +281,49 @@ def test_the_arm_pair_rows_stand_on_centres_tied_to_pinocchios_sphere_centres() 
                  - (r_mine[:, None] + r_theirs[None]) ** 2).reshape(-1)
         rows = values(pairs, x)
         assert np.min(np.abs(rows[:, None] - table[None]), axis=1).max() < 1e-12
+
+
+def test_a_groups_default_report_is_its_rows_worst_excess_over_their_bounds() -> None:
+    """``nlp.Report`` computes the default report values numerically: checked against hand
+    values (an equality pair, a one-sided row, a free row, an empty group, a group with its own
+    report expression, a row that is not a number) and, on a compiled robust program at random
+    points, against each group's excess written symbolically (CasADi's ``mmax``)."""
+    x = ca.SX.sym("x", 3)
+    inf = np.inf
+
+    def group(label: str, expr, lb, ub, value=None, limit=0.0):
+        return Group(label, 1, "a", ca.vec(ca.SX(expr)), np.asarray(lb, float),
+                     np.asarray(ub, float), value, limit, "geometry")
+
+    groups = [group("pair", ca.vertcat(x[0] - 1, x[1]), [0, 0], [0, 0]),
+              group("upper", x[2] ** 2, [-inf], [4]),
+              group("free", x[0], [-inf], [inf]),
+              group("empty", ca.SX(0, 1), [], []),
+              group("own", x[0] + x[1], [-inf], [1], value=(x[0] + x[1]) / 1.0, limit=1.0),
+              group("root", ca.sqrt(x[1]), [0.5], [inf])]
+    report = Report(groups, [x])
+    values = report(np.array([3.0, -2.0, 1.0]))
+    np.testing.assert_array_equal(values[:5], [2.0, -3.0, 0.0, 0.0, 1.0])
+    assert np.isnan(values[5])  # sqrt(-2): not a number, so violated
+    np.testing.assert_allclose(report(np.array([1.0, 4.0, 3.0]))[[0, 1, 5]], [4.0, 5.0, -1.5])
+    # a real program: every group against its excess as a CasADi expression
+    c, program = _program("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3)
+    nlp = program.nlp
+    symbolic = []
+    for g in c.groups:
+        if g.value is not None:
+            symbolic.append(ca.SX(g.value))
+            continue
+        up, low = np.flatnonzero(np.isfinite(g.ub)), np.flatnonzero(np.isfinite(g.lb))
+        parts = [g.expr[up.tolist()] - ca.DM(g.ub[up])] if len(up) else []
+        parts += [ca.DM(g.lb[low]) - g.expr[low.tolist()]] if len(low) else []
+        symbolic.append(ca.mmax(ca.vertcat(*parts)) if parts else ca.SX(0))
+    reference = ca.Function("reference", [nlp["x"], nlp["p"]], [ca.vertcat(*symbolic)])
+    rng = np.random.default_rng(3)
+    x0 = program.bounds["x0"]
+    for _ in range(3):
+        point = x0 + rng.normal(0.0, 0.05, x0.shape)
+        want = np.array(reference(point, 0.3)).reshape(-1)
+        got = program.report(point, 0.3)
+        assert np.abs(want).max() > 1e-3  # not all at zero
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
