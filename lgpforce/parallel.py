@@ -125,7 +125,11 @@ _WORKER: dict[str, _Recorder] = {}
 
 def _init_worker(problem: Problem, seed: int, threshold: float) -> None:
     """Pool initializer: one evaluator per process; build the scene (robot models, meshes,
-    collision spheres) before the first candidate arrives."""
+    collision spheres) before the first candidate arrives. No path worker: the pool's
+    processes already use the cores."""
+    from lgpforce import path_worker
+
+    path_worker.disable()
     _WORKER["evaluator"] = _Recorder(problem, SolveOptions(seed=seed), threshold)
     scene_of(problem)
 

@@ -863,7 +863,7 @@ class _PathPlanner:
         self.arms = {r["name"]: _Arm(r, problem) for r in plan["robots"]}
         self.checker = checker_for(problem)
         self.gravity = np.array([0.0, 0.0, -float(problem.gravity)])
-        self.timing = {"nlp": 0.0, "coal": 0.0, "build": 0.0}
+        self.timing = {"nlp": 0.0, "coal": 0.0, "build": 0.0, "worker_segments": 0}
         self.static_obstacles: dict[tuple, _Obstacles] = {}
         # the surface a robot stands on is the half-space z >= its top for that robot's spheres
         self.floors = {r: self.checker.standing_surface(r) for r in self.arms}
@@ -994,37 +994,50 @@ class _PathPlanner:
 
     # --- one segment -------------------------------------------------------------------
 
-    def run(self) -> PathResult:
+    def run(self, key: str | None = None) -> PathResult:
+        """Every segment in plan order. The forceful operations are planned first (each
+        starts where the transits before it end: at their keyframes), then the transits, in
+        two processes when a path worker is ready (:mod:`lgpforce.path_worker`; ``key``
+        names the plan there); the segments are assembled in order either way."""
         start = time.perf_counter()
         o = self.options
         current = {r: np.asarray(q, float) for r, q in self.plan["keyframes"][0]["q"].items()}
-        timeline = {r: [current[r].copy()] for r in self.arms}
-        segments: list[dict[str, Any]] = []
-        reasons: list[str] = []
-        keyframe_samples = [0]
+        segs: list[_Segment] = []
+        done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]] = {}
         for k in range(1, len(self.plan["keyframes"])):
             kf = self.plan["keyframes"][k]
             target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
             moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
-            seg = _Segment(len(segments), "transit", k, kf["action"], dict(current), target,
-                           moving, k - 1)
-            record, path = self._segment(seg)
-            self._append(timeline, segments, record, path, current)
-            reasons += record.pop("_reasons")
-            keyframe_samples.append(record["samples"][-1])
-            current = {r: timeline[r][-1].copy() for r in self.arms}
+            segs.append(_Segment(len(segs), "transit", k, kf["action"], dict(current), target,
+                                 moving, k - 1))
+            # a transit ends exactly at its keyframe (the robots that move) or where it began
+            current = {r: (target[r] if r in moving else current[r]).copy() for r in self.arms}
             ops = [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
                    if op["keyframe"] == k]
             acting = _robot_args(self.problem, self.plan["skeleton"][k - 1])
             for i, op in ops:
                 robot = acting[0] if acting else None
                 motion = _motion(op, o) if robot is not None else None
-                seg = _Segment(len(segments), "operation", k, kf["action"], dict(current), None,
+                seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
                                [robot] if motion is not None else [], k, op, i, motion)
-                record, path = self._segment(seg)
-                self._append(timeline, segments, record, path, current)
-                reasons += record.pop("_reasons")
-                current = {r: timeline[r][-1].copy() for r in self.arms}
+                segs.append(seg)
+                done[seg.index] = record, path = self._segment(seg)
+                current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
+                           for r in self.arms}
+        self._transits([s for s in segs if s.index not in done], done, key)
+        timeline = {r: [np.asarray(q, float).copy()]
+                    for r, q in self.plan["keyframes"][0]["q"].items()}
+        current = {r: timeline[r][-1].copy() for r in self.arms}
+        segments: list[dict[str, Any]] = []
+        reasons: list[str] = []
+        keyframe_samples = [0]
+        for seg in segs:
+            record, path = done[seg.index]
+            self._append(timeline, segments, record, path, current)
+            reasons += record.pop("_reasons")
+            if seg.kind == "transit":
+                keyframe_samples.append(record["samples"][-1])
+            current = {r: timeline[r][-1].copy() for r in self.arms}
         seconds = time.perf_counter() - start
         trajectory = {
             "method": "optimised",
@@ -1041,6 +1054,38 @@ class _PathPlanner:
         }
         timing = dict(self.timing, total=seconds)
         return PathResult(not reasons, reasons, trajectory, seconds, timing)
+
+    def _transits(self, segs: list[_Segment],
+                  done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]],
+                  key: str | None) -> None:
+        """Plan the transits ``segs`` into ``done``: this process from the first, the path
+        worker (while one is ready) from the last."""
+        from lgpforce import path_worker
+
+        queue = list(segs)
+        lent: _Segment | None = None
+        worker = None
+        while queue or lent is not None:
+            if lent is None and queue and key is not None and len(queue) > 1:
+                worker = path_worker.ready_worker()
+                if worker is not None and worker.submit(key, self.plan, self.problem,
+                                                        self.options, queue[-1]):
+                    lent = queue.pop()
+            if lent is not None and (not queue or worker.finished()):
+                answer = worker.result()
+                if answer is None:  # the worker failed: plan it here
+                    done[lent.index] = self._segment(lent)
+                else:
+                    record, path, timing = answer
+                    done[lent.index] = (record, path)
+                    for name, seconds in timing.items():
+                        self.timing[name] = self.timing.get(name, 0.0) + seconds
+                    self.timing["worker_segments"] += 1
+                lent = None
+                continue
+            if queue:
+                seg = queue.pop(0)
+                done[seg.index] = self._segment(seg)
 
     @staticmethod
     def _append(timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],
@@ -1676,7 +1721,7 @@ def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
         result = copy.deepcopy(_PLANNED[key])
         result.trajectory["reused"] = True
     else:
-        result = _PathPlanner(plan, problem, options).run()
+        result = _PathPlanner(plan, problem, options).run(key)
         _PLANNED[key] = copy.deepcopy(result)
         while len(_PLANNED) > PLANNED_CACHE:
             _PLANNED.popitem(last=False)

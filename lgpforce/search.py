@@ -143,6 +143,9 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         if not result.solved and not result.stop:
             result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
     else:
+        from lgpforce import path_worker
+
+        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
         n = 0
         for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):

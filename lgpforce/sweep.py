@@ -71,8 +71,12 @@ def parse_thresholds(text: str) -> list[float]:
 
 def run_cell(problem: Problem, threshold: float, seed: int, max_length: int = 7,
              time_limit: float = 300.0) -> SweepRow:
-    """One search of the grid (the task each Dask worker runs)."""
+    """One search of the grid (the task each Dask worker runs; without a path worker:
+    the Dask workers already use the cores)."""
+    from lgpforce import path_worker
     from lgpforce.search import search
+
+    path_worker.disable()
 
     start = time.perf_counter()
     result = search(problem, max_length, time_limit, seed, cost_threshold=threshold)

@@ -1,0 +1,99 @@
+"""The path level in two processes (``lgpforce.path_worker``): the trajectory is the one
+planned in this process alone, bit for bit; a worker that dies leaves the same answer; the
+worker is off where it is switched off."""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+from lgpforce import load_problem, path_worker, solve_skeleton
+from lgpforce import path as P
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def plan_and_problem():
+    """Close the vise, pick the knife, press and slice: transits on both sides of two forceful
+    operations that move a carried tool."""
+    problem = load_problem(ROOT / "problems" / "cutting_knife_top_soft.yaml")
+    result = solve_skeleton(problem, str(ROOT / "skeletons" / "cutting_top.txt"), paths=False)
+    assert result.solved, result.summary()
+    return json.loads(json.dumps(result.plan)), problem
+
+
+def _without_times(trajectory: dict) -> dict:
+    out = copy.deepcopy(trajectory)
+    out.pop("seconds", None)
+    out.pop("reused", None)
+    return out
+
+
+def _plan(plan: dict, problem) -> P.PathResult:
+    P._PLANNED.clear()
+    return P.plan_paths(plan, problem)
+
+
+def _ready_worker(monkeypatch) -> path_worker.PathWorker:
+    monkeypatch.setattr(path_worker, "_DISABLED", [False])
+    monkeypatch.setattr(path_worker, "_STARTS", [0])
+    monkeypatch.delenv(path_worker.ENV, raising=False)
+    path_worker.prestart()
+    worker = path_worker._WORKER[0]
+    assert worker is not None
+    deadline = time.monotonic() + 120.0
+    while not worker.ready():
+        assert not worker.dead and time.monotonic() < deadline, "the worker did not start"
+        time.sleep(0.05)
+    return worker
+
+
+def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch) -> None:
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    assert serial.ok and serial.timing["worker_segments"] == 0
+    worker = _ready_worker(monkeypatch)
+    both = _plan(plan, problem)
+    segments = both.trajectory["segments"]
+    transits = sum(s["kind"] == "transit" for s in segments)
+    assert transits >= 3 and len(segments) > transits  # operations between the transits
+    assert both.timing["worker_segments"] >= 1
+    assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+    assert not worker.dead and not worker.busy
+    worker.close()
+
+
+def test_a_worker_that_dies_mid_segment_leaves_the_serial_answer(plan_and_problem,
+                                                                  monkeypatch) -> None:
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    worker = _ready_worker(monkeypatch)
+    submit = path_worker.PathWorker.submit
+
+    def submit_then_die(self, *args):
+        sent = submit(self, *args)
+        self.proc.kill()
+        return sent
+
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_then_die)
+    monkeypatch.setattr(path_worker, "MAX_STARTS", 1)  # no second worker
+    both = _plan(plan, problem)
+    assert worker.dead and both.timing["worker_segments"] == 0
+    assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+
+
+def test_the_worker_is_off_by_environment_and_in_pool_processes(monkeypatch) -> None:
+    monkeypatch.setattr(path_worker, "_DISABLED", [False])
+    monkeypatch.setenv(path_worker.ENV, "0")
+    assert not path_worker.enabled() and path_worker.ready_worker() is None
+    monkeypatch.delenv(path_worker.ENV)
+    assert path_worker.enabled() == (len(__import__("os").sched_getaffinity(0)) >= 2)
+    path_worker.disable()  # what the --workers pool and the Dask tasks call
+    assert not path_worker.enabled() and path_worker._WORKER[0] is None
