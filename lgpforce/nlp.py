@@ -477,10 +477,13 @@ class Compiler:
     def ik_guess(self, robot: str, target: Pose, frame: str = GRASP_FRAME,
                  offset: Any = None, axis_only: bool = False) -> None:
         """Start this keyframe's configuration from numeric IK towards ``target`` (evaluated
-        at the current guess), so Ipopt begins kinematically consistent."""
+        at the current guess), so Ipopt begins kinematically consistent. Not once a grasp
+        is known to be out of reach: that skeleton's NLP never runs."""
         from lgpforce.ik import solve_ik
         from lgpforce.spatial import homogeneous
 
+        if self.unreachable:
+            return
         info = self.scene.robots[robot]
         rs = self.robots[robot]
         T = homogeneous(np.array(self.guess(target[0])), np.array(self.guess(target[1])))

@@ -124,14 +124,35 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
     the arm's reach, whatever its joints do. The reach bound says so with the distance
     computed here by hand (the problem's base and spanner poses, the Panda's link offsets
     from Pinocchio's model, the grasp offsets at the corners of the family's box), and no
-    Ipopt iteration runs; the same pick by the left arm, 0.5 m away, is not rejected by it."""
+    Ipopt iteration runs, nor any numeric IK for the guesses after it (an unreachable target
+    costs a failed IK of every restart); the same pick by the left arm, 0.5 m away, is not
+    rejected by it."""
     import itertools
 
+    from lgpforce import ik
     from lgpforce.grasps import grasp_family
+    from lgpforce.nlp import Compiler
     from lgpforce.robots import load_arm
 
-    problem, result = solve("nut_second_arm.yaml", "pick left beam top; pick right spanner "
-                            "top; tool_twist right spanner nut bolt")
+    asked = []
+    ik_guess = Compiler.ik_guess
+
+    def counted(self, *args, **kwargs):
+        before = len(ik._SOLVED)
+        ik_guess(self, *args, **kwargs)
+        asked.append((self.k, bool(self.unreachable), len(ik._SOLVED) - before))
+
+    ik._SOLVED.clear()
+    Compiler.ik_guess = counted
+    try:
+        problem, result = solve("nut_second_arm.yaml", "pick left beam top; pick right "
+                                "spanner top; tool_twist right spanner nut bolt")
+    finally:
+        Compiler.ik_guess = ik_guess
+    assert [k for k, _, solved in asked if solved] == [1]  # the left pick's only
+    # the right pick and its twist (keyframe and turned configuration) asked, and skipped
+    assert {k for k, out, _ in asked if out} == {2, 3}
+    assert all(out for k, out, _ in asked if k >= 2)
     assert not result.solved and result.solve.iterations == 0
     assert result.solve.status == "infeasible (reach bound)"
     (violation,) = result.solve.violations
