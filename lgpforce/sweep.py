@@ -70,13 +70,14 @@ def parse_thresholds(text: str) -> list[float]:
 
 
 def run_cell(problem: Problem, threshold: float, seed: int, max_length: int = 7,
-             time_limit: float = 300.0) -> SweepRow:
-    """One search of the grid (the task each Dask worker runs; without a path worker:
-    the Dask workers already use the cores)."""
+             time_limit: float = 300.0, on_cluster: bool = False) -> SweepRow:
+    """One search of the grid (the task each Dask worker runs, ``on_cluster``: then
+    without a path worker, as the Dask workers already use the cores)."""
     from lgpforce import path_worker
     from lgpforce.search import search
 
-    path_worker.disable()
+    if on_cluster:
+        path_worker.disable()
 
     start = time.perf_counter()
     result = search(problem, max_length, time_limit, seed, cost_threshold=threshold)
@@ -145,7 +146,7 @@ def _run_dask(loaded: dict[str, Problem], cells: list[tuple[str, float, int]],
             f"({'local cluster' if address is None else address})")
         futures = {}
         for i, (path, th, seed) in enumerate(cells):
-            f = client.submit(run_cell, loaded[path], th, seed, max_length, time_limit,
+            f = client.submit(run_cell, loaded[path], th, seed, max_length, time_limit, True,
                               pure=False, key=f"lgpforce-sweep-{i}-{time.time_ns()}")
             futures[f] = i
         rows: list[SweepRow | None] = [None] * len(cells)
