@@ -1206,7 +1206,7 @@ class Compiler:
 
     def transcribe(self, margin_weight: float) -> tuple[dict, dict]:
         """The NLP (``x``, ``f``, ``g``, and the margin parameter ``p`` in robust mode) and
-        its bounds and initial guess; the solvers take it through :func:`merged`."""
+        its bounds and initial guess."""
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*[grp.expr for grp in self.groups]) if self.groups else ca.SX(0, 1)
         f = self.cost + margin_weight * sum(self.margin_terms, ca.SX(0))
@@ -1405,7 +1405,7 @@ class Program:
     def solver(self) -> Any:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
-            self._solver = _ipopt(self.lazy.merged.get(), self.options, callback=self.cap,
+            self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
                                   hessian=self.lazy.hessian.exact())
         return self._solver
 
@@ -1416,13 +1416,9 @@ class _Hessian:
     onto the exact ones (its slacks enter linearly). Generating it is most of a solver's
     build time."""
 
-    def __init__(self, merged: _Merged, options: SolveOptions):
-        self.merged, self.options = merged, options
+    def __init__(self, nlp: dict, options: SolveOptions):
+        self.nlp, self.options = nlp, options
         self._fn: Any = None
-
-    @property
-    def nlp(self) -> dict:
-        return self.merged.get()
 
     def exact(self) -> Any:
         """``hess_lag`` of the exact program, or None when Ipopt approximates it."""
@@ -1564,25 +1560,6 @@ class Report:
         return self.fn.stats()
 
 
-def merged(nlp: dict) -> dict:
-    """``nlp`` with repeated subexpressions merged (SX graphs keep duplicates): ~30% fewer
-    nodes for the solvers to differentiate and evaluate; the stability bound, which most
-    rejected skeletons end at, needs only a few rows and skips it."""
-    return nlp | {"f": ca.cse(nlp["f"]), "g": ca.cse(nlp["g"])}
-
-
-class _Merged:
-    """:func:`merged` of a program's NLP, computed on first use."""
-
-    def __init__(self, nlp: dict):
-        self.nlp, self._done = nlp, None
-
-    def get(self) -> dict:
-        if self._done is None:
-            self._done = merged(self.nlp)
-        return self._done
-
-
 def program_key(options: SolveOptions) -> tuple:
     """The solve options a built program depends on (not the seed)."""
     return (options.max_iter, options.tol, options.margin_weight, options.hessian)
@@ -1670,6 +1647,10 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             x = np.clip(x_stage, lbx, ubx)
             stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
             continue
+        # a stage stopped at the cap has come nearer than where it began: repair from there
+        capped = program.cap.limit is not None and program.cap.count > program.cap.limit
+        if capped and np.all(np.isfinite(x_stage)):
+            x = np.clip(x_stage, lbx, ubx)
         x, _slack = lazy.get().solve(x, keyframe=k)
         elastic_used = True
         stats_log.append(f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
@@ -1778,8 +1759,8 @@ class _LazyElastic:
     """Builds the elastic program on first use (most solves never need it)."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
-        self.merged = _Merged(nlp)
-        self.hessian = _Hessian(self.merged, options)
+        self.nlp = nlp
+        self.hessian = _Hessian(nlp, options)
         self.c, self.bounds, self.options = c, bounds, options
         self.program: _Elastic | None = None
         self.level: float | None = None  # the margin level of the current solve
@@ -1798,7 +1779,7 @@ class _LazyElastic:
 
     def get(self) -> _Elastic:
         if self.program is None:
-            self.program = _Elastic(self.c, self.merged.get(), self.bounds, self.options,
+            self.program = _Elastic(self.c, self.nlp, self.bounds, self.options,
                                     self.hessian)
             self.program.level = self.level
         return self.program

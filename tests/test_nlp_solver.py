@@ -327,3 +327,25 @@ def test_a_groups_default_report_is_its_rows_worst_excess_over_their_bounds() ->
         got = program.report(point, 0.3)
         assert np.abs(want).max() > 1e-3  # not all at zero
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_a_stage_stopped_at_the_cap_is_repaired_from_where_it_stopped(monkeypatch,
+                                                                       capsys) -> None:
+    """Keyframe 3 of the weight-and-spanner nut (the left hand's top grasp on the spanner)
+    converges in 28 staged iterations; with the cap lowered to 20 the stage is stopped. Its
+    elastic repair then starts where the stage stopped, converges, and the skeleton solves.
+    (Repaired from where the stage began, as before, it ended Infeasible_Problem_Detected
+    and the skeleton failed on that grasp's orientation.)"""
+    from lgpforce import bench, nlp, solve_skeleton
+
+    bench._cold()  # no kept optimum: solve it here
+    monkeypatch.setattr(nlp, "STAGE_MAX_ITER", 20)
+    problem = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
+    result = solve_skeleton(problem, str(ROOT / "skeletons" / "nut_weight_spanner.txt"),
+                            SolveOptions(verbose=True), paths=False)
+    log = capsys.readouterr().out.splitlines()
+    (stage,) = [line for line in log if line.startswith("warm start keyframe 3:")]
+    assert "exact failed" in stage and "User_Requested_Stop" in stage
+    assert stage.endswith("Solve_Succeeded")
+    assert result.solved, result.reasons
+    bench._cold()
