@@ -21,6 +21,7 @@ import numpy as np
 
 from lgpforce import mechanics as mech
 from lgpforce import operators as ops
+from lgpforce import path_worker
 from lgpforce.nlp import (
     CompileError,
     Compiler,
@@ -288,6 +289,8 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     start = time.perf_counter()
     sk = check(problem, skeleton)
     options = options or SolveOptions()
+    if require_goal if paths is None else paths:
+        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
         c, program = _compiled(problem, sk, margin, options, phases)
