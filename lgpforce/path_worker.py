@@ -185,7 +185,13 @@ atexit.register(_shutdown)
 
 
 def _serve() -> None:
-    """The worker's loop: build the default path program, say ready, plan segments."""
+    """The worker's loop: build the default path program, say ready, plan segments. At
+    the lowest CPU priority: it takes only the time the other process leaves (whose linear
+    algebra runs on both cores while the keyframes are solved)."""
+    try:
+        os.nice(19)
+    except (AttributeError, OSError):
+        pass
     out = os.fdopen(os.dup(1), "wb", buffering=0)  # the answers; stray prints go nowhere
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
