@@ -72,7 +72,7 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -1032,6 +1032,13 @@ class _PathPlanner:
         reasons: list[str] = []
         keyframe_samples = [0]
         for seg in segs:
+            if any(not np.array_equal(seg.start[r], current[r]) for r in self.arms):
+                # not where the segment before ended (a transit whose keyframe configuration
+                # collides ends every robot at its keyframe): plan it again from there
+                moving = seg.moving if seg.kind == "operation" else [
+                    r for r in self.arms if np.linalg.norm(seg.end[r] - current[r]) > STILL]
+                seg = replace(seg, start=dict(current), moving=moving)
+                done[seg.index] = self._segment(seg)
             record, path = done[seg.index]
             self._append(timeline, segments, record, path, current)
             reasons += record.pop("_reasons")
@@ -1059,33 +1066,44 @@ class _PathPlanner:
                   done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]],
                   key: str | None) -> None:
         """Plan the transits ``segs`` into ``done``: this process from the first, the path
-        worker (while one is ready) from the last."""
+        worker (while one is ready) from the last. When this process has none left and the
+        worker has not answered within twice its own longest segment (the worker runs at
+        the lowest priority: a busy machine may starve it), it plans the lent one itself."""
         from lgpforce import path_worker
 
         queue = list(segs)
         lent: _Segment | None = None
         worker = None
-        while queue or lent is not None:
-            if lent is None and queue and key is not None and len(queue) > 1:
-                worker = path_worker.ready_worker()
-                if worker is not None and worker.submit(key, self.plan, self.problem,
-                                                        self.options, queue[-1]):
-                    lent = queue.pop()
-            if lent is not None and (not queue or worker.finished()):
-                answer = worker.result()
-                if answer is None:  # the worker failed: plan it here
-                    done[lent.index] = self._segment(lent)
-                else:
-                    record, path, timing = answer
-                    done[lent.index] = (record, path)
-                    for name, seconds in timing.items():
-                        self.timing[name] = self.timing.get(name, 0.0) + seconds
-                    self.timing["worker_segments"] += 1
-                lent = None
-                continue
-            if queue:
-                seg = queue.pop(0)
-                done[seg.index] = self._segment(seg)
+        longest = 0.0
+        try:
+            while queue or lent is not None:
+                if lent is None and queue and key is not None and len(queue) > 1:
+                    worker = path_worker.ready_worker()
+                    if worker is not None and worker.submit(key, self.plan, self.problem,
+                                                            self.options, queue[-1]):
+                        lent = queue.pop()
+                if lent is not None and (queue and not worker.finished()):
+                    pass  # this process plans its next one meanwhile
+                elif lent is not None:
+                    answer = worker.result(timeout=max(1.0, 2.0 * longest))
+                    if answer is None:  # failed, or too slow: plan it here
+                        done[lent.index] = self._segment(lent)
+                    else:
+                        record, path, timing = answer
+                        done[lent.index] = (record, path)
+                        for name, seconds in timing.items():
+                            self.timing[name] = self.timing.get(name, 0.0) + seconds
+                        self.timing["worker_segments"] += 1
+                    lent = None
+                    continue
+                if queue:
+                    seg = queue.pop(0)
+                    t0 = time.perf_counter()
+                    done[seg.index] = self._segment(seg)
+                    longest = max(longest, time.perf_counter() - t0)
+        finally:
+            if lent is not None and worker is not None:
+                worker.abandon()  # an error or an interrupt here: its answer is not read
 
     @staticmethod
     def _append(timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],

@@ -7,11 +7,15 @@ The transits of a plan are independent once the forceful operations before them 
 segments in order. Each segment is the same computation wherever it runs, so the trajectory
 is the serial one, bit for bit; only the wall time changes.
 
-The worker is a plain ``python -m lgpforce.path_worker`` started in the background when a
-search begins (:func:`prestart`), so its imports and its path program are built while this
-process compiles and solves keyframes. It is used only once it has said it is ready; until
-then, and if it dies or fails, this process plans every segment itself. It talks over its
-standard input and output in length-prefixed pickles, and exits when its input closes.
+The worker is a plain Python process (:data:`_BOOT`, at the lowest CPU priority) started in
+the background when a search begins (:func:`prestart`), so its imports and its path program
+are built while this process compiles and solves keyframes. It is used only once it has said
+it is ready; until then, and if it dies, fails or is too slow, this process plans the segment
+itself. It reads
+numbered tasks from its standard input and answers on a pipe of its own (length-prefixed
+pickles; its standard output goes nowhere, so no stray print can break a message), runs the
+same lgpforce as this process (checked when it says it is ready), and exits when its input
+closes.
 
 It is off where it would only compete for the cores: with fewer than two CPUs, in the
 worker processes of ``--workers`` and of Dask sweeps (:func:`disable`), and when the
@@ -32,9 +36,16 @@ from typing import Any
 
 #: Environment variable that switches the worker off (``0``).
 ENV = "LGPFORCE_PATH_WORKER"
-_HEADER = struct.Struct("<Q")
 #: Workers started at most per process (one that fails is not restarted for ever).
 MAX_STARTS = 3
+_MAGIC = b"LGPW"
+_HEADER = struct.Struct("<4sQ")
+_MAX_MESSAGE = 1 << 30
+#: The worker's command: at the lowest CPU priority before anything is imported (so every
+#: thread it starts inherits it), answering on the pipe whose descriptor it is given.
+_BOOT = ("import os, sys\n"
+         "try:\n    os.nice(19)\nexcept (AttributeError, OSError):\n    pass\n"
+         "from lgpforce.path_worker import _serve\n_serve(int(sys.argv[1]))\n")
 _WORKER: list[PathWorker | None] = [None]
 _DISABLED = [False]
 _STARTS = [0]
@@ -81,14 +92,23 @@ def ready_worker() -> PathWorker | None:
     return worker if worker is not None and worker.ready() else None
 
 
+def _source() -> str:
+    """Where this process's path level comes from (the worker must run the same code)."""
+    from lgpforce import path
+
+    return os.path.realpath(path.__file__)
+
+
 def _write(stream: Any, message: Any) -> None:
     data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(_HEADER.pack(len(data)) + data)
-    stream.flush()
+    view = memoryview(_HEADER.pack(_MAGIC, len(data)) + data)
+    while view:
+        written = stream.write(view)
+        view = view[written:]
 
 
 def _read(stream: Any) -> Any:
-    """One message, or EOFError when the other side has gone."""
+    """One message; EOFError when the other side has gone, ValueError on a broken frame."""
     def exactly(n: int) -> bytes:
         out = b""
         while len(out) < n:
@@ -98,30 +118,47 @@ def _read(stream: Any) -> Any:
             out += chunk
         return out
 
-    (n,) = _HEADER.unpack(exactly(_HEADER.size))
+    magic, n = _HEADER.unpack(exactly(_HEADER.size))
+    if magic != _MAGIC or n > _MAX_MESSAGE:
+        raise ValueError("not a path-worker message")
     return pickle.loads(exactly(n))
 
 
 class PathWorker:
-    """The worker process seen from this one: one task at a time."""
+    """The worker process seen from this one: one task at a time, each with a number."""
 
     def __init__(self) -> None:
+        import lgpforce
+
+        root = os.path.dirname(os.path.dirname(os.path.abspath(lgpforce.__file__)))
         env = dict(os.environ, **{ENV: "0"})
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "lgpforce.path_worker"], stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, bufsize=0, env=env)
+        env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+        read_end, write_end = os.pipe()
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, str(write_end)], stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, bufsize=0, env=env,
+                pass_fds=(write_end,))
+        finally:
+            os.close(write_end)
+        self.answers = os.fdopen(read_end, "rb", buffering=0)
         self.dead = False
-        self.busy = False
+        self.busy = False  # a task was sent and its answer not read yet
+        self.abandoned = False  # ... and nobody waits for it: read and dropped when it comes
         self._ready = False
+        self._task = 0
         self._plan: str | None = None  # the key of the plan the worker holds
 
     def _readable(self, timeout: float) -> bool:
-        return bool(select.select([self.proc.stdout], [], [], timeout)[0])
+        try:
+            return bool(select.select([self.answers], [], [], timeout)[0])
+        except (OSError, ValueError):
+            return True  # let the read find out
 
     def _receive(self) -> Any:
         try:
-            return _read(self.proc.stdout)
-        except (EOFError, OSError, pickle.UnpicklingError):
+            return _read(self.answers)
+        except Exception:  # gone, or not speaking the protocol
             self.close()
             return None
 
@@ -129,19 +166,29 @@ class PathWorker:
         """Whether it has finished starting (without waiting) and is alive and idle."""
         if self.dead:
             return False
-        if not self._ready and self._readable(0.0):
-            self._ready = self._receive() == ("ready",)
-            if not self._ready:
+        if not self._ready:
+            if not self._readable(0.0):
+                return False
+            message = self._receive()
+            self._ready = message == ("ready", _source())
+            if not self._ready:  # another version of lgpforce, or garbage
                 self.close()
-        return self._ready and not self.busy
+                return False
+        if self.busy and self.abandoned and self._readable(0.0):
+            message = self._receive()  # the late answer of a task planned here instead
+            if message is not None and message[1] != self._task:
+                self.close()
+            self.busy = self.abandoned = False
+        return not self.dead and not self.busy
 
     def submit(self, key: str, plan: dict[str, Any], problem: Any, options: Any,
                segment: Any) -> bool:
         """Send one segment of the plan ``key`` (the plan itself when it is a new one)."""
+        self._task += 1
         payload = (key, None if key == self._plan else (plan, problem, options), segment)
         try:
-            _write(self.proc.stdin, ("segment", payload))
-        except (OSError, pickle.PicklingError):
+            _write(self.proc.stdin, ("segment", self._task, payload))
+        except Exception:
             self.close()
             return False
         self._plan = key
@@ -152,27 +199,40 @@ class PathWorker:
         """Whether the submitted segment's answer has arrived (without waiting)."""
         return self.busy and not self.dead and self._readable(0.0)
 
-    def result(self) -> tuple[Any, Any, dict[str, float]] | None:
-        """The submitted segment's ``(record, path, timing)`` (waiting for it); None if the
-        worker failed or died (the caller then plans the segment itself)."""
+    def result(self, timeout: float) -> tuple[Any, Any, dict[str, float]] | None:
+        """The submitted segment's ``(record, path, timing)``, waiting at most ``timeout``
+        seconds; None if the worker failed, died or is too slow (the caller then plans the
+        segment itself; a late answer is dropped)."""
+        if not self._readable(timeout):
+            self.abandon()
+            return None
         message = self._receive()
         self.busy = False
-        if message is None or message[0] != "done":
-            if message is not None:  # the worker's own error: the local run will raise it
-                self.close()
+        if message is None or message[0] != "done" or message[1] != self._task:
+            self.close()  # its own error (the local run raises it), or out of step
             return None
-        return message[1]
+        return message[2]
+
+    def abandon(self) -> None:
+        """Nobody waits for the submitted task's answer any more."""
+        if self.busy:
+            self.abandoned = True
 
     def close(self) -> None:
-        """Stop the worker, without waiting for it (nothing of it is kept)."""
+        """Stop the worker (killed: nothing of it is kept)."""
         self.dead, self.busy = True, False
-        try:
-            if self.proc.stdin is not None:
-                self.proc.stdin.close()
-        except OSError:
-            pass
+        for stream in (self.proc.stdin, self.answers):
+            try:
+                if stream is not None:
+                    stream.close()
+            except OSError:
+                pass
         if self.proc.poll() is None:
             self.proc.kill()
+        try:
+            self.proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
 
 
 def _shutdown() -> None:
@@ -184,27 +244,20 @@ def _shutdown() -> None:
 atexit.register(_shutdown)
 
 
-def _serve() -> None:
-    """The worker's loop: build the default path program, say ready, plan segments. At
-    the lowest CPU priority: it takes only the time the other process leaves (whose linear
-    algebra runs on both cores while the keyframes are solved)."""
-    try:
-        os.nice(19)
-    except (AttributeError, OSError):
-        pass
-    out = os.fdopen(os.dup(1), "wb", buffering=0)  # the answers; stray prints go nowhere
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
+def _serve(answer_fd: int) -> None:
+    """The worker's loop: build the default path program, say ready (with where its path
+    level comes from), plan segments; it ends when its input closes."""
+    out = os.fdopen(answer_fd, "wb", buffering=0)
     inp = os.fdopen(os.dup(0), "rb", buffering=0)
     from lgpforce import path
 
     path._solver("panda", 0.04, path.PathOptions().waypoints, path.PathOptions())
-    _write(out, ("ready",))
+    _write(out, ("ready", _source()))
     planners: dict[str, Any] = {}
     while True:
         try:
-            kind, payload = _read(inp)
-        except EOFError:
+            kind, task, payload = _read(inp)
+        except (EOFError, ValueError):
             return
         if kind != "segment":
             continue
@@ -217,10 +270,6 @@ def _serve() -> None:
             before = dict(planner.timing)
             record, q_path = planner._segment(segment)
             timing = {k: planner.timing[k] - before.get(k, 0.0) for k in planner.timing}
-            _write(out, ("done", (record, q_path, timing)))
+            _write(out, ("done", task, (record, q_path, timing)))
         except Exception:  # reported, and the caller plans the segment itself
-            _write(out, ("error", traceback.format_exc()))
-
-
-if __name__ == "__main__":
-    _serve()
+            _write(out, ("error", task, traceback.format_exc()))

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -15,6 +17,8 @@ from lgpforce import load_problem, path_worker, solve_skeleton
 from lgpforce import path as P
 
 ROOT = Path(__file__).resolve().parents[1]
+# the worker needs a second CPU (it is off without one)
+pytestmark = pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one CPU")
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +44,12 @@ def _plan(plan: dict, problem) -> P.PathResult:
 
 
 def _ready_worker(monkeypatch) -> path_worker.PathWorker:
+    """A new worker, once it has said it is ready."""
     monkeypatch.setattr(path_worker, "_DISABLED", [False])
     monkeypatch.setattr(path_worker, "_STARTS", [0])
     monkeypatch.delenv(path_worker.ENV, raising=False)
+    if path_worker._WORKER[0] is not None:
+        path_worker._WORKER[0].close()
     path_worker.prestart()
     worker = path_worker._WORKER[0]
     assert worker is not None
@@ -87,6 +94,37 @@ def test_a_worker_that_dies_mid_segment_leaves_the_serial_answer(plan_and_proble
     both = _plan(plan, problem)
     assert worker.dead and both.timing["worker_segments"] == 0
     assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+
+
+def test_a_worker_that_gets_no_cpu_does_not_hold_up_the_plan(plan_and_problem,
+                                                              monkeypatch) -> None:
+    """The worker is stopped (SIGSTOP) as soon as it has a segment: this process plans its
+    own, waits a bounded time, plans the lent one itself, and the trajectory is the serial
+    one; the late answer is dropped when the worker comes back."""
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    worker = _ready_worker(monkeypatch)
+    submit = path_worker.PathWorker.submit
+
+    def submit_then_stop(self, *args):
+        sent = submit(self, *args)
+        os.kill(self.proc.pid, signal.SIGSTOP)
+        return sent
+
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_then_stop)
+    start = time.monotonic()
+    both = _plan(plan, problem)
+    assert time.monotonic() - start < 60.0
+    assert both.timing["worker_segments"] == 0
+    assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+    assert worker.busy and worker.abandoned and not worker.dead
+    os.kill(worker.proc.pid, signal.SIGCONT)
+    deadline = time.monotonic() + 60.0
+    while not worker.ready():  # its answer arrives, is dropped, and it is idle again
+        assert not worker.dead and time.monotonic() < deadline
+        time.sleep(0.05)
+    worker.close()
 
 
 def test_the_worker_is_off_by_environment_and_in_pool_processes(monkeypatch) -> None:
