@@ -997,34 +997,19 @@ class _PathPlanner:
     def run(self, key: str | None = None) -> PathResult:
         """Every segment in plan order. The forceful operations are planned first (each
         starts where the transits before it end: at their keyframes), then the transits, in
-        two processes when a path worker is ready (:mod:`lgpforce.path_worker`; ``key``
-        names the plan there); the segments are assembled in order either way."""
+        two processes when a path worker is ready (:class:`_Lender`; ``key`` names the plan
+        there: a transit is lent while the operations are planned too); the segments are
+        assembled in order either way."""
         start = time.perf_counter()
-        o = self.options
         current = {r: np.asarray(q, float) for r, q in self.plan["keyframes"][0]["q"].items()}
         segs: list[_Segment] = []
         done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]] = {}
-        for k in range(1, len(self.plan["keyframes"])):
-            kf = self.plan["keyframes"][k]
-            target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
-            moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
-            segs.append(_Segment(len(segs), "transit", k, kf["action"], dict(current), target,
-                                 moving, k - 1))
-            # a transit ends exactly at its keyframe (the robots that move) or where it began
-            current = {r: (target[r] if r in moving else current[r]).copy() for r in self.arms}
-            ops = [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
-                   if op["keyframe"] == k]
-            acting = _robot_args(self.problem, self.plan["skeleton"][k - 1])
-            for i, op in ops:
-                robot = acting[0] if acting else None
-                motion = _motion(op, o) if robot is not None else None
-                seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
-                               [robot] if motion is not None else [], k, op, i, motion)
-                segs.append(seg)
-                done[seg.index] = record, path = self._segment(seg)
-                current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
-                           for r in self.arms}
-        self._transits([s for s in segs if s.index not in done], done, key)
+        lender = _Lender(self, key, done)
+        try:
+            self._plan_segments(segs, done, lender, current)
+            lender.transits([s for s in segs if s.index not in done and s is not lender.lent])
+        finally:
+            lender.abandon()
         timeline = {r: [np.asarray(q, float).copy()]
                     for r, q in self.plan["keyframes"][0]["q"].items()}
         current = {r: timeline[r][-1].copy() for r in self.arms}
@@ -1046,6 +1031,41 @@ class _PathPlanner:
                 keyframe_samples.append(record["samples"][-1])
             current = {r: timeline[r][-1].copy() for r in self.arms}
         seconds = time.perf_counter() - start
+        return self._result(timeline, segments, reasons, keyframe_samples, seconds)
+
+    def _plan_segments(self, segs: list[_Segment],
+                       done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]],
+                       lender: _Lender, current: dict[str, np.ndarray]) -> None:
+        """Every segment of the plan into ``segs``, the operations planned into ``done``
+        (a transit lent to the worker meanwhile); the transits' starts predicted."""
+        o = self.options
+        for k in range(1, len(self.plan["keyframes"])):
+            kf = self.plan["keyframes"][k]
+            target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
+            moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
+            segs.append(_Segment(len(segs), "transit", k, kf["action"], dict(current), target,
+                                 moving, k - 1))
+            # a transit ends exactly at its keyframe (the robots that move) or where it began
+            current = {r: (target[r] if r in moving else current[r]).copy() for r in self.arms}
+            ops = [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
+                   if op["keyframe"] == k]
+            acting = _robot_args(self.problem, self.plan["skeleton"][k - 1])
+            for i, op in ops:
+                robot = acting[0] if acting else None
+                motion = _motion(op, o) if robot is not None else None
+                seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
+                               [robot] if motion is not None else [], k, op, i, motion)
+                segs.append(seg)
+                lender.offer([s for s in segs if s.kind == "transit" and s.index not in done
+                              and s is not lender.lent], at_least=1)
+                done[seg.index] = record, path = lender.timed(seg)
+                lender.collect(wait=False)
+                current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
+                           for r in self.arms}
+
+    def _result(self, timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],
+                reasons: list[str], keyframe_samples: list[int], seconds: float) -> PathResult:
+        o = self.options
         trajectory = {
             "method": "optimised",
             "waypoints_per_segment": o.waypoints,
@@ -1061,49 +1081,6 @@ class _PathPlanner:
         }
         timing = dict(self.timing, total=seconds)
         return PathResult(not reasons, reasons, trajectory, seconds, timing)
-
-    def _transits(self, segs: list[_Segment],
-                  done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]],
-                  key: str | None) -> None:
-        """Plan the transits ``segs`` into ``done``: this process from the first, the path
-        worker (while one is ready) from the last. When this process has none left and the
-        worker has not answered within twice its own longest segment (the worker runs at
-        the lowest priority: a busy machine may starve it), it plans the lent one itself."""
-        from lgpforce import path_worker
-
-        queue = list(segs)
-        lent: _Segment | None = None
-        worker = None
-        longest = 0.0
-        try:
-            while queue or lent is not None:
-                if lent is None and queue and key is not None and len(queue) > 1:
-                    worker = path_worker.ready_worker()
-                    if worker is not None and worker.submit(key, self.plan, self.problem,
-                                                            self.options, queue[-1]):
-                        lent = queue.pop()
-                if lent is not None and (queue and not worker.finished()):
-                    pass  # this process plans its next one meanwhile
-                elif lent is not None:
-                    answer = worker.result(timeout=max(1.0, 2.0 * longest))
-                    if answer is None:  # failed, or too slow: plan it here
-                        done[lent.index] = self._segment(lent)
-                    else:
-                        record, path, timing = answer
-                        done[lent.index] = (record, path)
-                        for name, seconds in timing.items():
-                            self.timing[name] = self.timing.get(name, 0.0) + seconds
-                        self.timing["worker_segments"] += 1
-                    lent = None
-                    continue
-                if queue:
-                    seg = queue.pop(0)
-                    t0 = time.perf_counter()
-                    done[seg.index] = self._segment(seg)
-                    longest = max(longest, time.perf_counter() - t0)
-        finally:
-            if lent is not None and worker is not None:
-                worker.abandon()  # an error or an interrupt here: its answer is not read
 
     @staticmethod
     def _append(timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],
@@ -1652,6 +1629,75 @@ class _PathPlanner:
                 "checked_samples": len(ts), "max_torque_value": torque,
                 "_deepest": max((d for d, _t in collisions.values()), default=0.0),
                 "_zone_hits": sorted(hits)}
+
+
+class _Lender:
+    """Which segments of a plan the path worker (:mod:`lgpforce.path_worker`) plans: one
+    at a time, the last transit not yet planned, while this process plans the others from
+    the first. When this process has none left and the worker has not answered within twice
+    this process's longest segment (the worker runs at the lowest priority: a busy machine
+    may starve it), this process plans the lent one itself."""
+
+    def __init__(self, planner: _PathPlanner, key: str | None,
+                 done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]]):
+        self.planner, self.key, self.done = planner, key, done
+        self.lent: _Segment | None = None
+        self.worker: Any = None
+        self.longest = 0.0
+
+    def timed(self, seg: _Segment) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """Plan ``seg`` here."""
+        t0 = time.perf_counter()
+        out = self.planner._segment(seg)
+        self.longest = max(self.longest, time.perf_counter() - t0)
+        return out
+
+    def offer(self, waiting: list[_Segment], at_least: int = 2) -> None:
+        """Lend the last of ``waiting`` if nothing is lent, the worker is ready and at least
+        ``at_least`` wait (one stays for this process)."""
+        from lgpforce import path_worker
+
+        if self.lent is not None or self.key is None or len(waiting) < at_least:
+            return
+        worker = path_worker.ready_worker()
+        p = self.planner
+        if worker is not None and worker.submit(self.key, p.plan, p.problem, p.options,
+                                                waiting[-1]):
+            self.worker, self.lent = worker, waiting[-1]
+
+    def collect(self, wait: bool) -> None:
+        """Take the lent segment's answer if it has come (or, with ``wait``, waiting the
+        bounded time, then planning it here)."""
+        if self.lent is None or not (wait or self.worker.finished()):
+            return
+        lent, self.lent = self.lent, None
+        answer = self.worker.result(timeout=max(1.0, 2.0 * self.longest))
+        if answer is None:  # failed, or too slow: plan it here
+            self.done[lent.index] = self.timed(lent)
+            return
+        record, path, timing = answer
+        self.done[lent.index] = (record, path)
+        for name, seconds in timing.items():
+            self.planner.timing[name] = self.planner.timing.get(name, 0.0) + seconds
+        self.planner.timing["worker_segments"] += 1
+
+    def transits(self, queue: list[_Segment]) -> None:
+        """Plan the transits ``queue`` (and the lent one): this process from the first."""
+        queue = list(queue)
+        while queue or self.lent is not None:
+            self.offer(queue)
+            if self.lent is not None and (not queue or self.worker.finished()):
+                self.collect(wait=True)
+                continue
+            if queue:
+                seg = queue.pop(0)
+                self.done[seg.index] = self.timed(seg)
+
+    def abandon(self) -> None:
+        """After an error or an interrupt: the lent segment's answer is not read."""
+        if self.lent is not None and self.worker is not None:
+            self.worker.abandon()
+            self.lent = None
 
 
 def _public(check: dict[str, Any]) -> dict[str, Any]:
