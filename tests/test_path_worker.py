@@ -76,22 +76,30 @@ def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch)
     worker.close()
 
 
-def test_a_worker_that_dies_mid_segment_leaves_the_serial_answer(plan_and_problem,
-                                                                  monkeypatch) -> None:
+def _serial_and_worker(plan_and_problem, monkeypatch, after_submit):
+    """The serial trajectory, and a ready worker whose every task is followed by
+    ``after_submit(worker)``."""
     plan, problem = plan_and_problem
     monkeypatch.setattr(path_worker, "_DISABLED", [True])
     serial = _plan(plan, problem)
     worker = _ready_worker(monkeypatch)
     submit = path_worker.PathWorker.submit
 
-    def submit_then_die(self, *args):
+    def submit_then(self, *args):
         sent = submit(self, *args)
-        self.proc.kill()
+        after_submit(self)
         return sent
 
-    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_then_die)
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_then)
+    return serial, worker
+
+
+def test_a_worker_that_dies_mid_segment_leaves_the_serial_answer(plan_and_problem,
+                                                                  monkeypatch) -> None:
+    serial, worker = _serial_and_worker(plan_and_problem, monkeypatch,
+                                        lambda w: w.proc.kill())
     monkeypatch.setattr(path_worker, "MAX_STARTS", 1)  # no second worker
-    both = _plan(plan, problem)
+    both = _plan(*plan_and_problem)
     assert worker.dead and both.timing["worker_segments"] == 0
     assert _without_times(both.trajectory) == _without_times(serial.trajectory)
 
@@ -101,20 +109,10 @@ def test_a_worker_that_gets_no_cpu_does_not_hold_up_the_plan(plan_and_problem,
     """The worker is stopped (SIGSTOP) as soon as it has a segment: this process plans its
     own, waits a bounded time, plans the lent one itself, and the trajectory is the serial
     one; the late answer is dropped when the worker comes back."""
-    plan, problem = plan_and_problem
-    monkeypatch.setattr(path_worker, "_DISABLED", [True])
-    serial = _plan(plan, problem)
-    worker = _ready_worker(monkeypatch)
-    submit = path_worker.PathWorker.submit
-
-    def submit_then_stop(self, *args):
-        sent = submit(self, *args)
-        os.kill(self.proc.pid, signal.SIGSTOP)
-        return sent
-
-    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_then_stop)
+    serial, worker = _serial_and_worker(plan_and_problem, monkeypatch,
+                                        lambda w: os.kill(w.proc.pid, signal.SIGSTOP))
     start = time.monotonic()
-    both = _plan(plan, problem)
+    both = _plan(*plan_and_problem)
     assert time.monotonic() - start < 60.0
     assert both.timing["worker_segments"] == 0
     assert _without_times(both.trajectory) == _without_times(serial.trajectory)
