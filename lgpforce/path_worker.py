@@ -52,8 +52,9 @@ _STARTS = [0]
 
 
 def enabled() -> bool:
-    """Whether this process may use a path worker."""
-    if _DISABLED[0] or os.environ.get(ENV, "1") == "0":
+    """Whether this process may use a path worker (POSIX only: it needs ``select`` on
+    pipes and an inherited descriptor)."""
+    if _DISABLED[0] or os.environ.get(ENV, "1") == "0" or os.name != "posix":
         return False
     try:
         cpus = len(os.sched_getaffinity(0))
