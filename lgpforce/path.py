@@ -1056,8 +1056,8 @@ class _PathPlanner:
                 seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
                                [robot] if motion is not None else [], k, op, i, motion)
                 segs.append(seg)
-                lender.offer([s for s in segs if s.kind == "transit" and s.index not in done
-                              and s is not lender.lent], at_least=1)
+                lender.offer([s for s in segs if s.kind == "transit" and s.index not in done],
+                             at_least=1)
                 done[seg.index] = record, path = lender.timed(seg)
                 lender.collect(wait=False)
                 current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
