@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -47,15 +48,30 @@ from lgpforce.verify import VerifyReport, verify
 
 @dataclass
 class PlanResult:
-    """What a skeleton solve produced: the certificate, and why it failed if it did."""
+    """What a skeleton solve produced: the certificate, and why it failed if it did.
+
+    The certificate of a failed NLP solve is written on first access of :attr:`plan` (a
+    search reads only the reasons of most of its candidates); pass a function returning the
+    certificate to defer it."""
 
     solved: bool
-    plan: dict[str, Any]
+    _plan: dict[str, Any] | Callable[[], dict[str, Any]]
     reasons: list[str] = field(default_factory=list)
     solve: SolveResult | None = None
     verification: VerifyReport | None = None
     seconds: float = 0.0
     estimate: PlanEstimate | None = None
+
+    @property
+    def plan(self) -> dict[str, Any]:
+        """The plan certificate (docs/plan-format.md)."""
+        if callable(self._plan):
+            self._plan = self._plan()
+        return self._plan
+
+    @plan.setter
+    def plan(self, value: dict[str, Any]) -> None:
+        self._plan = value
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -317,12 +333,16 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
             result = _solve_program(problem, sk, c, program, options, margin)
-    with _phase(phases, "certificate"):
-        plan = certificate(result)
-    plan["timing"]["phases"] = phases
+    def certified() -> dict[str, Any]:
+        with _phase(phases, "certificate"):
+            plan = certificate(result)
+        plan["timing"]["phases"] = phases
+        return plan
+
     if not result.success:
-        return PlanResult(False, plan, [str(v) for v in result.violations[:8]], result,
+        return PlanResult(False, certified, [str(v) for v in result.violations[:8]], result,
                           seconds=time.perf_counter() - start)
+    plan = certified()
     with _phase(phases, "verify"):
         report = verify(plan, problem, collisions=check_collisions)
     if not report.ok:
