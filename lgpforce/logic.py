@@ -139,12 +139,22 @@ def load_domain(domain: str, directory: Path = DOMAIN_DIR) -> SymbolicDomain:
 Holds = Callable[[set[Atom] | frozenset[Atom], dict[str, str]], bool]
 
 
+#: A derived predicate compiled: every ground atom with its binding, and its condition.
+Rule = tuple[list[tuple[Atom, dict[str, str]]], Holds]
+#: Derived predicates evaluated together: whether they depend on themselves, and their rules.
+Stratum = tuple[bool, list[Rule]]
+
+
 @dataclass
 class _Compiled:
-    """A task's derived predicates (every ground atom with its binding, condition) and its actions
-    (name, action, variables, the groundings applicable in given facts), formulas compiled."""
+    """A task's derived predicates, in strata (dependencies first), split into the static
+    ones (no action changes what they depend on: derived once per set of static facts, the
+    predicates of ``static_inputs``) and the fluent ones, and its actions (name, action,
+    variables, the groundings applicable in given facts), formulas compiled."""
 
-    derived: list[tuple[list[tuple[Atom, dict[str, str]]], Holds]]
+    static: list[Stratum]
+    static_inputs: frozenset[str]
+    fluent: list[Stratum]
     actions: list[tuple[str, SymbolicAction, tuple[str, ...],
                         Callable[[frozenset[Atom]], list[tuple[str, ...]]]]]
 
@@ -166,6 +176,10 @@ class SymbolicTask:
         default_factory=dict, init=False, repr=False, compare=False)
     _compiled_formulas: _Compiled | None = field(default=None, init=False, repr=False,
                                                  compare=False)
+    _static_closures: dict[frozenset[Atom], frozenset[Atom]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
+    _successors: dict[frozenset[Atom], list[tuple[tuple[str, ...], frozenset[Atom]]]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_problem(cls, problem: Problem) -> SymbolicTask:
@@ -217,34 +231,38 @@ class SymbolicTask:
     # --- semantics ----------------------------------------------------------------------
 
     def closure(self, state: frozenset[Atom]) -> frozenset[Atom]:
-        """``state`` with every derived fact added (fixpoint); memoised per state."""
+        """``state`` with every derived fact added (the fixpoint of each stratum in turn);
+        memoised per state, the static derived facts per set of static facts."""
         known = self._closures.get(state)
         if known is not None:
             return known
-        facts = set(state)
-        derived = self._compiled().derived
-        added = True
-        while added:
-            added = False
-            for groundings, holds in derived:
-                for atom, binding in groundings:
-                    if atom not in facts and holds(facts, binding):
-                        facts.add(atom)
-                        added = True
-        out = self._closures[state] = frozenset(facts)
+        compiled = self._compiled()
+        inputs = frozenset(a for a in state if a[0] in compiled.static_inputs)
+        static = self._static_closures.get(inputs)
+        if static is None:
+            static = self._static_closures[inputs] = frozenset(
+                _fixpoint(set(inputs), compiled.static) - inputs)
+        out = self._closures[state] = frozenset(_fixpoint(set(state) | static,
+                                                          compiled.fluent))
         return out
 
     def _compiled(self) -> _Compiled:
         """The domain's formulas compiled against this task's objects (built once)."""
         if self._compiled_formulas is None:
-            derived = []
+            rules: dict[str, Rule] = {}
+            uses: dict[str, set[str]] = {}
             for dp in self.domain.derived:
+                name = str(dp.predicate.name)
                 terms = [(str(t.name), next(iter(t.type_tags))) for t in dp.predicate.terms]
                 variables = tuple(v for v, _t in terms)
-                derived.append(([((str(dp.predicate.name), *values),
-                                  dict(zip(variables, values, strict=True)))
-                                 for values in self._groundings([t for _v, t in terms])],
-                                self._compile(dp.condition)))
+                rules[name] = ([((name, *values), dict(zip(variables, values, strict=True)))
+                                for values in self._groundings([t for _v, t in terms])],
+                               self._compile(dp.condition))
+                uses[name] = _predicates(dp.condition)
+            changed = {str(lit.argument.name if isinstance(lit, Not) else lit.name)
+                       for a in self.domain.actions.values()
+                       for lit in (a.effect.operands if isinstance(a.effect, And)
+                                   else (a.effect,))}
             actions = []
             for name in sorted(self.domain.actions):
                 if name in self.forbid:
@@ -254,7 +272,8 @@ class SymbolicTask:
                 actions.append((name, a, variables,
                                 self._applicable(variables, [t for _v, t in a.params],
                                                  a.precondition)))
-            self._compiled_formulas = _Compiled(derived, actions)
+            static, inputs, fluent = _strata(rules, uses, changed)
+            self._compiled_formulas = _Compiled(static, inputs, fluent, actions)
         return self._compiled_formulas
 
     def _groundings(self, types: list[str]) -> list[tuple[str, ...]]:
@@ -339,9 +358,13 @@ class SymbolicTask:
 
     def successors(self, state: frozenset[Atom]) -> list[tuple[tuple[str, ...],
                                                               frozenset[Atom]]]:
-        """Every applicable ground action (name and all its arguments) and its next state."""
+        """Every applicable ground action (name and all its arguments) and its next state;
+        memoised per state."""
+        known = self._successors.get(state)
+        if known is not None:
+            return known
         facts = self.closure(state)
-        out = []
+        out = self._successors[state] = []
         for name, a, variables, applicable in self._compiled().actions:
             for values in applicable(facts):
                 b = dict(zip(variables, values, strict=True))
@@ -422,20 +445,48 @@ def iter_skeletons(task: SymbolicTask, graph: StateGraph, max_length: int
     if shortest is None:
         return
     for length in range(shortest, max_length + 1):
-        stack: list[tuple[frozenset[Atom], tuple, frozenset]] = [
-            (graph.init, (), frozenset({graph.init}))]
-        while stack:
-            s, path, seen = stack.pop()
-            if len(path) == length:
-                if task.reached(s):
-                    yield Skeleton(tuple(task.to_action(a) for a in path))
-                continue
+        yield from _skeletons_of_length(task, graph, length)
+
+
+def deepening_skeletons(task: SymbolicTask, shortest: int, max_length: int
+                        ) -> Iterator[Skeleton]:
+    """The skeletons of :func:`iter_skeletons`, in the same order, from a state graph
+    explored only as deep as the current length (:func:`shortest_length` gives the first):
+    a search that stops at a short plan never explores the longer ones' states. The graph
+    of depth ``L`` holds every state and edge of a skeleton of length ``L`` and the same
+    goal distances along it, so each length gives the same skeletons as the deepest graph."""
+    for length in range(shortest, max_length + 1):
+        yield from _skeletons_of_length(task, state_graph(task, length), length)
+
+
+def shortest_length(task: SymbolicTask, max_length: int) -> int | None:
+    """The fewest actions that reach the goal symbolically (None: more than ``max_length``),
+    the state graph deepened one action at a time."""
+    for length in range(max_length + 1):
+        graph = state_graph(task, length)
+        if graph.init in graph.dist:
+            return graph.dist[graph.init]
+    return None
+
+
+def _skeletons_of_length(task: SymbolicTask, graph: StateGraph, length: int
+                         ) -> Iterator[Skeleton]:
+    """The skeletons of exactly ``length`` actions through ``graph`` (at least that deep),
+    depth first in action order."""
+    stack: list[tuple[frozenset[Atom], tuple, frozenset]] = [
+        (graph.init, (), frozenset({graph.init}))]
+    while stack:
+        s, path, seen = stack.pop()
+        if len(path) == length:
             if task.reached(s):
+                yield Skeleton(tuple(task.to_action(a) for a in path))
+            continue
+        if task.reached(s):
+            continue
+        for a, t in reversed(graph.edges.get(s, [])):
+            if t in seen or graph.dist.get(t, 10**9) > length - len(path) - 1:
                 continue
-            for a, t in reversed(graph.edges.get(s, [])):
-                if t in seen or graph.dist.get(t, 10**9) > length - len(path) - 1:
-                    continue
-                stack.append((t, (*path, a), seen | {t}))
+            stack.append((t, (*path, a), seen | {t}))
 
 
 def enumerate_skeletons(task: SymbolicTask, max_length: int,
@@ -451,6 +502,67 @@ def enumerate_skeletons(task: SymbolicTask, max_length: int,
         out.append(sk)
     return Enumeration(out, len(graph.edges), graph.dead_ends, graph.dist.get(graph.init),
                        truncated)
+
+
+def _fixpoint(facts: set[Atom], strata: list[Stratum]) -> set[Atom]:
+    """``facts`` with the atoms of every stratum added, in order: one pass for a stratum
+    that does not depend on itself, passes until nothing is added for one that does."""
+    for recursive, rules in strata:
+        added = True
+        while added:
+            added = False
+            for groundings, holds in rules:
+                for atom, binding in groundings:
+                    if atom not in facts and holds(facts, binding):
+                        facts.add(atom)
+                        added = recursive
+    return facts
+
+
+def _strata(rules: dict[str, Rule], uses: dict[str, set[str]], changed: set[str]
+            ) -> tuple[list[Stratum], frozenset[str], list[Stratum]]:
+    """The derived predicates in strata, each after the ones it depends on (mutually
+    recursive ones together, in domain order otherwise): the static strata (nothing they
+    depend on, directly or through other derived predicates, is changed by an action),
+    the base predicates those read, and the fluent strata."""
+    below = {n: {m for m in uses[n] if m in rules} for n in rules}
+    grown = True
+    while grown:  # transitively
+        grown = False
+        for n in rules:
+            more = set().union(*(below[m] for m in below[n])) - below[n]
+            if more:
+                below[n] |= more
+                grown = True
+    reads = {n: set().union(uses[n], *(uses[m] for m in below[n])) for n in rules}
+    static_names = {n for n in rules if not reads[n] & changed}
+    static: list[Stratum] = []
+    fluent: list[Stratum] = []
+    done: set[str] = set()
+    while len(done) < len(rules):
+        name = next(n for n in rules if n not in done
+                    and all(m in done or n in below[m] for m in below[n]))
+        group = [n for n in rules if n == name or (n in below[name] and name in below[n])]
+        (static if name in static_names else fluent).append(
+            (name in below[name], [rules[n] for n in group]))
+        done.update(group)
+    inputs = frozenset().union(*(reads[n] for n in static_names)) - set(rules)
+    return static, inputs, fluent
+
+
+def _predicates(f: object) -> set[str]:
+    """The names of the predicates a PDDL formula mentions."""
+    if isinstance(f, Predicate):
+        return {str(f.name)}
+    if isinstance(f, EqualTo):
+        return set()
+    if isinstance(f, Not):
+        return _predicates(f.argument)
+    if isinstance(f, ExistsCondition | ForallCondition):
+        return _predicates(f.condition)
+    if isinstance(f, And | Or | Imply):
+        return set().union(*(_predicates(o) for o in f.operands))
+    raise DomainError(f"unsupported PDDL formula {f!r}")
 
 
 def _mentions(f: object) -> set[str]:

@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-from lgpforce.logic import SymbolicTask, iter_skeletons, state_graph
+from lgpforce.logic import SymbolicTask, deepening_skeletons, shortest_length
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import FORCEFUL, PlanResult, as_skeleton, prefix_length, solve_skeleton
 from lgpforce.problem import Problem, root_object
@@ -122,22 +122,22 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     start = time.perf_counter()
     say = progress or (lambda _msg: None)
     task = SymbolicTask.from_problem(problem)
-    graph = state_graph(task, max_length)
+    shortest = shortest_length(task, max_length)
     result = SearchResult(False, None)
     robust = math.isfinite(cost_threshold)
-    say(f"searching skeletons up to length {max_length} ({len(graph.edges)} symbolic states, "
-        f"{graph.dead_ends} dead ends pruned)"
+    say(f"searching skeletons up to length {max_length}"
+        + (f" (the shortest has {shortest} actions)" if shortest is not None else "")
         + (f", cost threshold {cost_threshold:g}" if robust else "")
         + (f", {workers} worker processes" if workers > 1 else ""))
-    if graph.dist.get(graph.init) is None:
+    if shortest is None:
         result.stop = (f"no skeleton of length <= {max_length} reaches the goal symbolically")
         result.seconds = time.perf_counter() - start
         return result
     if workers > 1:
         from lgpforce.parallel import run_candidates
 
-        run_candidates(problem, iter_skeletons(task, graph, max_length), result, start=start,
-                       time_limit=time_limit, seed=seed, cost_threshold=cost_threshold,
+        run_candidates(problem, deepening_skeletons(task, shortest, max_length), result,
+                       start=start, time_limit=time_limit, seed=seed, cost_threshold=cost_threshold,
                        workers=workers, say=say)
         n = result.candidates
         if not result.solved and not result.stop:
@@ -148,7 +148,7 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
         n = 0
-        for n, sk in enumerate(iter_skeletons(task, graph, max_length), start=1):
+        for n, sk in enumerate(deepening_skeletons(task, shortest, max_length), start=1):
             result.candidates = n
             elapsed = time.perf_counter() - start
             if elapsed > time_limit:

@@ -141,3 +141,52 @@ def test_compiled_formulas_agree_with_a_plain_reading(problem_file: str) -> None
                 if _reference_holds(task, action.precondition, facts, b):
                     expected.append((name, *values))
         assert applicable == expected
+
+
+def test_derived_facts_are_evaluated_in_strata() -> None:
+    """The closure evaluates each derived predicate after those it depends on, once per set
+    of static facts for a static one (``placeable`` reads only ``weight`` and ``beam``), and
+    a recursive one (``secured``, through attachments) to its fixpoint: here a chain whose
+    links come against the groundings' order, so one pass over them is not enough."""
+    from dataclasses import replace
+
+    task = SymbolicTask.from_problem(load_problem(ROOT / "problems" / "nut_three_weights.yaml"))
+    compiled = task._compiled()
+    assert compiled.static_inputs == {"weight", "beam"}
+    assert [[g[0][0][0] for g, _h in rules] for _r, rules in compiled.static] == [["placeable"]]
+    order = [(rules[0][0][0][0][0], recursive) for recursive, rules in compiled.fluent]
+    assert order.index(("fixtured", False)) < order.index(("secured", True))
+    # beam -> bolt -> nut -> table: secured(beam) needs secured(bolt) needs secured(nut)
+    chain = frozenset(a for a in task.init if a[0] not in ("attached", "on")
+                      or a[1] in ("spanner", "stand"))
+    chain |= {("attached", "beam", "bolt"), ("attached", "bolt", "nut"), ("on", "nut", "table")}
+    closure = replace(task).closure(chain)
+    assert {("secured", o) for o in ("beam", "bolt", "nut")} <= closure
+    assert ("fixtured", "beam") not in closure and ("fixtured", "nut") in closure
+    # and the static facts are the same however many states share them
+    assert {a for a in closure if a[0] == "placeable"} == {
+        a for a in task.closure(task.init) if a[0] == "placeable"}
+
+
+@pytest.mark.parametrize("problem_file", ["nut_three_weights.yaml", "cutting_vise_block.yaml",
+                                          "bottle_pushtwist_mat_tool.yaml"])
+def test_deepening_gives_the_skeletons_of_the_deepest_graph(problem_file: str) -> None:
+    """The search's state graph, deepened one length at a time, gives the same skeletons
+    in the same order as the graph explored to the full length at once, and the same
+    shortest length (the pusher problem's goal is 4 actions away)."""
+    from lgpforce.logic import (
+        deepening_skeletons,
+        iter_skeletons,
+        shortest_length,
+        state_graph,
+    )
+
+    problem = load_problem(ROOT / "problems" / problem_file)
+    full_task, task = SymbolicTask.from_problem(problem), SymbolicTask.from_problem(problem)
+    graph = state_graph(full_task, 6)
+    shortest = shortest_length(task, 6)
+    assert shortest == graph.dist[graph.init]
+    expected = [str(s) for s in iter_skeletons(full_task, graph, 6)]
+    assert len(expected) > 10
+    assert [str(s) for s in deepening_skeletons(task, shortest, 6)] == expected
+    assert shortest_length(task, shortest - 1) is None
