@@ -1407,6 +1407,7 @@ class Program:
             self.cap = _IterationCap(self.nlp)
             self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
                                   hessian=self.lazy.hessian.exact())
+            self.lazy.exact_solver = self._solver
         return self._solver
 
 
@@ -1728,15 +1729,18 @@ def start_from(source: Compiler, x: np.ndarray, target: Compiler) -> np.ndarray:
 
 
 def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
-           callback: ca.Callback | None = None, hessian: Any = None) -> Any:
-    """Ipopt on ``nlp`` (``hessian``: a ``hess_lag`` function to use instead of generating
-    one)."""
+           callback: ca.Callback | None = None, hessian: Any = None, jacobian: Any = None
+           ) -> Any:
+    """Ipopt on ``nlp`` (``hessian``, ``jacobian``: the ``hess_lag`` and ``jac_g``
+    functions to use instead of generating them)."""
     ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
              "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
              "sb": "yes", "hessian_approximation": options.hessian}
     extra = {"iteration_callback": callback} if callback is not None else {}
     if hessian is not None:
         extra["hess_lag"] = hessian
+    if jacobian is not None:
+        extra["jac_g"] = jacobian
     return ca.nlpsol("lgp", "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
                                            "error_on_fail": False} | extra)
 
@@ -1764,6 +1768,8 @@ class _LazyElastic:
         self.c, self.bounds, self.options = c, bounds, options
         self.program: _Elastic | None = None
         self.level: float | None = None  # the margin level of the current solve
+        #: the exact solver once built: the elastic program takes its constraint Jacobian
+        self.exact_solver: Any = None
 
     @property
     def iterations(self) -> int:
@@ -1779,8 +1785,10 @@ class _LazyElastic:
 
     def get(self) -> _Elastic:
         if self.program is None:
+            exact = (None if self.exact_solver is None
+                     else self.exact_solver.get_function("nlp_jac_g"))
             self.program = _Elastic(self.c, self.nlp, self.bounds, self.options,
-                                    self.hessian)
+                                    self.hessian, exact)
             self.program.level = self.level
         return self.program
 
@@ -1789,12 +1797,31 @@ class _LazyElastic:
         return 0.0 if not _violations(self.c, report(x)) else np.inf
 
 
+def _elastic_jacobian(exact: Any, rows: np.ndarray, slack_of: np.ndarray, n_hard: int,
+                      above: np.ndarray, below: np.ndarray, n_slack: int) -> Any:
+    """``jac_g`` of the elastic program (rows ``rows`` of the exact program, the soft ones
+    with a slack of coefficient -1 above and +1 below) from the exact solver's own
+    ``exact``: the same values and sparsity CasADi would generate, so the same iterates,
+    without differentiating the constraints again."""
+    nx = exact.size1_in(0)
+    x, p = ca.MX.sym("x", nx + n_slack), ca.MX.sym("p", exact.size1_in(1))
+    g, jac = exact(x[:nx], p)
+    soft = np.r_[above, below].astype(int)
+    sign = ca.DM.triplet(list(range(n_hard, len(rows))), [int(j) for j in slack_of[soft]],
+                         np.r_[-np.ones(len(above)), np.ones(len(below))].tolist(),
+                         len(rows), n_slack)
+    rows_ = [int(r) for r in rows]
+    g_el = g[rows_] + ca.mtimes(sign, x[nx:])
+    return ca.Function("elastic_jac_g", [x, p], [g_el, ca.horzcat(jac[rows_, :], sign)],
+                       ["x", "p"], ["g", "jac_g_x"])
+
+
 class _Elastic:
     """The elastic twin of the NLP: every row of the geometry and stability groups gets a
     slack (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions,
-                 hessian: _Hessian):
+                 hessian: _Hessian, exact_jacobian: Any = None):
         self.c = c
         g = nlp["g"]
         sizes = [grp.expr.shape[0] for grp in c.groups]
@@ -1826,8 +1853,10 @@ class _Elastic:
         self.level: float | None = None  # the margin parameter's value (robust mode)
         # the elastic program starts far from feasibility more often: twice the iterations
         self.hess_lag = hessian.elastic(rows, n, ELASTIC_F_SCALE)
+        jacobian = None if exact_jacobian is None else _elastic_jacobian(
+            exact_jacobian, rows, slack_of, len(hard), above, below, n)
         self.solver = _ipopt(program, options, max_iter=2 * options.max_iter,
-                             hessian=self.hess_lag)
+                             hessian=self.hess_lag, jacobian=jacobian)
         self.lbx, self.ubx = bounds["lbx"], bounds["ubx"]
         self.lbg = np.concatenate([lb[hard], np.full(len(above), -np.inf), lb[below]])
         self.ubg = np.concatenate([ub[hard], ub[above], np.full(len(below), np.inf)])

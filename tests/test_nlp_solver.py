@@ -1,6 +1,6 @@
-"""The keyframe NLP's solvers: the elastic twin's Lagrangian Hessian, shared from the exact
-program, equals the one CasADi derives for the elastic program itself; the iteration cap
-stops a solve where it is told to."""
+"""The keyframe NLP's solvers: the elastic twin's Lagrangian Hessian and constraint Jacobian,
+shared from the exact program, equal the ones CasADi derives for the elastic program itself;
+the iteration cap stops a solve where it is told to."""
 
 from __future__ import annotations
 
@@ -29,12 +29,19 @@ def _program(problem_file: str, skeleton: str, margin: float = 0.0):
     ("nut_weight_spanner.yaml", "nut_weight_spanner.txt", 0.0),
     ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3),  # robust: a parameter
 ])
-def test_shared_elastic_hessian_equals_the_elastic_programs_own(problem_file: str,
-                                                                skeleton: str,
-                                                                margin: float) -> None:
-    _c, program = _program(problem_file, skeleton, margin)
-    elastic = program.lazy.get()
+def test_shared_elastic_derivatives_equal_the_elastic_programs_own(problem_file: str,
+                                                                   skeleton: str,
+                                                                   margin: float) -> None:
+    """The elastic twin's Hessian and constraint Jacobian, composed from the exact
+    program's, against the ones CasADi derives from the elastic program's own rows."""
+    from lgpforce.nlp import _Elastic
+
+    c, program = _program(problem_file, skeleton, margin)
+    lazy = program.lazy
+    elastic = _Elastic(c, lazy.nlp, lazy.bounds, lazy.options, lazy.hessian,
+                       program.solver.get_function("nlp_jac_g"))
     solver = elastic.solver
+    assert solver.get_function("nlp_jac_g").name() == "elastic_jac_g"
     nx = solver.size1_in("x0")
     ng = solver.size1_in("lbg")
     npar = solver.size1_in("p")
@@ -55,6 +62,15 @@ def test_shared_elastic_hessian_equals_the_elastic_programs_own(problem_file: st
         assert np.abs(reference).max() > 1e-3, trial  # the rows carry curvature
         np.testing.assert_allclose(shared, reference, rtol=1e-8,
                                    atol=1e-9 * np.abs(reference).max())
+    own_jacobian = ca.Function("own_jac", [x, p], [g, ca.jacobian(g, x)])
+    for trial in range(3):
+        args = (x0 + rng.normal(0.0, 0.05, nx), np.full(npar, margin))
+        shared_g, shared_j = solver.get_function("nlp_jac_g")(*args)
+        own_g, own_j = own_jacobian(*args)
+        assert shared_j.sparsity() == own_j.sparsity(), trial  # the same KKT structure
+        np.testing.assert_array_equal(np.array(shared_g), np.array(own_g))
+        np.testing.assert_allclose(np.array(ca.densify(shared_j)),
+                                   np.array(ca.densify(own_j)), rtol=1e-12, atol=1e-12)
 
 
 def test_the_iteration_cap_stops_a_solve_where_it_is_told() -> None:
