@@ -77,6 +77,21 @@ def test_surface_fixturing_on_the_low_friction_table_is_infeasible() -> None:
     assert any("bottle-table limit surface" in r for r in result.reasons), result.reasons
 
 
+def test_the_certificate_of_a_failed_solve_is_written_when_first_read() -> None:
+    """A failed solve's certificate (the point where it failed, its violations) is written
+    on first access of ``plan``, and is then what writing it at once gives."""
+    from lgpforce.plan import certificate
+
+    _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_table.txt")
+    assert not result.solved and callable(result._plan)
+    plan = result.plan
+    assert result.plan is plan and not callable(result._plan)
+    eager = certificate(result.solve)
+    assert plan["violations"] == eager["violations"] and plan["status"] == "infeasible"
+    assert plan["keyframes"] == eager["keyframes"] and len(plan["keyframes"]) == 3  # + start
+    assert "certificate" in plan["timing"]["phases"]
+
+
 def test_raising_the_table_friction_makes_table_fixturing_feasible() -> None:
     problem = load_problem(PROBLEMS / "bottle_fixturing_two_arms.yaml")
     table = problem.surfaces[0].model_copy(update={"mu": 0.5})
