@@ -8,9 +8,8 @@ segments in order. Each segment is the same computation wherever it runs, so the
 is the serial one, bit for bit; only the wall time changes.
 
 The worker is a plain Python process (:data:`_BOOT`, at the lowest CPU priority) started in
-the background when a search reaches a candidate of :data:`MIN_ACTIONS` actions or more
-(:func:`prestart`), so its imports and its path program are built while this process
-compiles and solves keyframes. It is used only once it has said
+the background when a search begins (:func:`prestart`), so its imports and its path program
+are built while this process compiles and solves keyframes. It is used only once it has said
 it is ready; until then, and if it dies, fails or is too slow, this process plans the segment
 itself. It reads
 numbered tasks from its standard input and answers on a pipe of its own (length-prefixed
@@ -47,10 +46,6 @@ _MAX_MESSAGE = 1 << 30
 _BOOT = ("import os, sys\n"
          "try:\n    os.nice(19)\nexcept (AttributeError, OSError):\n    pass\n"
          "from lgpforce.path_worker import _serve\n_serve(int(sys.argv[1]))\n")
-#: Fewest actions of a skeleton for which a search or solve starts the worker: a shorter
-#: plan's path level has one or two transits, less work than the worker's start-up (about
-#: 0.9 s of CPU, beside the keyframe solves on this process's two OpenBLAS threads).
-MIN_ACTIONS = 3
 _WORKER: list[PathWorker | None] = [None]
 _DISABLED = [False]
 _STARTS = [0]
@@ -77,11 +72,8 @@ def disable() -> None:
         _WORKER[0] = None
 
 
-def prestart(actions: int | None = None) -> None:
-    """Start the worker in the background if it is enabled and not running; for a skeleton
-    of ``actions`` actions only from :data:`MIN_ACTIONS` on."""
-    if actions is not None and actions < MIN_ACTIONS:
-        return
+def prestart() -> None:
+    """Start the worker in the background if it is enabled and not running."""
     worker = _WORKER[0]
     if worker is not None and not worker.dead:
         return
@@ -93,18 +85,12 @@ def prestart(actions: int | None = None) -> None:
 
 
 def ready_worker() -> PathWorker | None:
-    """The running worker if it is ready for a task; one that died is started again for
-    the next plan, and none is started for a plan no search or solve asked one for (a
-    short plan's path level is over before a worker would be ready)."""
+    """The running worker if it is ready for a task (starting it if it is not running)."""
     if not enabled():
         return None
+    prestart()
     worker = _WORKER[0]
-    if worker is None:
-        return None
-    if worker.dead:
-        prestart()
-        return None
-    return worker if worker.ready() else None
+    return worker if worker is not None and worker.ready() else None
 
 
 def _source() -> str:

@@ -306,7 +306,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     sk = check(problem, skeleton)
     options = options or SolveOptions()
     if require_goal if paths is None else paths:
-        path_worker.prestart(len(sk))  # warm while the keyframes are solved (docs/path.md)
+        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
         c, program = _compiled(problem, sk, margin, options, phases)

@@ -145,12 +145,11 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     else:
         from lgpforce import path_worker
 
+        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
         n = 0
         for n, sk in enumerate(deepening_skeletons(task, shortest, max_length), start=1):
             result.candidates = n
-            # warm while the keyframes are solved, for a plan long enough (docs/path.md)
-            path_worker.prestart(len(sk))
             elapsed = time.perf_counter() - start
             if elapsed > time_limit:
                 result.stop = _time_stop(time_limit, n - 1)

@@ -133,20 +133,3 @@ def test_the_worker_is_off_by_environment_and_in_pool_processes(monkeypatch) -> 
     assert path_worker.enabled() == (len(__import__("os").sched_getaffinity(0)) >= 2)
     path_worker.disable()  # what the --workers pool and the Dask tasks call
     assert not path_worker.enabled() and path_worker._WORKER[0] is None
-
-
-def test_the_worker_is_started_for_long_plans_only(monkeypatch) -> None:
-    """A skeleton of fewer than ``MIN_ACTIONS`` actions starts no worker, nor does the path
-    level of a plan nothing asked one for; a longer skeleton starts it."""
-    monkeypatch.setattr(path_worker, "_DISABLED", [False])
-    monkeypatch.setattr(path_worker, "_STARTS", [0])
-    monkeypatch.delenv(path_worker.ENV, raising=False)
-    if path_worker._WORKER[0] is not None:
-        path_worker._WORKER[0].close()
-    monkeypatch.setattr(path_worker, "_WORKER", [None])
-    path_worker.prestart(path_worker.MIN_ACTIONS - 1)
-    assert path_worker.ready_worker() is None and path_worker._WORKER[0] is None
-    path_worker.prestart(path_worker.MIN_ACTIONS)
-    worker = path_worker._WORKER[0]
-    assert worker is not None and path_worker._STARTS[0] == 1
-    worker.close()
