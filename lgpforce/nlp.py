@@ -1735,7 +1735,8 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
     functions to use instead of generating them)."""
     ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
              "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
-             "sb": "yes", "hessian_approximation": options.hessian}
+             "fixed_mu_oracle": FIXED_MU_ORACLE, "sb": "yes",
+             "hessian_approximation": options.hessian}
     extra = {"iteration_callback": callback} if callback is not None else {}
     if hessian is not None:
         extra["hess_lag"] = hessian
@@ -1745,6 +1746,11 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
                                            "error_on_fail": False} | extra)
 
 
+#: How Ipopt's adaptive barrier strategy picks the barrier parameter once it falls back to its
+#: monotone mode (no sufficient progress): Mehrotra's probing heuristic instead of the average
+#: complementarity (docs/benchmarks.md: the 13 searches 21.7 -> 20.9 s in one process, the
+#: same candidates and verdicts, the nut plans at better optima).
+FIXED_MU_ORACLE = "probing"
 #: Iterations after which a staged warm-start solve, or a polish from a feasible point, is
 #: stopped (the shipped strategies' successful ones take at most 32).
 STAGE_MAX_ITER = 40
