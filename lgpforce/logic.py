@@ -552,31 +552,29 @@ def _strata(rules: dict[str, Rule], uses: dict[str, set[str]], changed: set[str]
 
 def _predicates(f: object) -> set[str]:
     """The names of the predicates a PDDL formula mentions."""
-    if isinstance(f, Predicate):
-        return {str(f.name)}
-    if isinstance(f, EqualTo):
-        return set()
-    if isinstance(f, Not):
-        return _predicates(f.argument)
-    if isinstance(f, ExistsCondition | ForallCondition):
-        return _predicates(f.condition)
-    if isinstance(f, And | Or | Imply):
-        return set().union(*(_predicates(o) for o in f.operands))
-    raise DomainError(f"unsupported PDDL formula {f!r}")
+    return _collect(f, lambda p: {str(p.name)}, lambda _e: set())
 
 
 def _mentions(f: object) -> set[str]:
     """Every term name a PDDL formula mentions (its free variables among them)."""
+    return _collect(f, lambda p: {str(t.name) for t in p.terms},
+                    lambda e: {str(e.left.name), str(e.right.name)})
+
+
+def _collect(f: object, predicate: Callable[[Predicate], set[str]],
+             equal: Callable[[EqualTo], set[str]]) -> set[str]:
+    """The union over a PDDL formula's atoms of ``predicate`` (of a predicate) or ``equal``
+    (of an equality)."""
     if isinstance(f, Predicate):
-        return {str(t.name) for t in f.terms}
+        return predicate(f)
     if isinstance(f, EqualTo):
-        return {str(f.left.name), str(f.right.name)}
+        return equal(f)
     if isinstance(f, Not):
-        return _mentions(f.argument)
+        return _collect(f.argument, predicate, equal)
     if isinstance(f, ExistsCondition | ForallCondition):
-        return _mentions(f.condition)
+        return _collect(f.condition, predicate, equal)
     if isinstance(f, And | Or | Imply):
-        return set().union(*(_mentions(o) for o in f.operands))
+        return set().union(*(_collect(o, predicate, equal) for o in f.operands))
     raise DomainError(f"unsupported PDDL formula {f!r}")
 
 
