@@ -170,6 +170,31 @@ class SearchRow:
     median_s: float
     min_s: float
     fixturing: str
+    phases: dict[str, float] | None = None  # of the last run (SearchResult.phases)
+
+
+#: The phases of a search's profile, in table order (``search``: enumeration and caches).
+SEARCH_PHASES = ("compile", "build", "bound", "solve", "certificate", "verify", "monte_carlo",
+                 "paths", "search")
+
+
+def calibration_seconds() -> float:
+    """Wall time of 10^7 pure-Python additions at module level (the same loop as
+    ``python -c 'exec("s=0\\nfor i in range(10**7): s+=i")'``): how fast this machine runs
+    right now (about 0.5 s on this project's machine when idle; a shared machine is often
+    several times slower), so that tables measured at different times can be compared."""
+    start = time.perf_counter()
+    exec("s = 0\nfor i in range(10**7): s += i", {})  # globals, as the documented command
+    return time.perf_counter() - start
+
+
+def _machine(calibration: tuple[float, float] | None) -> str:
+    """The sentence of a table's header on the machine's speed during the runs."""
+    if calibration is None:
+        return ""
+    return (f" The calibration loop (10^7 pure-Python additions, "
+            f"`lgpforce.bench.calibration_seconds`) took {calibration[0]:.2f} s before and "
+            f"{calibration[1]:.2f} s after the runs (about 0.5 s when this machine is idle).")
 
 
 def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
@@ -193,7 +218,8 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
             len(plan["skeleton"]) if plan else 0, len(result.attempts), result.candidates,
             statistics.median(times), min(times),
             ", ".join(sorted({op["decision"]["fixturing"]
-                              for op in plan["forceful_operations"]})) if plan else "-")
+                              for op in plan["forceful_operations"]})) if plan else "-",
+            dict(result.phases or {}))
         rows.append(row)
         if progress:
             print(f"{row.problem:38s} {row.median_s:7.1f} s  {row.tried:3d} tried  "
@@ -201,13 +227,18 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
     return rows
 
 
-def search_table(rows: list[SearchRow], repeat: int, max_length: int) -> str:
-    """Markdown table of :func:`bench_search` rows beside the paper's published times."""
+def search_table(rows: list[SearchRow], repeat: int, max_length: int,
+                 calibration: tuple[float, float] | None = None) -> str:
+    """Markdown tables of :func:`bench_search` rows: the strategies beside the paper's
+    published times, then the profile (seconds per phase of each problem's last run);
+    ``calibration``: :func:`calibration_seconds` before and after the runs."""
+    machine = _machine(calibration)
     lines = [f"`lgpforce bench search --repeat {repeat}` (max length {max_length}), measured on "
              f"{platform.machine()} / Python {platform.python_version()}: median and minimum of "
              f"{repeat} runs of the whole search (enumeration, bounds, NLPs, certificate, "
-             "verification). The paper's column is PDDLStream on another machine (mean (SE) "
-             "over five runs, its step counts include move actions).", "",
+             "verification), each cold (built programs and memoised results cleared) in one "
+             "process. The paper's column is PDDLStream on another machine (mean (SE) "
+             f"over five runs, its step counts include move actions).{machine}", "",
              "| problem | strategy found | actions | skeletons evaluated / enumerated | "
              "fixturing | median s | min s | paper: strategy, steps, s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -217,8 +248,34 @@ def search_table(rows: list[SearchRow], repeat: int, max_length: int) -> str:
         lines.append(f"| {r.problem} | `{r.skeleton}` | {r.actions} | {r.tried} / "
                      f"{r.candidates} | {r.fixturing} | {r.median_s:.1f} | {r.min_s:.1f} | "
                      f"{ref} |")
-    med = statistics.median(r.median_s for r in rows)
-    lines += ["", f"Median over problems: {med:.1f} s."]
+    times = [r.median_s for r in rows]
+    lines += ["", f"Median over problems: {statistics.median(times):.2f} s; "
+              f"{sum(t < 1.0 for t in times)} of {len(rows)} under 1 s; slowest "
+              f"{max(times):.1f} s."]
+    return "\n".join(lines + ["", profile_table(rows)])
+
+
+def profile_table(rows: list[SearchRow]) -> str:
+    """Where each search's time goes: seconds per phase of its last run
+    (:attr:`lgpforce.search.SearchResult.phases`), and each phase's share of them all."""
+    names = [n.replace("_", " ") for n in SEARCH_PHASES]
+    lines = ["Profile: wall seconds per phase of each problem's last run, summed over its "
+             "skeleton solves (`SearchResult.phases`; *search* is the rest: enumeration and "
+             "the caches). The path level runs partly in the path worker process, so its "
+             "column is the time the search waited for it.", "",
+             "| problem | " + " | ".join(names) + " | total s |",
+             "|" + " --- |" * (len(names) + 2)]
+    totals = dict.fromkeys(SEARCH_PHASES, 0.0)
+    for r in rows:
+        ph = r.phases or {}
+        for n in SEARCH_PHASES:
+            totals[n] += ph.get(n, 0.0)
+        lines.append(f"| {r.problem} | " + " | ".join(f"{ph.get(n, 0.0):.2f}"
+                                                      for n in SEARCH_PHASES)
+                     + f" | {sum(ph.values()):.2f} |")
+    whole = sum(totals.values()) or 1.0
+    lines.append("| **all** | " + " | ".join(f"{totals[n]:.2f} ({100 * totals[n] / whole:.0f}%)"
+                                            for n in SEARCH_PHASES) + f" | {whole:.2f} |")
     return "\n".join(lines)
 
 
@@ -303,8 +360,10 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     return rows
 
 
-def against_table(rows: list[CompareRow], repeat: int, max_length: int, against: Path) -> str:
-    """Markdown table of :func:`bench_against` rows."""
+def against_table(rows: list[CompareRow], repeat: int, max_length: int, against: Path,
+                  calibration: tuple[float, float] | None = None) -> str:
+    """Markdown table of :func:`bench_against` rows (``calibration``: as
+    :func:`search_table`'s)."""
     lines = [f"`lgpforce bench search --against {against} --repeat {repeat}` (max length "
              f"{max_length}), measured on {platform.machine()} / Python "
              f"{platform.python_version()}: every problem file solved by the previous "
@@ -312,7 +371,7 @@ def against_table(rows: list[CompareRow], repeat: int, max_length: int, against:
              "`lgpforce solve --json` process; medians of "
              f"{repeat} runs. *search*: the search's own time (enumeration, bounds, NLPs, "
              "certificate, verification, paths); *process*: the whole command (imports, "
-             "mesh loading, solver builds, writing).", "",
+             "mesh loading, solver builds, writing)." + _machine(calibration), "",
              "| problem | plan found now | same as then | search then s | search now s | "
              "speed-up | process then s | process now s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -363,6 +363,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         bench_search,
         bench_skeletons,
         bound_table,
+        calibration_seconds,
         search_table,
         skeleton_table,
     )
@@ -389,12 +390,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             table = bound_table(bench_bound(root, args.repeat, against), args.repeat,
                                 against)
         elif args.suite == "search" and against is not None:
+            before = calibration_seconds()
             rows = bench_against(root, against, args.repeat, args.max_length,
                                  progress=not args.quiet)
-            table = against_table(rows, args.repeat, args.max_length, against)
+            table = against_table(rows, args.repeat, args.max_length, against,
+                                  (before, calibration_seconds()))
         elif args.suite == "search":
+            before = calibration_seconds()
             rows = bench_search(root, args.repeat, args.max_length, progress=not args.quiet)
-            table = search_table(rows, args.repeat, args.max_length)
+            table = search_table(rows, args.repeat, args.max_length,
+                                 (before, calibration_seconds()))
         else:
             rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
             table = skeleton_table(rows, args.repeat)

@@ -61,6 +61,10 @@ class PlanResult:
     verification: VerifyReport | None = None
     seconds: float = 0.0
     estimate: PlanEstimate | None = None
+    #: wall seconds of this solve per phase (``compile``, ``build``, ``bound``, ``solve``,
+    #: ``certificate``, ``verify``, ``monte_carlo``, ``paths``): the certificate's
+    #: ``timing.phases``, readable without writing a deferred certificate
+    phases: dict[str, float] = field(default_factory=dict)
 
     @property
     def plan(self) -> dict[str, Any]:
@@ -314,14 +318,16 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
                 "violations": [str(exc)]}
-        return PlanResult(False, plan, [str(exc)], seconds=time.perf_counter() - start)
+        return PlanResult(False, plan, [str(exc)], seconds=time.perf_counter() - start,
+                          phases=phases)
     missing = goal_reached(c) if require_goal else []
     if missing:
         reason = f"the skeleton does not reach the goal: {', '.join(missing)}"
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
                 "violations": [reason]}
-        return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start)
+        return PlanResult(False, plan, [reason], seconds=time.perf_counter() - start,
+                          phases=phases)
     with _phase(phases, "bound"):
         pruned = bounded(c, program, options, margin)
     if pruned is not None:
@@ -341,7 +347,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
 
     if not result.success:
         return PlanResult(False, certified, [str(v) for v in result.violations[:8]], result,
-                          seconds=time.perf_counter() - start)
+                          seconds=time.perf_counter() - start, phases=phases)
     plan = certified()
     with _phase(phases, "verify"):
         report = verify(plan, problem, collisions=check_collisions)
@@ -349,14 +355,14 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         plan["status"] = "infeasible"
         plan["violations"] = [f"verification: {f}" for f in report.failures]
         return PlanResult(False, plan, plan["violations"][:8], result, report,
-                          seconds=time.perf_counter() - start)
+                          seconds=time.perf_counter() - start, phases=phases)
     plan["verification"] = {"checks": report.checks, "passed": True}
     with _phase(phases, "monte_carlo"):
         estimate = certify(plan, problem, seed=options.seed)
     attach(plan, estimate, margin)
     plan["timing"]["total_seconds"] = time.perf_counter() - start
     out = PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
-                     estimate=estimate)
+                     estimate=estimate, phases=phases)
     return add_paths(out, problem) if (require_goal if paths is None else paths) else out
 
 
@@ -372,7 +378,8 @@ def add_paths(result: PlanResult, problem: Problem) -> PlanResult:
     t0 = time.perf_counter()
     paths = plan_paths(plan, problem)
     plan["trajectory"] = paths.trajectory
-    plan["timing"].setdefault("phases", {})["paths"] = time.perf_counter() - t0
+    result.phases["paths"] = time.perf_counter() - t0
+    plan["timing"].setdefault("phases", {})["paths"] = result.phases["paths"]
     plan["timing"]["total_seconds"] = plan["timing"].get("total_seconds", 0.0) + paths.seconds
     result.seconds += time.perf_counter() - t0
     if not paths.ok:

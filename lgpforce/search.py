@@ -67,6 +67,10 @@ class SearchResult:
     stop: str = ""
     best_cost: float = math.inf  # lowest certified cost among solved candidates
     parallel: dict | None = None  # workers > 1: pool statistics (lgpforce.parallel)
+    #: wall seconds of the serial search per phase of its skeleton solves (summed over every
+    #: candidate and prefix solved), plus ``search`` for the rest (enumeration, caches); None
+    #: with workers > 1, whose solves ran in other processes
+    phases: dict[str, float] | None = None
 
     def counts(self) -> dict[str, int]:
         """How many candidates ended at each bound."""
@@ -168,11 +172,16 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         else:
             if not result.solved:
                 result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
+        result.phases = evaluate.phases
     if robust and not result.solved and result.stop.startswith("time limit"):
         result.stop += f"; best certified cost {format_cost(result.best_cost)}"
     result.seconds = time.perf_counter() - start
+    if result.phases is not None:
+        result.phases["search"] = max(0.0, result.seconds - sum(result.phases.values()))
     if result.plan is not None:
         result.plan["timing"]["total_seconds"] = result.seconds
+        if result.phases is not None:
+            result.plan["timing"]["search_phases"] = dict(result.phases)
         result.plan["timing"]["skeletons_tried"] = len(result.attempts)
         result.plan["timing"]["bounds"] = result.counts()
         result.plan["search"] = {
@@ -253,6 +262,7 @@ class _Evaluator:
         self.threshold = threshold
         self.infeasible_keys: dict[tuple, str] = {}
         self.prefix_verdict: dict[tuple[str, float], tuple[bool, str, float | None]] = {}
+        self.phases: dict[str, float] = {}  # summed over the solves (SearchResult.phases)
 
     def __call__(self, sk: Skeleton, forceful: list[int], margin: float
                  ) -> tuple[PlanResult | None, Attempt]:
@@ -267,7 +277,7 @@ class _Evaluator:
             prefix = Skeleton(sk.actions[:n_prefix])
             key = (str(prefix), margin)
             if key not in self.prefix_verdict:
-                pre = self._solve(prefix, False, margin)
+                pre = self._timed(prefix, False, margin)
                 cost = plan_cost(pre.plan) if pre.solved else None
                 why = pre.reasons[0] if pre.reasons else ""
                 if pre.solved and cost is not None and cost > self.threshold:
@@ -281,7 +291,7 @@ class _Evaluator:
             ok, why, cost = self.prefix_verdict[key]
             if not ok:
                 return None, Attempt(text, "pose", False, 0.0, why, cost, margin)
-        verdict = self._solve(sk, True, margin)
+        verdict = self._timed(sk, True, margin)
         if verdict.solved:
             cost = plan_cost(verdict.plan)
             if cost <= self.threshold:
@@ -297,6 +307,13 @@ class _Evaluator:
             if _only_at(verdict, i + 1) and bound == "sequence":
                 self.infeasible_keys[keys[i]] = why
         return None, Attempt(text, bound, False, 0.0, why, margin=margin)
+
+    def _timed(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
+        """:meth:`_solve`, its phases added to :attr:`phases`."""
+        result = self._solve(sk, require_goal, margin)
+        for name, seconds in result.phases.items():
+            self.phases[name] = self.phases.get(name, 0.0) + seconds
+        return result
 
     def _solve(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """One NLP solve (the parallel search replays recorded ones through this hook)."""

@@ -44,3 +44,15 @@ def test_bound_cases_are_rejected_by_the_stability_or_reach_bound() -> None:
     assert all("stability bound" in r.reason for r in rows
                if r.skeleton not in ("bottle_fingertips.txt", reach)), [r.reason for r in rows]
     assert "| nut_second_arm | `hand_twist left nut bolt top` |" in bound_table(rows, 1, None)
+
+
+def test_profile_table_totals_each_phase_over_the_problems() -> None:
+    from lgpforce.bench import SearchRow, profile_table
+
+    rows = [SearchRow("a", "x", 1, 1, 1, 4.0, 4.0, "-", {"compile": 1.0, "solve": 3.0}),
+            SearchRow("b", "y", 1, 1, 1, 6.0, 6.0, "-", {"compile": 1.0, "paths": 5.0})]
+    table = profile_table(rows)
+    # compile, build, bound, solve, certificate, verify, monte carlo, paths, search
+    assert ("| **all** | 2.00 (20%) | 0.00 (0%) | 0.00 (0%) | 3.00 (30%) | 0.00 (0%) | "
+            "0.00 (0%) | 0.00 (0%) | 5.00 (50%) | 0.00 (0%) | 10.00 |") in table
+    assert "| b | 1.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 5.00 | 0.00 | 6.00 |" in table

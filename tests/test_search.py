@@ -131,3 +131,20 @@ def test_cli_skeletons_lists_candidates_in_order() -> None:
     assert lines[0].split("] ", 1)[1] == ("grasp_twist left cap bottle top; remove_cap left cap "
                                          "bottle top")
     assert "actions forbidden by the problem: contact_twist, tool_twist" in run.stdout
+
+
+def test_the_search_profile_adds_up_its_solves_phases() -> None:
+    # every candidate of the hard cut fails in the stability bound: compiled and bounded,
+    # never solved, so no NLP, verification or path phase
+    hard = search(load_problem(ROOT / "problems" / "cutting_knife_top_hard.yaml"), 3)
+    assert not hard.solved and hard.phases is not None
+    assert hard.phases["compile"] > 0 and hard.phases["bound"] > 0
+    assert not {"solve", "verify", "monte_carlo", "paths"} & set(hard.phases)
+    assert abs(sum(hard.phases.values()) - hard.seconds) < 1e-9 and hard.phases["search"] >= 0
+    # one candidate, no prefix: the search's phases are that solve's own, paths included
+    result, _skeleton, _fixing = found("nut_fingers.yaml", 3)
+    plan = result.plan
+    assert plan["timing"]["search_phases"] == result.phases
+    own = plan["timing"]["phases"]
+    assert {"compile", "build", "bound", "solve", "verify", "monte_carlo", "paths"} <= set(own)
+    assert all(result.phases[k] == v for k, v in own.items()), (own, result.phases)
