@@ -16,6 +16,7 @@ from pathlib import Path
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import _PREFIXES, _PROGRAMS, solve_skeleton
 from lgpforce.problem import load_problem
+from lgpforce.search import PHASES
 
 #: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
 SKELETON_CASES: list[tuple[str, str, bool]] = [
@@ -174,8 +175,7 @@ class SearchRow:
 
 
 #: The phases of a search's profile, in table order (``search``: enumeration and caches).
-SEARCH_PHASES = ("compile", "build", "bound", "solve", "certificate", "verify", "monte_carlo",
-                 "paths", "search")
+SEARCH_PHASES = PHASES
 
 
 def calibration_seconds() -> float:

@@ -174,6 +174,7 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
         print(json.dumps({"status": "solved" if result.solved else "no plan",
                           "seconds": result.seconds, "candidates": result.candidates,
                           "bounds": result.counts(), "stop": result.stop,
+                          "phases": result.phases,
                           "cost": result.plan.get("cost") if result.plan else None,
                           "skeleton": result.plan["skeleton_text"] if result.plan else None,
                           "tried": [_attempt_json(a) for a in result.attempts],
@@ -186,6 +187,8 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             print(f"solved in {result.seconds:.1f} s, candidate {result.candidates} in search "
                   f"order: {plan['skeleton_text']}")
             print(f"  fixturing: {fix}; bounds used: {result.counts()}")
+            if result.phases:
+                print(f"  {result.time_by_phase()}")
             rob = plan.get("robustness")
             if rob:
                 lo, hi = rob["cost_interval"]
@@ -198,6 +201,8 @@ def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:
             print(f"no plan ({result.stop}); tried {len(result.attempts)} skeletons:")
             for a in result.attempts[:25]:
                 print(f"  [{a.bound}] {a.skeleton}: {a.reason}")
+            if result.phases:
+                print(result.time_by_phase())
     return EXIT_OK if result.solved else EXIT_NO_PLAN
 
 
