@@ -1579,8 +1579,10 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     skeleton) step 1 runs from ``x_start`` for the keyframes after ``p`` only.
 
     1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
-       constraints active, solved as an *elastic* program (geometry and stability groups
-       relaxed by weighted slacks, kinematics hard) so every stage converges.
+       constraints active, the exact program first (capped at ``STAGE_MAX_ITER``); if it
+       fails, keyframes 1..k together (``RESTAGE_PREFIX``); if that fails too, keyframe k
+       as an *elastic* program (geometry and stability groups relaxed by weighted slacks,
+       kinematics hard) so every stage converges.
     2. If the warm start needed no slack, polish with the real program from there.
     3. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
        slack means a feasible point, polished by the real program; positive slack means the
@@ -1652,11 +1654,25 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         capped = program.cap.limit is not None and program.cap.count > program.cap.limit
         if capped and np.all(np.isfinite(x_stage)):
             x = np.clip(x_stage, lbx, ubx)
+        failed = (f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
+                  f"iterations, {stats.get('return_status')})")
+        if RESTAGE_PREFIX and (block_k < k).any():
+            # an earlier keyframe's choice (a grasp, a placement) often makes this one
+            # infeasible: the exact program on keyframes 1..k may move it
+            upto, rows_upto = block_k <= k, group_k <= k
+            x_joint, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(upto, lbx, x),
+                                   ubx=np.where(upto, ubx, x),
+                                   lbg=np.where(rows_upto, lbg, -np.inf),
+                                   ubg=np.where(rows_upto, ubg, np.inf))
+            joint = f"keyframes 1-{k} {stats.get('iter_count')} iterations"
+            if stats.get("success", False):
+                x = np.clip(x_joint, lbx, ubx)
+                stats_log.append(f"{failed}, {joint}")
+                continue
+            failed += f", {joint}, {stats.get('return_status')}"
         x, _slack = lazy.get().solve(x, keyframe=k)
         elastic_used = True
-        stats_log.append(f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
-                         f"iterations, {stats.get('return_status')}), elastic "
-                         f"{lazy.get().last}")
+        stats_log.append(f"{failed}, elastic {lazy.get().last}")
     rng = np.random.default_rng(options.seed)
     attempts, best = (1, (settled, 0.0)) if settled is not None else (0, None)
     for attempt in range(max(1, options.seeds) if settled is None else 0):
@@ -1751,6 +1767,14 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
 #: complementarity (docs/benchmarks.md: the 13 searches 21.7 -> 20.9 s in one process, the
 #: same candidates and verdicts, the nut plans at better optima).
 FIXED_MU_ORACLE = "probing"
+#: When keyframe k's staged solve fails, solve keyframes 1..k together (the exact program,
+#: capped like a stage) before repairing keyframe k with the elastic program: the choice that
+#: makes keyframe k infeasible is often an earlier keyframe's (the bottle's grasp before the
+#: other arm twists its cap), and the exact program can move it without building the elastic
+#: twin (docs/benchmarks.md: the 13 searches 19.8 -> 19.0 s in one process, the same
+#: candidates, verdicts and reasons).
+RESTAGE_PREFIX = True
+
 #: Iterations after which a staged warm-start solve, or a polish from a feasible point, is
 #: stopped (the shipped strategies' successful ones take at most 32).
 STAGE_MAX_ITER = 40

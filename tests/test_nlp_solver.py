@@ -356,6 +356,7 @@ def test_a_stage_stopped_at_the_cap_is_repaired_from_where_it_stopped(monkeypatc
 
     bench._cold()  # no kept optimum: solve it here
     monkeypatch.setattr(nlp, "STAGE_MAX_ITER", 20)
+    monkeypatch.setattr(nlp, "RESTAGE_PREFIX", False)  # straight to the elastic repair
     problem = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
     result = solve_skeleton(problem, str(ROOT / "skeletons" / "nut_weight_spanner.txt"),
                             SolveOptions(verbose=True), paths=False)
@@ -364,4 +365,33 @@ def test_a_stage_stopped_at_the_cap_is_repaired_from_where_it_stopped(monkeypatc
     assert "exact failed" in stage and "User_Requested_Stop" in stage
     assert stage.endswith("Solve_Succeeded")
     assert result.solved, result.reasons
+    bench._cold()
+
+
+@pytest.mark.parametrize("restage", [True, False])
+def test_a_failed_stage_frees_the_earlier_keyframes_before_the_elastic_repair(
+        monkeypatch, capsys, restage: bool) -> None:
+    """In the two-arm bottle, keyframe 2 (the right hand twists the cap while the left holds
+    the bottle) cannot be solved with keyframe 1 fixed: the left hand's grasp on the bottle,
+    chosen at the pick, is what has to move. Solving keyframes 1-2 together with the exact
+    program finds it, and the elastic twin is never built; without that step the elastic
+    program repairs the stage (and is built)."""
+    from lgpforce import bench, nlp, planner
+
+    bench._cold()
+    monkeypatch.setattr(nlp, "RESTAGE_PREFIX", restage)
+    problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
+    skeleton = "pick left bottle side; grasp_twist right cap bottle top"
+    result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
+                                    require_goal=False)
+    log = capsys.readouterr().out.splitlines()
+    (stage,) = [line for line in log if line.startswith("warm start keyframe 2:")]
+    assert "exact failed" in stage
+    assert result.solved, result.reasons
+    _c, program = next(v for k, v in planner._PROGRAMS.items() if k[1] == skeleton)
+    if restage:
+        assert ", keyframes 1-2 " in stage and "elastic" not in stage
+        assert program.lazy.program is None
+    else:
+        assert "elastic" in stage and program.lazy.program is not None
     bench._cold()
