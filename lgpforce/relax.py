@@ -11,7 +11,8 @@ the closure has no feasible point neither has the skeleton: it is rejected in mi
 instead of after a full elastic Ipopt solve.
 
 The closure is solved as an elastic program (every row relaxed by a slack, the sum of the
-slacks minimised) from the skeleton's initial guess and from one perturbed start; only when both
+slacks minimised, each slack starting at its row's excess so the start is feasible) from the
+skeleton's initial guess and from one perturbed start; only when both
 need slack, and a whole constraint group is violated at the optimum, is the skeleton pruned.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
 """
@@ -29,6 +30,12 @@ from lgpforce.nlp import TOLERANCE, Compiler, Program, Violation, _AtLevel
 #: Total slack above which a closure counts as infeasible (its rows are normalised: ratios
 #: of limit surfaces, torques over limits, residuals over the load scale).
 INFEASIBLE_SLACK = 1e-4
+#: Each closure row's slack starts at the row's excess over its bounds at the start point plus
+#: this, so the elastic program starts feasible (Ipopt would push a slack at 0 this far into
+#: its bound anyway: its default ``bound_push``); it then only has to reduce the slacks
+#: (docs/benchmarks.md: the 13 searches 20.4 -> 19.7 s, the nut problems x1.14, the same
+#: verdicts).
+SLACK_PAD = 1e-2
 #: Variable blocks named like this are robot configurations: rows that depend on one are
 #: left to the full program.
 CONFIGURATION_PREFIX = "q_"
@@ -92,7 +99,8 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
                     bounds: dict) -> Any:
     """Ipopt over ``x[columns]`` and one slack per row: minimise the total slack. A row with
     a finite upper bound becomes ``g - s <= ub``, one with a finite lower bound ``g + s >= lb``
-    (both, in that order, for a two-sided or equality row)."""
+    (both, in that order, for a two-sided or equality row). ``solver.excess(y)`` is each
+    row's excess over its bounds at ``y``, the least feasible slack."""
     y = x[columns.tolist()] if len(columns) else ca.SX(0, 1)
     sub = g[rows.tolist()]
     s = ca.SX.sym("s", len(rows))
@@ -113,6 +121,11 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
                   "mu_strategy": "adaptive"},
         "print_time": False, "error_on_fail": False})
     solver.lo, solver.hi = lo, hi
+    # how far each row is outside its bounds (0 inside): the least slack it needs
+    above = sub - ca.DM(np.where(np.isfinite(ubg), ubg, np.inf))
+    below = ca.DM(np.where(np.isfinite(lbg), lbg, -np.inf)) - sub
+    solver.excess = ca.Function("closure_excess", [y, nlp["p"]] if "p" in nlp else [y],
+                                [ca.fmax(ca.fmax(above, below), 0)])
     return solver
 
 
@@ -153,8 +166,9 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                 y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0),
                              lo, hi)
             n = len(cl.rows)
+            s0 = np.array(_AtLevel(cl.solver.excess, level)(y0)).reshape(-1) + SLACK_PAD
             sol = _AtLevel(cl.solver, level)(
-                x0=np.concatenate([y0, np.full(n, 1.0)]),
+                x0=np.concatenate([y0, s0]),
                 lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),
                 lbg=cl.solver.lo, ubg=cl.solver.hi)
             z = np.array(sol["x"]).reshape(-1)

@@ -162,3 +162,35 @@ def test_elastic_closure_relaxes_each_bound_by_its_slack() -> None:
                  ubx=np.full(4, np.inf), lbg=solver.lo, ubg=solver.hi)
     assert float(sol["f"]) == pytest.approx(1.0, abs=1e-6)
     assert float(sol["x"][0]) == pytest.approx(0.5, abs=1e-4)
+    # the least slack each row needs at x = 3 (by hand: 0, 3, 5): where its solve starts
+    np.testing.assert_allclose(np.array(solver.excess(3.0)).reshape(-1), [0.0, 3.0, 5.0])
+    np.testing.assert_allclose(np.array(solver.excess(0.5)).reshape(-1), [0.5, 0.5, 0.0])
+
+
+def test_the_closures_start_feasible_for_their_slacks() -> None:
+    """Every closure of a bound-rejected nut skeleton, at the start point the bound solves it
+    from (the guess and its slacks at each row's excess plus ``SLACK_PAD``), satisfies all of
+    its elastic rows: the solve only has to reduce the slacks."""
+    import casadi as ca
+
+    from lgpforce import relax
+
+    problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
+    c = compile_skeleton(problem, "pick left spanner side; tool_twist left spanner nut bolt")
+    program = build_program(c, SolveOptions())
+    assert stability_bound(c, program)[0]  # rejected
+    bounds = program.bounds
+    x0 = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
+    g = ca.Function("g", [program.nlp["x"]], [program.nlp["g"]])
+    checked = 0
+    for cl in relax.closures(c, program):
+        y0 = x0[cl.columns]
+        s0 = np.array(cl.solver.excess(y0)).reshape(-1) + relax.SLACK_PAD
+        rows = np.array(g(x0)).reshape(-1)[cl.rows]
+        lb, ub = bounds["lbg"][cl.rows], bounds["ubg"][cl.rows]
+        assert np.all(rows - s0 <= ub) and np.all(rows + s0 >= lb)
+        # and each slack is the least its row needs, plus the pad
+        need = np.maximum(np.maximum(rows - ub, lb - rows), 0.0)
+        np.testing.assert_allclose(s0 - relax.SLACK_PAD, need, rtol=1e-12, atol=1e-12)
+        checked += int(np.any(s0 > relax.SLACK_PAD))
+    assert checked  # some closure starts outside its bounds
