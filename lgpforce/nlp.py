@@ -1759,8 +1759,16 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
     if jacobian is not None:
         extra["jac_g"] = jacobian
     return ca.nlpsol("lgp", "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                           "error_on_fail": False} | extra)
+                                           "error_on_fail": False} | NO_MULTIPLIER_GRADIENT
+                     | extra)
 
+
+#: nlpsol options that skip building ``nlp_grad``, the gradient of the Lagrangian CasADi would
+#: generate eagerly for the multipliers of the parameters (``lam_p``) after a solve: nothing
+#: here reads them, and for an SX program the gradient is built from the whole expression
+#: graph (about 50 ms of the two-arm bottle program's 120 ms ``nlpsol``; docs/benchmarks.md).
+#: The solve itself is the same.
+NO_MULTIPLIER_GRADIENT = {"no_nlp_grad": True, "calc_lam_p": False}
 
 #: How Ipopt's adaptive barrier strategy picks the barrier parameter once it falls back to its
 #: monotone mode (no sufficient progress): Mehrotra's probing heuristic instead of the average

@@ -25,7 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lgpforce.nlp import TOLERANCE, Compiler, Program, Violation, _AtLevel
+from lgpforce.nlp import NO_MULTIPLIER_GRADIENT, TOLERANCE, Compiler, Program, Violation, _AtLevel
 
 #: Total slack above which a closure counts as infeasible (its rows are normalised: ratios
 #: of limit surfaces, torques over limits, residuals over the load scale).
@@ -119,7 +119,7 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
     solver = ca.nlpsol("stability_bound", "ipopt", problem, {
         "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
                   "mu_strategy": "adaptive"},
-        "print_time": False, "error_on_fail": False})
+        "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
     solver.lo, solver.hi = lo, hi
     # how far each row is outside its bounds (0 inside): the least slack it needs
     above = sub - ca.DM(np.where(np.isfinite(ubg), ubg, np.inf))

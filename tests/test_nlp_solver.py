@@ -395,3 +395,26 @@ def test_a_failed_stage_frees_the_earlier_keyframes_before_the_elastic_repair(
     else:
         assert "elastic" in stage and program.lazy.program is not None
     bench._cold()
+
+
+def test_the_solvers_skip_the_lagrangian_gradient_and_solve_the_same(monkeypatch) -> None:
+    """The exact solver is built without CasADi's ``nlp_grad`` (the Lagrangian's gradient for
+    the parameters' multipliers, which nothing reads), here on a robust program whose margin
+    level is a parameter; from the same start it takes the same iterations to the same point
+    as the same solver built with it."""
+    from lgpforce import nlp
+
+    _c, program = _program("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3)
+    with pytest.raises(RuntimeError):
+        program.solver.get_function("nlp_grad")
+    hessian = program.lazy.hessian.exact()
+    lean = nlp._ipopt(program.lazy.nlp, program.options, hessian=hessian)
+    monkeypatch.setattr(nlp, "NO_MULTIPLIER_GRADIENT", {})
+    full = nlp._ipopt(program.lazy.nlp, program.options, hessian=hessian)
+    full.get_function("nlp_grad")  # CasADi's default builds it
+    b = program.bounds
+    args = dict(x0=np.clip(b["x0"], b["lbx"], b["ubx"]), lbx=b["lbx"], ubx=b["ubx"],
+                lbg=b["lbg"], ubg=b["ubg"], p=0.3)
+    a, z = lean(**args), full(**args)
+    assert lean.stats()["iter_count"] == full.stats()["iter_count"] > 5
+    np.testing.assert_array_equal(np.array(a["x"]), np.array(z["x"]))
