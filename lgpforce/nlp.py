@@ -1656,10 +1656,12 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             x = np.clip(x_stage, lbx, ubx)
         failed = (f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
                   f"iterations, {stats.get('return_status')})")
-        if RESTAGE_PREFIX and (block_k < k).any():
+        # keyframes 1..k (the robust margin, keyframe 0, stays held as in every stage)
+        upto = (block_k >= 1) & (block_k <= k)
+        if RESTAGE_PREFIX and (upto & ~free).any():
             # an earlier keyframe's choice (a grasp, a placement) often makes this one
             # infeasible: the exact program on keyframes 1..k may move it
-            upto, rows_upto = block_k <= k, group_k <= k
+            rows_upto = group_k <= k
             x_joint, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(upto, lbx, x),
                                    ubx=np.where(upto, ubx, x),
                                    lbg=np.where(rows_upto, lbg, -np.inf),
