@@ -418,3 +418,38 @@ def test_the_solvers_skip_the_lagrangian_gradient_and_solve_the_same(monkeypatch
     a, z = lean(**args), full(**args)
     assert lean.stats()["iter_count"] == full.stats()["iter_count"] > 5
     np.testing.assert_array_equal(np.array(a["x"]), np.array(z["x"]))
+
+
+def test_the_joint_restage_holds_the_robust_margin(monkeypatch) -> None:
+    """Solved cold at a margin level, the two-arm bottle's keyframe 2 fails alone and is
+    solved jointly with keyframe 1. Every staged solve, the joint one included, keeps the
+    robust margin ``t`` (a keyframe-0 variable, shared by all keyframes) at its guess: a stage
+    may not spend the margin later keyframes need."""
+    from lgpforce import nlp
+    from lgpforce.nlp import solve_compiled
+
+    problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
+    sk = load_skeleton("pick left bottle side; grasp_twist right cap bottle top")
+    c, program = _compiled(problem, sk, 0.2, SolveOptions())
+    sizes = [b.shape[0] for b in c._x]
+    t_index = int(np.cumsum([0, *sizes])[c._xnames.index("robust_slack")])
+    assert c._xk[c._xnames.index("robust_slack")] == 0
+    calls: list[tuple[int, bool]] = []
+    solver = program.solver
+
+    class Recording:
+        def __call__(self, **kw):
+            lbx, ubx = np.asarray(kw["lbx"]), np.asarray(kw["ubx"])
+            free = lbx < ubx
+            calls.append((int(free.sum()), bool(free[t_index])))
+            return solver(**kw)
+
+        def stats(self):
+            return solver.stats()
+
+    monkeypatch.setattr(program, "_solver", Recording())
+    solve_compiled(c, SolveOptions(), program, 0.2)
+    staged = [free_t for n_free, free_t in calls if n_free < len(program.bounds["lbx"])]
+    assert len(staged) >= 3  # keyframe 1, keyframe 2 alone, keyframes 1-2
+    assert not any(staged)
+    assert nlp.RESTAGE_PREFIX
