@@ -174,9 +174,6 @@ class SearchRow:
     phases: dict[str, float] | None = None  # of the last run (SearchResult.phases)
 
 
-#: The phases of a search's profile, in table order (``search``: enumeration and caches).
-SEARCH_PHASES = PHASES
-
 
 def calibration_seconds() -> float:
     """Wall time of 10^7 pure-Python additions at module level (the same loop as
@@ -258,24 +255,24 @@ def search_table(rows: list[SearchRow], repeat: int, max_length: int,
 def profile_table(rows: list[SearchRow]) -> str:
     """Where each search's time goes: seconds per phase of its last run
     (:attr:`lgpforce.search.SearchResult.phases`), and each phase's share of them all."""
-    names = [n.replace("_", " ") for n in SEARCH_PHASES]
+    names = [n.replace("_", " ") for n in PHASES]
     lines = ["Profile: wall seconds per phase of each problem's last run, summed over its "
              "skeleton solves (`SearchResult.phases`; *search* is the rest: enumeration and "
              "the caches). The path level runs partly in the path worker process, so its "
              "column is the time the search waited for it.", "",
              "| problem | " + " | ".join(names) + " | total s |",
              "|" + " --- |" * (len(names) + 2)]
-    totals = dict.fromkeys(SEARCH_PHASES, 0.0)
+    totals = dict.fromkeys(PHASES, 0.0)
     for r in rows:
         ph = r.phases or {}
-        for n in SEARCH_PHASES:
+        for n in PHASES:
             totals[n] += ph.get(n, 0.0)
         lines.append(f"| {r.problem} | " + " | ".join(f"{ph.get(n, 0.0):.2f}"
-                                                      for n in SEARCH_PHASES)
+                                                      for n in PHASES)
                      + f" | {sum(ph.values()):.2f} |")
     whole = sum(totals.values()) or 1.0
     lines.append("| **all** | " + " | ".join(f"{totals[n]:.2f} ({100 * totals[n] / whole:.0f}%)"
-                                            for n in SEARCH_PHASES) + f" | {whole:.2f} |")
+                                            for n in PHASES) + f" | {whole:.2f} |")
     return "\n".join(lines)
 
 

@@ -1781,7 +1781,7 @@ FIXED_MU_ORACLE = "probing"
 #: capped like a stage) before repairing keyframe k with the elastic program: the choice that
 #: makes keyframe k infeasible is often an earlier keyframe's (the bottle's grasp before the
 #: other arm twists its cap), and the exact program can move it without building the elastic
-#: twin (docs/benchmarks.md: the 13 searches 19.8 -> 19.0 s in one process, the same
+#: twin (docs/benchmarks.md: the 13 searches 20.9 -> 20.3 s in one process, the same
 #: candidates, verdicts and reasons).
 RESTAGE_PREFIX = True
 

@@ -122,8 +122,7 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
         "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
     solver.lo, solver.hi = lo, hi
     # how far each row is outside its bounds (0 inside): the least slack it needs
-    above = sub - ca.DM(np.where(np.isfinite(ubg), ubg, np.inf))
-    below = ca.DM(np.where(np.isfinite(lbg), lbg, -np.inf)) - sub
+    above, below = sub - ca.DM(ubg), ca.DM(lbg) - sub  # -inf where a bound is infinite
     solver.excess = ca.Function("closure_excess", [y, nlp["p"]] if "p" in nlp else [y],
                                 [ca.fmax(ca.fmax(above, below), 0)])
     return solver

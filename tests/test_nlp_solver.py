@@ -425,9 +425,10 @@ def test_the_joint_restage_holds_the_robust_margin(monkeypatch) -> None:
     solved jointly with keyframe 1. Every staged solve, the joint one included, keeps the
     robust margin ``t`` (a keyframe-0 variable, shared by all keyframes) at its guess: a stage
     may not spend the margin later keyframes need."""
-    from lgpforce import nlp
+    from lgpforce import bench, nlp
     from lgpforce.nlp import solve_compiled
 
+    bench._cold()
     problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
     sk = load_skeleton("pick left bottle side; grasp_twist right cap bottle top")
     c, program = _compiled(problem, sk, 0.2, SolveOptions())
@@ -453,3 +454,4 @@ def test_the_joint_restage_holds_the_robust_margin(monkeypatch) -> None:
     assert len(staged) >= 3  # keyframe 1, keyframe 2 alone, keyframes 1-2
     assert not any(staged)
     assert nlp.RESTAGE_PREFIX
+    bench._cold()

@@ -134,6 +134,9 @@ def test_cli_skeletons_lists_candidates_in_order() -> None:
 
 
 def test_the_search_profile_adds_up_its_solves_phases() -> None:
+    from lgpforce import bench
+
+    bench._cold()  # nothing compiled or solved before: every phase runs
     # every candidate of the hard cut fails in the stability bound: compiled and bounded,
     # never solved, so no NLP, verification or path phase
     hard = search(load_problem(ROOT / "problems" / "cutting_knife_top_hard.yaml"), 3)
