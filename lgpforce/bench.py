@@ -14,9 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import _PREFIXES, _PROGRAMS, solve_skeleton
+from lgpforce.planner import _PREFIXES, _PROGRAMS, PHASES, solve_skeleton
 from lgpforce.problem import load_problem
-from lgpforce.search import PHASES
 
 #: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
 SKELETON_CASES: list[tuple[str, str, bool]] = [

@@ -93,9 +93,32 @@ class PlanResult:
                 lines.append(f"  {op['operation']} at keyframe {op['keyframe']}: fixturing "
                              f"{op['decision'].get('fixturing', '-')}; tightest joint "
                              f"{worst['name']} ({worst['value']:.2f} of {worst['limit']:g})")
-            return "\n".join(lines)
-        return "\n".join([f"infeasible ({self.seconds:.2f} s): {head}",
-                          *[f"  {r}" for r in self.reasons]])
+        else:
+            lines = [f"infeasible ({self.seconds:.2f} s): {head}",
+                     *[f"  {r}" for r in self.reasons]]
+        if self.phases:
+            lines.append(f"  {time_by_phase(self.phases)}")
+        return "\n".join(lines)
+
+
+#: The phases of a solve's timing (``PlanResult.phases``) and of a search's
+#: (``SearchResult.phases``) in pipeline order; ``search`` is a search's rest (enumeration,
+#: caches).
+PHASES = ("compile", "build", "bound", "solve", "certificate", "verify", "monte_carlo", "paths",
+          "search")
+
+
+def time_by_phase(phases: dict[str, float]) -> str:
+    """One line for the terminal: where the time went, the phases in pipeline order with
+    their shares (empty without phases)."""
+    if not phases:
+        return ""
+    total = sum(phases.values()) or 1.0
+    order = sorted(phases.items(),
+                   key=lambda kv: PHASES.index(kv[0]) if kv[0] in PHASES else len(PHASES))
+    return "time by phase: " + ", ".join(
+        f"{name.replace('_', ' ')} {secs:.2f} s ({100 * secs / total:.0f}%)"
+        for name, secs in order if secs >= 0.005)
 
 
 _SCENES: dict[str, Scene] = {}
@@ -390,5 +413,5 @@ def add_paths(result: PlanResult, problem: Problem) -> PlanResult:
     return result
 
 
-__all__ = ["PlanResult", "SkeletonError", "add_paths", "check", "compile_skeleton",
-           "solve_skeleton"]
+__all__ = ["PHASES", "PlanResult", "SkeletonError", "add_paths", "check", "compile_skeleton",
+           "solve_skeleton", "time_by_phase"]

@@ -36,7 +36,14 @@ from dataclasses import dataclass, field, replace
 
 from lgpforce.logic import SymbolicTask, deepening_skeletons, shortest_length
 from lgpforce.nlp import SolveOptions
-from lgpforce.planner import FORCEFUL, PlanResult, as_skeleton, prefix_length, solve_skeleton
+from lgpforce.planner import (
+    FORCEFUL,
+    PlanResult,
+    as_skeleton,
+    prefix_length,
+    solve_skeleton,
+    time_by_phase,
+)
 from lgpforce.problem import Problem, root_object
 from lgpforce.robust import MarginLadder, format_cost, plan_cost
 from lgpforce.skeleton import Skeleton
@@ -75,13 +82,7 @@ class SearchResult:
     def time_by_phase(self) -> str:
         """One line for the terminal: where the search's time went (empty without
         :attr:`phases`), the phases in pipeline order with their shares."""
-        if not self.phases:
-            return ""
-        total = sum(self.phases.values()) or 1.0
-        parts = [f"{name.replace('_', ' ')} {secs:.2f} s ({100 * secs / total:.0f}%)"
-                 for name, secs in sorted(self.phases.items(), key=lambda kv: _phase_order(kv[0]))
-                 if secs >= 0.005]
-        return "time by phase: " + ", ".join(parts)
+        return time_by_phase(self.phases or {})
 
     def counts(self) -> dict[str, int]:
         """How many candidates ended at each bound."""
@@ -89,15 +90,6 @@ class SearchResult:
         for a in self.attempts:
             out[a.bound] = out.get(a.bound, 0) + 1
         return out
-
-
-#: The phases of :attr:`SearchResult.phases` in pipeline order (``search``: the rest).
-PHASES = ("compile", "build", "bound", "solve", "certificate", "verify", "monte_carlo", "paths",
-          "search")
-
-
-def _phase_order(name: str) -> int:
-    return PHASES.index(name) if name in PHASES else len(PHASES)
 
 
 def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:

@@ -257,3 +257,14 @@ def test_cli_solve_exit_codes(tmp_path: Path) -> None:
     infeasible = _cli("solve", problem, "--skeleton", str(SKELETONS / "bottle_table.txt"))
     assert infeasible.returncode == 1
     assert "bottle-table limit surface" in infeasible.stdout
+
+
+def test_time_by_phase_lists_the_phases_in_pipeline_order_with_their_shares() -> None:
+    from lgpforce.planner import time_by_phase
+
+    line = time_by_phase({"paths": 1.0, "solve": 2.5, "compile": 0.5, "search": 0.001,
+                          "custom": 1.0})
+    # pipeline order, unknown phases last, phases under 5 ms left out; shares of the total
+    assert line == ("time by phase: compile 0.50 s (10%), solve 2.50 s (50%), "
+                    "paths 1.00 s (20%), custom 1.00 s (20%)")
+    assert time_by_phase({}) == ""
