@@ -173,7 +173,6 @@ class SearchRow:
     phases: dict[str, float] | None = None  # of the last run (SearchResult.phases)
 
 
-
 def calibration_seconds() -> float:
     """Wall time of 10^7 pure-Python additions at module level (the same loop as
     ``python -c 'exec("s=0\\nfor i in range(10**7): s+=i")'``): how fast this machine runs

@@ -1856,6 +1856,12 @@ def _elastic_jacobian(exact: Any, rows: np.ndarray, slack_of: np.ndarray, n_hard
                        ["x", "p"], ["g", "jac_g_x"])
 
 
+def _bound_excess(g: Any, lb: np.ndarray, ub: np.ndarray) -> Any:
+    """How far each row of ``g`` lies beyond its bounds ``[lb, ub]``: positive outside,
+    negative inside, -inf where both bounds are infinite."""
+    return ca.fmax(g - ca.DM(ub), ca.DM(lb) - g)
+
+
 class _Elastic:
     """The elastic twin of the NLP: every row of the geometry and stability groups gets a
     slack (kinematics stay hard). Built once; solved whole or one keyframe at a time."""
@@ -1906,7 +1912,7 @@ class _Elastic:
                                       ) if c._x else np.zeros(0)
         # how far each soft row exceeds its bounds (an infinite bound never binds)
         g_soft = pick(g, np.flatnonzero(soft))
-        excess = ca.fmax(g_soft - ca.DM(ub[soft]), ca.DM(lb[soft]) - g_soft)
+        excess = _bound_excess(g_soft, lb[soft], ub[soft])
         inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
         self._residual = ca.Function("soft", inputs, [excess if n else ca.SX(0, 1)])
         self.iterations = 0

@@ -25,7 +25,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lgpforce.nlp import NO_MULTIPLIER_GRADIENT, TOLERANCE, Compiler, Program, Violation, _AtLevel
+from lgpforce.nlp import (
+    NO_MULTIPLIER_GRADIENT,
+    TOLERANCE,
+    Compiler,
+    Program,
+    Violation,
+    _AtLevel,
+    _bound_excess,
+)
 
 #: Total slack above which a closure counts as infeasible (its rows are normalised: ratios
 #: of limit surfaces, torques over limits, residuals over the load scale).
@@ -122,9 +130,8 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
         "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
     solver.lo, solver.hi = lo, hi
     # how far each row is outside its bounds (0 inside): the least slack it needs
-    above, below = sub - ca.DM(ubg), ca.DM(lbg) - sub  # -inf where a bound is infinite
     solver.excess = ca.Function("closure_excess", [y, nlp["p"]] if "p" in nlp else [y],
-                                [ca.fmax(ca.fmax(above, below), 0)])
+                                [ca.fmax(_bound_excess(sub, lbg, ubg), 0)])
     return solver
 
 
