@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 import sys
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -85,7 +84,6 @@ __all__ = [
     "patch_scale_margin",
     "point_force_wrench",
     "point_force_wrench_ca",
-    "prefetch_nnls",
     "tangent_basis",
     "torque_limit_residuals_ca",
     "torque_limit_value",
@@ -578,33 +576,71 @@ class PatchResult:
     iterations: int = 1
 
 
-#: The thread importing ``scipy.optimize`` ahead of its first use (:func:`prefetch_nnls`).
-_SCIPY_IMPORT: threading.Thread | None = None
-
-
-def _import_scipy_optimize() -> None:
-    import scipy.optimize  # noqa: F401 - imported for its side effect (sys.modules)
-
-
-def prefetch_nnls() -> None:
-    """Start importing ``scipy.optimize`` (NNLS; 0.4-0.6 s, mostly ``scipy.linalg``) in a
-    background thread, once per process. The planner calls it as it starts building the
-    solver of a skeleton with a patch joint, whose numeric checks after the solve need NNLS:
-    CasADi releases the GIL while it builds and solves, so the import overlaps that work
-    instead of delaying verification (started while the compiler runs, a Python-bound
-    phase, it would take the GIL from it). :func:`_nnls` waits for it."""
-    global _SCIPY_IMPORT
-    if _SCIPY_IMPORT is None and "scipy.optimize" not in sys.modules:
-        _SCIPY_IMPORT = threading.Thread(target=_import_scipy_optimize, daemon=True,
-                                         name="lgpforce-import-scipy")
-        _SCIPY_IMPORT.start()
+#: scipy's NNLS, once loaded (:func:`_nnls`).
+_NNLS: Callable[..., tuple[np.ndarray, float]] | None = None
+#: The compiled module of ``scipy.optimize.nnls`` (scipy >= 1.15).
+_NNLS_CORE = "scipy.optimize._slsqplib"
 
 
 def _nnls() -> Callable[..., tuple[np.ndarray, float]]:
-    """``scipy.optimize.nnls``, after any import :func:`prefetch_nnls` started has ended."""
-    if _SCIPY_IMPORT is not None:
-        _SCIPY_IMPORT.join()
-    from scipy.optimize import nnls
+    """scipy's NNLS (compiled Lawson-Hanson: ``scipy.optimize.nnls``), loaded on first use.
+
+    Importing the ``scipy.optimize`` package takes 0.4-0.6 s (its other solvers, mostly
+    ``scipy.linalg``), of which NNLS needs none: unless the package is imported already,
+    only its compiled core (``scipy.optimize._slsqplib``) is loaded, in a few milliseconds,
+    and called the way ``scipy.optimize.nnls`` calls it (the same arrays, so the same
+    numbers bit for bit). A scipy without that core falls back to the package."""
+    global _NNLS
+    if _NNLS is None:
+        core = None if "scipy.optimize" in sys.modules else _load_nnls_core()
+        if core is None:
+            from scipy.optimize import nnls as _NNLS
+        else:
+            _NNLS = _core_nnls(core)
+    return _NNLS
+
+
+def _load_nnls_core() -> Any:
+    """``scipy.optimize._slsqplib`` loaded without running ``scipy/optimize/__init__``
+    (registered under its own name, so a later import of the package reuses it), or None
+    when this scipy has no such module or its ``nnls`` is not the one expected."""
+    import importlib.machinery
+    import importlib.util
+
+    module = sys.modules.get(_NNLS_CORE)
+    if module is None:
+        import scipy
+
+        spec = importlib.machinery.PathFinder.find_spec(
+            "_slsqplib", [f"{path}/optimize" for path in scipy.__path__])
+        if spec is None or not isinstance(spec.loader, importlib.machinery.ExtensionFileLoader):
+            return None
+        spec = importlib.util.spec_from_file_location(_NNLS_CORE, spec.origin)
+        if spec is None or spec.loader is None:
+            return None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[_NNLS_CORE] = module
+    core = getattr(module, "nnls", None)
+    try:  # the expected signature: (A C-ordered, b, maxiter) -> (x, rnorm, info)
+        x, _rnorm, info = core(np.eye(2), np.array([1.0, -1.0]), 6)
+    except Exception:  # noqa: BLE001 - any other scipy layout: use the package
+        return None
+    return core if info == 1 and np.allclose(x, [1.0, 0.0]) else None
+
+
+def _core_nnls(core: Any) -> Callable[..., tuple[np.ndarray, float]]:
+    def nnls(A: ArrayLike, b: ArrayLike, maxiter: int | None = None
+             ) -> tuple[np.ndarray, float]:
+        """``scipy.optimize.nnls(A, b, maxiter=maxiter)`` (its input handling, its error)."""
+        A = np.asarray_chkfinite(A, dtype=np.float64, order="C")
+        b = np.asarray_chkfinite(b, dtype=np.float64).reshape(-1)
+        if A.ndim != 2 or A.shape[0] != b.shape[0]:
+            raise ValueError(f"nnls: A {A.shape} and b {b.shape} do not match")
+        x, rnorm, info = core(A, b, maxiter or 3 * A.shape[1])
+        if info == 3:
+            raise RuntimeError("Maximum number of iterations reached.")
+        return x, rnorm
 
     return nnls
 

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from lgpforce import mechanics as mech
 from lgpforce import operators as ops
 from lgpforce import path_worker
 from lgpforce.nlp import (
@@ -357,8 +356,6 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         result = pruned
     else:
         with _phase(phases, "build"):
-            if c.patched:
-                mech.prefetch_nnls()  # imported beside the build and solve
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
             result = _solve_program(problem, sk, c, program, options, margin)

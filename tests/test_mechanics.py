@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import casadi as ca
 import cvxpy as cp
@@ -622,10 +623,10 @@ def test_torque_limits() -> None:
     np.testing.assert_allclose(_dm(mx(J[0], w[0], g[0])).ravel(), tau[0], atol=TOL)
 
 
-def test_building_a_solver_with_a_patch_joint_imports_nnls_in_the_background() -> None:
-    """scipy.optimize (NNLS of the numeric patch check) is imported by a background thread
-    that the planner starts as it builds the solver of a skeleton with a patch joint (not
-    while compiling, a Python-bound phase it would slow); the check then uses scipy's nnls."""
+def test_patch_checks_use_scipys_nnls_core_without_importing_scipy_optimize() -> None:
+    """A solve with a patch joint verifies and certifies with scipy's compiled NNLS but never
+    imports the ``scipy.optimize`` package (0.4-0.6 s); once the package is imported it
+    reuses the same core, and both functions give the same numbers bit for bit."""
     import subprocess
     import sys
     from pathlib import Path
@@ -633,19 +634,46 @@ def test_building_a_solver_with_a_patch_joint_imports_nnls_in_the_background() -
     root = Path(__file__).resolve().parents[1]
     code = (
         "import sys\n"
+        "import numpy as np\n"
         "from lgpforce import mechanics as mech, planner\n"
         "from lgpforce.problem import load_problem\n"
         "problem = load_problem('problems/nut_fingers.yaml')\n"
-        "skeleton = 'hand_twist left nut bolt top'\n"
-        "c = planner.compile_skeleton(problem, skeleton)\n"
-        "assert c.patched and mech._SCIPY_IMPORT is None\n"
-        "assert 'scipy.optimize' not in sys.modules\n"
-        "result = planner.solve_skeleton(problem, skeleton, paths=False)\n"
+        "result = planner.solve_skeleton(problem, 'hand_twist left nut bolt top', paths=False)\n"
         "assert result.solved, result.reasons\n"
-        "assert mech._SCIPY_IMPORT is not None and not mech._SCIPY_IMPORT.is_alive()\n"
+        "assert 'scipy.optimize' not in sys.modules\n"
+        "core = sys.modules['scipy.optimize._slsqplib']\n"
         "import scipy.optimize\n"
-        "assert mech._nnls() is scipy.optimize.nnls\n"
+        "assert scipy.optimize._nnls._nnls is core.nnls\n"
+        "rng = np.random.default_rng(3)\n"
+        "for _ in range(300):\n"
+        "    A, b = rng.normal(size=(6, 24)), rng.normal(size=6)\n"
+        "    x1, r1 = mech._nnls()(A, b, maxiter=200)\n"
+        "    x2, r2 = scipy.optimize.nnls(A, b, maxiter=200)\n"
+        "    assert np.array_equal(x1, x2) and r1 == r2\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_nnls_falls_back_to_scipy_optimize_and_keeps_its_iteration_error(monkeypatch) -> None:
+    """With ``scipy.optimize`` imported, or no compiled core to load, ``_nnls`` is the
+    package's own function; the core's wrapper raises scipy's error at the iteration limit
+    (a problem Lawson-Hanson needs three steps for, given one)."""
+    import scipy.optimize
+
+    monkeypatch.setattr(mech, "_NNLS", None)
+    assert mech._nnls() is scipy.optimize.nnls
+    monkeypatch.setattr(mech, "_NNLS", None)
+    monkeypatch.delitem(sys.modules, "scipy.optimize")
+    monkeypatch.setattr(mech, "_load_nnls_core", lambda: None)
+    assert mech._nnls().__module__ == "scipy.optimize._nnls"
+    monkeypatch.undo()
+    core = mech._load_nnls_core()  # the module scipy.optimize loaded: it passes the probe
+    assert core is sys.modules["scipy.optimize._slsqplib"].nnls
+    wrapped = mech._core_nnls(core)
+    A, b = np.eye(3), np.array([1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(wrapped(A, b)[0], b)
+    for nnls in (wrapped, scipy.optimize.nnls):
+        with pytest.raises(RuntimeError, match="Maximum number of iterations"):
+            nnls(A, b, maxiter=1)
