@@ -9,16 +9,42 @@ The Python API in one place::
     lgpforce.save_plan(result.plan, "plan.json")
 """
 
-from lgpforce.nlp import CompileError, Compiler, SolveOptions
-from lgpforce.operators import register_operator
-from lgpforce.plan import load as load_plan
-from lgpforce.plan import save as save_plan
-from lgpforce.planner import PlanResult, solve_skeleton
-from lgpforce.problem import Problem, ProblemError, load_problem
-from lgpforce.skeleton import Action, Skeleton, SkeletonError, parse_skeleton
-from lgpforce.verify import VerifyReport, verify
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
+
+#: The public names and the modules they live in. They are imported on first use (PEP 562),
+#: so that ``import lgpforce.<light module>`` does not pull in CasADi, Pinocchio and coal:
+#: ``lgpforce solve`` starts its path worker (``lgpforce.path_worker``) before those imports.
+_EXPORTS = {
+    "CompileError": "lgpforce.nlp", "Compiler": "lgpforce.nlp", "SolveOptions": "lgpforce.nlp",
+    "register_operator": "lgpforce.operators",
+    "load_plan": ("lgpforce.plan", "load"), "save_plan": ("lgpforce.plan", "save"),
+    "PlanResult": "lgpforce.planner", "solve_skeleton": "lgpforce.planner",
+    "Problem": "lgpforce.problem", "ProblemError": "lgpforce.problem",
+    "load_problem": "lgpforce.problem",
+    "Action": "lgpforce.skeleton", "Skeleton": "lgpforce.skeleton",
+    "SkeletonError": "lgpforce.skeleton", "parse_skeleton": "lgpforce.skeleton",
+    "VerifyReport": "lgpforce.verify", "verify": "lgpforce.verify",
+}
+
+
+def __getattr__(name: str) -> Any:
+    where = _EXPORTS.get(name)
+    if where is None:
+        raise AttributeError(f"module 'lgpforce' has no attribute {name!r}")
+    module, attr = where if isinstance(where, tuple) else (where, name)
+    value = getattr(importlib.import_module(module), attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 __all__ = [
     "Action", "CompileError", "Compiler", "PlanResult", "Problem", "ProblemError", "Skeleton",

@@ -9,9 +9,12 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from lgpforce import __version__
-from lgpforce.problem import Problem, ProblemError, load_problem, shape_height, world_pose
+
+if TYPE_CHECKING:
+    from lgpforce.problem import Problem
 
 EXIT_OK, EXIT_NO_PLAN, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -25,6 +28,8 @@ def _shape_text(obj) -> str:
 
 def summarize(problem: Problem) -> str:
     """A one-screen text summary of a problem's scene and task."""
+    from lgpforce.problem import shape_height, world_pose
+
     lines = [f"{problem.name}  (domain {problem.domain}, format {problem.format})"]
     if problem.description:
         lines.append(f"  {problem.description}")
@@ -67,6 +72,8 @@ def _xyz(v) -> str:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    from lgpforce.problem import ProblemError, load_problem
+
     status = EXIT_OK
     for path in args.files:
         try:
@@ -85,6 +92,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_solve(args: argparse.Namespace) -> int:
     from lgpforce.nlp import SolveOptions
     from lgpforce.plan import save
+    from lgpforce.problem import ProblemError, load_problem
     from lgpforce.search import solve_within
     from lgpforce.skeleton import SkeletonError
 
@@ -219,6 +227,7 @@ def _cost(c) -> str:
 
 def _cmd_skeletons(args: argparse.Namespace) -> int:
     from lgpforce.logic import DomainError, SymbolicTask, enumerate_skeletons
+    from lgpforce.problem import ProblemError, load_problem
 
     try:
         problem = load_problem(args.file)
@@ -246,6 +255,7 @@ def _cmd_skeletons(args: argparse.Namespace) -> int:
 def _load_plan(args: argparse.Namespace) -> tuple[dict, Problem] | None:
     """The plan certificate ``args.plan`` and its problem, or None after printing why not."""
     from lgpforce.plan import load
+    from lgpforce.problem import ProblemError, load_problem
 
     try:
         plan = load(args.plan)
@@ -318,6 +328,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     import os
     import time
 
+    from lgpforce.problem import ProblemError
     from lgpforce.sweep import (
         SweepError,
         describe_run,
@@ -486,8 +497,6 @@ def build_parser() -> argparse.ArgumentParser:
     cert.add_argument("--seed", type=int, default=0)
     cert.set_defaults(func=_cmd_certify)
 
-    from lgpforce.execution import add_export_parser
-
     add_export_parser(sub)  # lgpforce export PLAN: impedance setpoints + joint trajectory
     add_simulate_parser(sub)  # lgpforce simulate PLAN: open-loop validation in MuJoCo
 
@@ -524,6 +533,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def add_export_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``lgpforce export`` on an ``argparse`` sub-parser collection (Pinocchio is
+    imported only when the command runs)."""
+    p = sub.add_parser("export", help="controller export: joint trajectories and Cartesian "
+                                      "impedance setpoints of a solved plan (JSON or CSV)")
+    p.add_argument("plan", metavar="PLAN.json")
+    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    p.add_argument("--out", metavar="FILE", required=True,
+                   help="output: FILE.json, or FILE.csv (writes FILE_joints.csv, "
+                        "FILE_setpoints.csv, FILE_segments.csv)")
+    p.add_argument("--format", choices=["json", "csv"], default=None,
+                   help="default: from the --out suffix")
+    p.add_argument("--calibration", metavar="CSV|linear",
+                   help="offset-force calibration table (default: <problem>.offsets.csv next "
+                        "to the problem file, else the linear model)")
+    p.add_argument("--stiffness", type=float, nargs=6, metavar=("KX", "KY", "KZ", "KRX", "KRY",
+                                                                "KRZ"),
+                   help="fixed stiffness per K-frame axis (N/m, N*m/rad) instead of the policy")
+    p.add_argument("--hold-time", type=float, default=None, help="seconds at the offset target")
+    p.set_defaults(func=_cmd_export)
+    return p
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from lgpforce.execution import cmd_export
+
+    return cmd_export(args)
+
+
 def add_simulate_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``lgpforce simulate`` on an ``argparse`` sub-parser collection (MuJoCo is
     imported only when the command runs)."""
@@ -555,6 +593,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``lgpforce`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.func is _cmd_solve and args.workers == 1:
+        from lgpforce import path_worker
+
+        # the path worker's imports run beside this process's own (docs/path.md)
+        path_worker.prestart()
     return int(args.func(args))
 
 

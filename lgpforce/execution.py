@@ -55,7 +55,6 @@ __all__ = [
     "OffsetModel",
     "OperationSetpoints",
     "StiffnessPolicy",
-    "add_export_parser",
     "cmd_export",
     "export",
     "model_for_problem",
@@ -1192,28 +1191,6 @@ def export(plan: dict[str, Any], problem: Problem, fmt: str = "json",
 
 
 # --- command line --------------------------------------------------------------------------------
-
-
-def add_export_parser(sub: Any) -> argparse.ArgumentParser:
-    """Register ``lgpforce export`` on an ``argparse`` sub-parser collection."""
-    p = sub.add_parser("export", help="controller export: joint trajectories and Cartesian "
-                                      "impedance setpoints of a solved plan (JSON or CSV)")
-    p.add_argument("plan", metavar="PLAN.json")
-    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
-    p.add_argument("--out", metavar="FILE", required=True,
-                   help="output: FILE.json, or FILE.csv (writes FILE_joints.csv, "
-                        "FILE_setpoints.csv, FILE_segments.csv)")
-    p.add_argument("--format", choices=["json", "csv"], default=None,
-                   help="default: from the --out suffix")
-    p.add_argument("--calibration", metavar="CSV|linear",
-                   help="offset-force calibration table (default: <problem>.offsets.csv next "
-                        "to the problem file, else the linear model)")
-    p.add_argument("--stiffness", type=float, nargs=6, metavar=("KX", "KY", "KZ", "KRX", "KRY",
-                                                                "KRZ"),
-                   help="fixed stiffness per K-frame axis (N/m, N*m/rad) instead of the policy")
-    p.add_argument("--hold-time", type=float, default=None, help="seconds at the offset target")
-    p.set_defaults(func=cmd_export)
-    return p
 
 
 def cmd_export(args: argparse.Namespace) -> int:

@@ -8,8 +8,9 @@ segments in order. Each segment is the same computation wherever it runs, so the
 is the serial one, bit for bit; only the wall time changes.
 
 The worker is a plain Python process (:data:`_BOOT`, at the lowest CPU priority) started in
-the background when a search begins (:func:`prestart`), so its imports and its path program
-are built while this process compiles and solves keyframes. It is used only once it has said
+the background when a search begins (:func:`prestart`; ``lgpforce solve`` calls it right after
+parsing its arguments, before its own heavy imports), so its imports and its path program
+are built while this process imports, compiles and solves keyframes. It is used only once it has said
 it is ready; until then, and if it dies, fails or is too slow, this process plans the segment
 itself. It reads
 numbered tasks from its standard input and answers on a pipe of its own (length-prefixed

@@ -19,6 +19,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lgpforce import execution as ex
+from lgpforce.cli import add_export_parser
 from lgpforce.kinematics import numeric_frame_pose
 from lgpforce.nlp import SolveOptions
 from lgpforce.problem import load_problem
@@ -208,7 +209,7 @@ def test_missing_calibration_file_and_cli_error(red_plan, tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("stiffness,offset,force\n100,0.1,10\n100,0.2,5\n")
     parser = argparse.ArgumentParser()
-    ex.add_export_parser(parser.add_subparsers(dest="command"))
+    add_export_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["export", str(plan_path), "--out", str(tmp_path / "x.json"),
                               "--calibration", str(bad)])
     assert args.func(args) == 2

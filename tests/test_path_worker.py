@@ -133,3 +133,33 @@ def test_the_worker_is_off_by_environment_and_in_pool_processes(monkeypatch) -> 
     assert path_worker.enabled() == (len(__import__("os").sched_getaffinity(0)) >= 2)
     path_worker.disable()  # what the --workers pool and the Dask tasks call
     assert not path_worker.enabled() and path_worker._WORKER[0] is None
+
+
+def test_lgpforce_solve_starts_the_worker_before_the_heavy_imports() -> None:
+    """``lgpforce solve`` starts its path worker right after parsing its arguments, before
+    this process imports CasADi (the package's public names are imported on first use), so
+    the worker's start-up runs beside this process's; other commands start none. The public
+    names still resolve to their modules' objects."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from lgpforce import cli, path_worker\n"
+        "assert 'casadi' not in sys.modules and 'pinocchio' not in sys.modules\n"
+        "seen = []\n"
+        "path_worker.prestart = lambda: seen.append('casadi' in sys.modules)\n"
+        "assert cli.main(['solve', 'no/such/file.yaml']) == 2\n"
+        "assert seen == [False], seen\n"
+        "assert cli.main(['check', 'problems/nut_fingers.yaml']) == 0 and seen == [False]\n"
+        "import lgpforce, lgpforce.planner, lgpforce.plan\n"
+        "assert lgpforce.solve_skeleton is lgpforce.planner.solve_skeleton\n"
+        "assert lgpforce.load_plan is lgpforce.plan.load\n"
+        "from lgpforce import *  # noqa\n"
+        "assert all(hasattr(lgpforce, name) for name in lgpforce.__all__)\n"
+        "try:\n    lgpforce.no_such_name\nexcept AttributeError:\n    pass\n"
+        "else:\n    raise AssertionError('no AttributeError')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, **{path_worker.ENV: "0"}))
+    assert proc.returncode == 0, proc.stderr[-2000:]
