@@ -9,14 +9,13 @@ is the serial one, bit for bit; only the wall time changes.
 
 The worker is a plain Python process (:data:`_BOOT`, at the lowest CPU priority) started in
 the background when a search begins (:func:`prestart`; ``lgpforce solve`` calls it right after
-parsing its arguments, before its own heavy imports), so its imports and its path program
-are built while this process imports, compiles and solves keyframes. It is used only once it has said
-it is ready; until then, and if it dies, fails or is too slow, this process plans the segment
-itself. It reads
-numbered tasks from its standard input and answers on a pipe of its own (length-prefixed
-pickles; its standard output goes nowhere, so no stray print can break a message), runs the
-same lgpforce as this process (checked when it says it is ready), and exits when its input
-closes.
+parsing its arguments, before its own heavy imports), so its imports and its path program are
+built while this process imports, compiles and solves keyframes. It is used only once it has
+said it is ready; until then, and if it dies, fails or is too slow, this process plans the
+segment itself. It reads numbered tasks from its standard input and answers on a pipe of its
+own (length-prefixed pickles; its standard output goes nowhere, so no stray print can break a
+message), runs the same lgpforce as this process (checked when it says it is ready), and exits
+when its input closes.
 
 It is off where it would only compete for the cores: with fewer than two CPUs, in the
 worker processes of ``--workers`` and of Dask sweeps (:func:`disable`), and when the

@@ -139,7 +139,8 @@ def test_lgpforce_solve_starts_the_worker_before_the_heavy_imports() -> None:
     """``lgpforce solve`` starts its path worker right after parsing its arguments, before
     this process imports CasADi (the package's public names are imported on first use), so
     the worker's start-up runs beside this process's; other commands start none. The public
-    names still resolve to their modules' objects."""
+    names still resolve to their modules' objects (``verify`` to the function, also once
+    its submodule is imported)."""
     import subprocess
     import sys
 
@@ -155,6 +156,8 @@ def test_lgpforce_solve_starts_the_worker_before_the_heavy_imports() -> None:
         "import lgpforce, lgpforce.planner, lgpforce.plan\n"
         "assert lgpforce.solve_skeleton is lgpforce.planner.solve_skeleton\n"
         "assert lgpforce.load_plan is lgpforce.plan.load\n"
+        "import lgpforce.verify  # a submodule of the same name as the function\n"
+        "assert lgpforce.verify is sys.modules['lgpforce.verify'].verify\n"
         "from lgpforce import *  # noqa\n"
         "assert all(hasattr(lgpforce, name) for name in lgpforce.__all__)\n"
         "try:\n    lgpforce.no_such_name\nexcept AttributeError:\n    pass\n"
