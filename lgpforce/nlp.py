@@ -671,10 +671,11 @@ class Compiler:
             worst = np.minimum(worst, np.min(gap.reshape(poses, n), axis=1))
         return worst
 
-    def robot_spheres(self, robot: str) -> list[tuple[Any, float]]:
-        """World spheres (centre expression, radius) covering the distal arm and the hand
-        at the robot's current configuration: the hand spheres below and spheres fitted to
-        the collision meshes of links 5-7 (:mod:`lgpforce.spheres`)."""
+    def robot_spheres(self, robot: str) -> tuple[Any, np.ndarray]:
+        """World spheres covering the distal arm and the hand at the robot's current
+        configuration: their centres (3 x n expression, one column each) and radii; the hand
+        spheres first, then spheres fitted to the collision meshes of links 5-7
+        (:mod:`lgpforce.spheres`)."""
         from lgpforce.spheres import fit_link_spheres
 
         key = (robot, id(self.robots[robot].q))
@@ -682,12 +683,14 @@ class Compiler:
             return self._sphere_cache[key]
         R, p = self.fk(robot, HAND_FRAME)
         hand = np.array(self.hand_spheres(robot))
-        out = _spheres_at(R, p, hand[:, :3], hand[:, 3])
+        centres, radii = [_spheres_at(R, p, hand[:, :3])], [hand[:, 3]]
         for link in fit_link_spheres(links=ARM_SPHERE_LINKS):
             R_l, p_l = self.fk(robot, link.frame)
             big = np.asarray(link.radii) > 0.015
-            out += _spheres_at(R_l, p_l, np.asarray(link.centres)[big],
-                               np.asarray(link.radii)[big])
+            if big.any():
+                centres.append(_spheres_at(R_l, p_l, np.asarray(link.centres)[big]))
+                radii.append(np.asarray(link.radii, float)[big])
+        out = (ca.horzcat(*centres), np.concatenate(radii))
         self._sphere_cache[key] = out
         return out
 
@@ -722,18 +725,15 @@ class Compiler:
         the coal check of every plan catches a miss. One vectorised group per obstacle."""
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         vise_parts = self.vise_segments(ignore)
-        mine = self.robot_spheres(robot)
-        C = ca.horzcat(*[c for c, _ in mine])  # 3 x n sphere centres
-        radii = np.array([r for _, r in mine])
+        C, radii = self.robot_spheres(robot)  # 3 x n sphere centres, n radii
         centres = np.array(self.guess(C)).T  # (n, 3) at the guess
         for other in self.robots:
             if other == robot:
                 continue
-            theirs = self.robot_spheres(other)
+            theirs, their_radii = self.robot_spheres(other)
             # robot against robot: the hands and wrists only (where arms meet in these tasks)
             k = ROBOT_PAIR_SPHERES
-            C2 = ca.horzcat(*[c2 for c2, _ in theirs[:k]])
-            r2 = np.array([r for _, r in theirs[:k]])
+            C2, r2 = theirs[:, :k], their_radii[:k]
             guess2 = np.array(self.guess(C2)).T
             dist = np.linalg.norm(centres[:k, None, :] - guess2[None, :, :], axis=2)
             ii, jj = np.nonzero(dist <= radii[:k, None] + r2[None, :] + PAIR_CUTOFF)
@@ -1238,14 +1238,10 @@ def _disc_centres(pose: Pose, discs: Any) -> list[Any]:
     return [pose[0] @ ca.DM([d[0], d[1], 0.0]) + pose[1] for d in discs]
 
 
-def _spheres_at(R: Any, p: Any, centres: np.ndarray, radii: np.ndarray
-                ) -> list[tuple[Any, float]]:
-    """Spheres (world centre expression, radius) with ``centres`` (n x 3) in the frame at
-    (``R``, ``p``): one matrix product for all (the same elements as one product each)."""
-    if not len(centres):
-        return []
-    C = R @ ca.DM(np.asarray(centres, float).T) + ca.repmat(p, 1, len(centres))
-    return [(C[:, j], float(r)) for j, r in enumerate(radii)]
+def _spheres_at(R: Any, p: Any, centres: np.ndarray) -> Any:
+    """World centres (3 x n, one column each) of spheres with ``centres`` (n x 3) in the
+    frame at (``R``, ``p``): one matrix product for all."""
+    return R @ ca.DM(np.asarray(centres, float).T) + ca.repmat(p, 1, len(centres))
 
 
 def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,

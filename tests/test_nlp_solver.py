@@ -272,7 +272,7 @@ def test_the_arm_pair_rows_stand_on_centres_tied_to_pinocchios_sphere_centres() 
         return np.array(ca.Function("v", [x_sym], [ca.vertcat(*[g.expr for g in groups])])(x)
                         ).reshape(-1)
 
-    radii = {r: np.array([rad for _, rad in c.robot_spheres(r)]) for r in c.scene.robots}
+    radii = {r: c.robot_spheres(r)[1] for r in c.scene.robots}
     for _ in range(2):
         x = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"]).copy()
         lo, hi = bounds["lbx"], bounds["ubx"]
