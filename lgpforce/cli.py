@@ -430,6 +430,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _plan_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of a command that reads a plan certificate: the plan, its problem."""
+    p.add_argument("plan", metavar="PLAN.json")
+    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -479,19 +485,16 @@ def build_parser() -> argparse.ArgumentParser:
     sks.set_defaults(func=_cmd_skeletons)
 
     view = sub.add_parser("view", help="show a saved plan: live viewer, or --html FILE")
-    view.add_argument("plan", metavar="PLAN.json")
+    _plan_arguments(view)
     view.add_argument("--html", metavar="FILE.html", help="write a self-contained animation")
-    view.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
     view.set_defaults(func=_cmd_view)
 
     ver = sub.add_parser("verify", help="re-check a plan certificate with plain Pinocchio + coal")
-    ver.add_argument("plan", metavar="PLAN.json")
-    ver.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    _plan_arguments(ver)
     ver.set_defaults(func=_cmd_verify)
 
     cert = sub.add_parser("certify", help="Monte Carlo success probability of a saved plan")
-    cert.add_argument("plan", metavar="PLAN.json")
-    cert.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    _plan_arguments(cert)
     cert.add_argument("--samples", type=int, default=None,
                       help="samples per operator (default: the problem's uncertainty.samples)")
     cert.add_argument("--seed", type=int, default=0)
@@ -538,8 +541,7 @@ def add_export_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     imported only when the command runs)."""
     p = sub.add_parser("export", help="controller export: joint trajectories and Cartesian "
                                       "impedance setpoints of a solved plan (JSON or CSV)")
-    p.add_argument("plan", metavar="PLAN.json")
-    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    _plan_arguments(p)
     p.add_argument("--out", metavar="FILE", required=True,
                    help="output: FILE.json, or FILE.csv (writes FILE_joints.csv, "
                         "FILE_setpoints.csv, FILE_segments.csv)")
@@ -567,8 +569,7 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentPar
     imported only when the command runs)."""
     p = sub.add_parser("simulate", help="open-loop MuJoCo validation of a solved plan: does each "
                                         "fixturing chain hold (nominal and perturbed)")
-    p.add_argument("plan", metavar="PLAN.json")
-    p.add_argument("--problem", metavar="FILE", help="problem file (default: the plan's)")
+    _plan_arguments(p)
     p.add_argument("--perturb", type=int, default=0, metavar="N",
                    help="also simulate N parameter sets of the robustness model per operator")
     p.add_argument("--seed", type=int, default=0)
