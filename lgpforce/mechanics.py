@@ -607,22 +607,24 @@ def _load_nnls_core() -> Any:
     import importlib.machinery
     import importlib.util
 
-    module = sys.modules.get(_NNLS_CORE)
-    if module is None:
-        import scipy
+    try:
+        module = sys.modules.get(_NNLS_CORE)
+        if module is None:
+            import scipy
 
-        spec = importlib.machinery.PathFinder.find_spec(
-            "_slsqplib", [f"{path}/optimize" for path in scipy.__path__])
-        if spec is None or not isinstance(spec.loader, importlib.machinery.ExtensionFileLoader):
-            return None
-        spec = importlib.util.spec_from_file_location(_NNLS_CORE, spec.origin)
-        if spec is None or spec.loader is None:
-            return None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        sys.modules[_NNLS_CORE] = module
-    core = getattr(module, "nnls", None)
-    try:  # the expected signature: (A C-ordered, b, maxiter) -> (x, rnorm, info)
+            found = importlib.machinery.PathFinder.find_spec(
+                _NNLS_CORE.rpartition(".")[2], [f"{path}/optimize" for path in scipy.__path__])
+            if found is None or not isinstance(found.loader,
+                                               importlib.machinery.ExtensionFileLoader):
+                return None
+            spec = importlib.util.spec_from_file_location(_NNLS_CORE, found.origin)
+            if spec is None or spec.loader is None:
+                return None
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            sys.modules[_NNLS_CORE] = module
+        core = module.nnls
+        # the expected signature: (A C-ordered, b, maxiter) -> (x, rnorm, info)
         x, _rnorm, info = core(np.eye(2), np.array([1.0, -1.0]), 6)
     except Exception:  # noqa: BLE001 - any other scipy layout: use the package
         return None

@@ -669,6 +669,9 @@ def test_nnls_falls_back_to_scipy_optimize_and_keeps_its_iteration_error(monkeyp
     monkeypatch.setattr(mech, "_load_nnls_core", lambda: None)
     assert mech._nnls().__module__ == "scipy.optimize._nnls"
     monkeypatch.undo()
+    monkeypatch.setattr(mech, "_NNLS_CORE", "scipy.optimize._no_such_core")
+    assert mech._load_nnls_core() is None  # a scipy without the core: the package
+    monkeypatch.undo()
     core = mech._load_nnls_core()  # the module scipy.optimize loaded: it passes the probe
     assert core is sys.modules["scipy.optimize._slsqplib"].nnls
     wrapped = mech._core_nnls(core)
