@@ -301,6 +301,22 @@ def _checkout(path: Path) -> Path:
     return path
 
 
+def byte_compile(package_root: Path) -> None:
+    """Write the ``.pyc`` files of ``package_root/lgpforce`` (``python -m compileall``), so
+    that neither side of a comparison compiles its modules from source in every fresh process
+    (which a Python started with ``PYTHONDONTWRITEBYTECODE`` does, about 0.2 s here, and an
+    installed package does not)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "compileall", "-q", str(package_root /
+                                                                       "lgpforce")],
+                          capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise AgainstError(f"{package_root}: byte-compiling lgpforce failed: "
+                           f"{(proc.stdout + proc.stderr).strip()[-500:]}")
+
+
 def _solve_in_process(package_root: Path, problem: Path, max_length: int,
                       timeout: float) -> tuple[dict, float]:
     """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path:
@@ -332,6 +348,8 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
 
     against = _checkout(against)
     here = Path(lgpforce.__file__).resolve().parents[1]
+    for package in (against, here):
+        byte_compile(package)
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}
@@ -363,8 +381,8 @@ def against_table(rows: list[CompareRow], repeat: int, max_length: int, against:
              f"{max_length}), measured on {platform.machine()} / Python "
              f"{platform.python_version()}: every problem file solved by the previous "
              "release (*then*) and this version (*now*), alternately, each run a fresh "
-             "`lgpforce solve --json` process; medians of "
-             f"{repeat} runs. *search*: the search's own time (enumeration, bounds, NLPs, "
+             "`lgpforce solve --json` process (both checkouts byte-compiled first); medians "
+             f"of {repeat} runs. *search*: the search's own time (enumeration, bounds, NLPs, "
              "certificate, verification, paths); *process*: the whole command (imports, "
              "mesh loading, solver builds, writing)." + _machine(calibration), "",
              "| problem | plan found now | same as then | search then s | search now s | "
@@ -460,6 +478,8 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     here = Path(lgpforce.__file__).resolve().parents[1]
     then = None
     if against is not None:
+        byte_compile(_checkout(against))
+        byte_compile(here)
         then = run(_checkout(against))
     now = run(here)
     return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)

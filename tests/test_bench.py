@@ -56,3 +56,25 @@ def test_profile_table_totals_each_phase_over_the_problems() -> None:
     assert ("| **all** | 2.00 (20%) | 0.00 (0%) | 0.00 (0%) | 3.00 (30%) | 0.00 (0%) | "
             "0.00 (0%) | 0.00 (0%) | 5.00 (50%) | 0.00 (0%) | 10.00 |") in table
     assert "| b | 1.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 0.00 | 5.00 | 0.00 | 6.00 |" in table
+
+
+def test_both_checkouts_are_byte_compiled_before_a_comparison(tmp_path: Path) -> None:
+    """``byte_compile`` writes every module's ``.pyc`` (neither side then compiles sources in
+    each fresh process, as Python does under ``PYTHONDONTWRITEBYTECODE``); a checkout whose
+    modules do not compile is refused with the error."""
+    import importlib.util
+
+    import pytest
+
+    from lgpforce.bench import AgainstError, byte_compile
+
+    package = tmp_path / "lgpforce"
+    package.mkdir()
+    (package / "__init__.py").write_text("X = 1\n")
+    (package / "solver.py").write_text("def f():\n    return 2\n")
+    byte_compile(tmp_path)
+    for name in ("__init__.py", "solver.py"):
+        assert Path(importlib.util.cache_from_source(str(package / name))).is_file()
+    (package / "broken.py").write_text("def f(:\n")
+    with pytest.raises(AgainstError, match="byte-compiling lgpforce failed"):
+        byte_compile(tmp_path)
