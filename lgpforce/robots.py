@@ -54,8 +54,36 @@ def example_robot_data_share() -> pathlib.Path:
     """Return the ``share`` folder of the installed ``example-robot-data`` distribution.
 
     It contains ``example-robot-data/robots/...``, so giving it to Pinocchio as a
-    package directory resolves ``package://example-robot-data/...`` mesh URIs.
+    package directory resolves ``package://example-robot-data/...`` mesh URIs. Looked up
+    where the distribution's wheel puts it (its cmeel prefix, or a plain ``share``) before
+    its file list is read (about 1,000 entries: 30 ms of every fresh process).
     """
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        dist = None
+    if dist is not None:
+        for rel in ("cmeel.prefix/share", "share"):
+            share = pathlib.Path(str(dist.locate_file(rel)))
+            if (share / "example-robot-data" / "robots").is_dir():
+                return share
+    share = _share_from_files()
+    if share is not None:
+        return share
+    # Fallback: a cmeel prefix or a plain prefix in the interpreter's site folders.
+    for key in ("purelib", "platlib", "data"):
+        base = pathlib.Path(sysconfig.get_paths()[key])
+        for cand in (base / "cmeel.prefix" / "share", base / "share"):
+            if (cand / "example-robot-data" / "robots").is_dir():
+                return cand
+    raise RobotModelError(
+        "cannot find the example-robot-data 'share' folder: expected the "
+        "'example-robot-data' package to be installed (pip install example-robot-data)"
+    )
+
+
+def _share_from_files() -> pathlib.Path | None:
+    """The ``share`` folder from the distribution's list of installed files, or None."""
     try:
         files = importlib.metadata.files("example-robot-data") or []
     except importlib.metadata.PackageNotFoundError:
@@ -69,16 +97,7 @@ def example_robot_data_share() -> pathlib.Path:
                 share = located.parents[len(parts) - idx - 2]
                 if (share / "example-robot-data").is_dir():
                     return share
-    # Fallback: a cmeel prefix or a plain prefix in the interpreter's site folders.
-    for key in ("purelib", "platlib", "data"):
-        base = pathlib.Path(sysconfig.get_paths()[key])
-        for cand in (base / "cmeel.prefix" / "share", base / "share"):
-            if (cand / "example-robot-data" / "robots").is_dir():
-                return cand
-    raise RobotModelError(
-        "cannot find the example-robot-data 'share' folder: expected the "
-        "'example-robot-data' package to be installed (pip install example-robot-data)"
-    )
+    return None
 
 
 def robot_urdf(model: str | os.PathLike[str]) -> pathlib.Path:

@@ -117,6 +117,10 @@ def test_robot_urdf_resolution(tmp_path: os.PathLike[str]) -> None:
     path = robot_urdf("panda")
     assert path.is_file() and path.name == "panda.urdf"
     assert (example_robot_data_share() / "example-robot-data" / "robots").is_dir()
+    # where the wheel puts it is where its list of installed files says it is
+    from lgpforce.robots import _share_from_files
+
+    assert example_robot_data_share() == _share_from_files()
     assert robot_urdf(str(path)) == path.resolve()
     with pytest.raises(RobotModelError, match=r"unknown robot model 'ur99'.*panda"):
         robot_urdf("ur99")
