@@ -309,9 +309,8 @@ def byte_compile(package_root: Path) -> None:
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "compileall", "-q", str(package_root /
-                                                                       "lgpforce")],
-                          capture_output=True, text=True, timeout=300)
+    command = [sys.executable, "-m", "compileall", "-q", str(package_root / "lgpforce")]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=300)
     if proc.returncode != 0:
         raise AgainstError(f"{package_root}: byte-compiling lgpforce failed: "
                            f"{(proc.stdout + proc.stderr).strip()[-500:]}")
@@ -478,9 +477,10 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     here = Path(lgpforce.__file__).resolve().parents[1]
     then = None
     if against is not None:
-        byte_compile(_checkout(against))
-        byte_compile(here)
-        then = run(_checkout(against))
+        against = _checkout(against)
+        for package in (against, here):
+            byte_compile(package)
+        then = run(against)
     now = run(here)
     return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)
             for (p, sk), n, t in zip(BOUND_CASES, now, then or now, strict=True)]

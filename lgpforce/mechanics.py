@@ -578,7 +578,7 @@ class PatchResult:
 
 #: scipy's NNLS, once loaded (:func:`_nnls`).
 _NNLS: Callable[..., tuple[np.ndarray, float]] | None = None
-#: The compiled module of ``scipy.optimize.nnls`` (scipy >= 1.15).
+#: The compiled module behind ``scipy.optimize.nnls`` (scipy 1.17; checked when loaded).
 _NNLS_CORE = "scipy.optimize._slsqplib"
 
 

@@ -56,30 +56,35 @@ def example_robot_data_share() -> pathlib.Path:
     It contains ``example-robot-data/robots/...``, so giving it to Pinocchio as a
     package directory resolves ``package://example-robot-data/...`` mesh URIs. Looked up
     where the distribution's wheel puts it (its cmeel prefix, or a plain ``share``) before
-    its file list is read (about 1,000 entries: 30 ms of every fresh process).
+    its file list is read (about 1,000 entries: 8 ms of every fresh process).
     """
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError:
         dist = None
-    if dist is not None:
-        for rel in ("cmeel.prefix/share", "share"):
-            share = pathlib.Path(str(dist.locate_file(rel)))
-            if (share / "example-robot-data" / "robots").is_dir():
-                return share
-    share = _share_from_files()
+    share = (_share_under([pathlib.Path(str(dist.locate_file("")))]) if dist is not None
+             else None) or _share_from_files()
     if share is not None:
         return share
     # Fallback: a cmeel prefix or a plain prefix in the interpreter's site folders.
-    for key in ("purelib", "platlib", "data"):
-        base = pathlib.Path(sysconfig.get_paths()[key])
-        for cand in (base / "cmeel.prefix" / "share", base / "share"):
-            if (cand / "example-robot-data" / "robots").is_dir():
-                return cand
+    share = _share_under([pathlib.Path(sysconfig.get_paths()[key])
+                          for key in ("purelib", "platlib", "data")])
+    if share is not None:
+        return share
     raise RobotModelError(
         "cannot find the example-robot-data 'share' folder: expected the "
         "'example-robot-data' package to be installed (pip install example-robot-data)"
     )
+
+
+def _share_under(bases: list[pathlib.Path]) -> pathlib.Path | None:
+    """The first ``cmeel.prefix/share`` or ``share`` folder under ``bases`` that holds the
+    example-robot-data robots, or None."""
+    for base in bases:
+        for share in (base / "cmeel.prefix" / "share", base / "share"):
+            if (share / "example-robot-data" / "robots").is_dir():
+                return share
+    return None
 
 
 def _share_from_files() -> pathlib.Path | None:
