@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lgpforce.nlp import SolveOptions
+from lgpforce.path import compile_program
 from lgpforce.planner import _PREFIXES, _PROGRAMS, PHASES, solve_skeleton
 from lgpforce.problem import load_problem
 
@@ -69,6 +70,7 @@ class SkeletonRow:
 
 def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[SkeletonRow]:
     """Solve every case ``repeat`` times (seed 0); one row per case."""
+    compile_program()  # the path program's compiled Jacobian in the cache before any run
     rows = []
     for problem_file, skeleton_file, expected in SKELETON_CASES:
         problem = load_problem(root / "problems" / problem_file)
@@ -197,6 +199,7 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
     """Run the search on every problem file ``repeat`` times; one row per problem."""
     from lgpforce.search import search
 
+    compile_program()
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         problem = load_problem(path)
@@ -349,6 +352,7 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     here = Path(lgpforce.__file__).resolve().parents[1]
     for package in (against, here):
         byte_compile(package)
+    compile_program()  # (a previous release without lgpforce.jit ignores the cache entry)
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}

@@ -79,6 +79,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from lgpforce import jit
 from lgpforce.collision import NEUTRAL_Q, checker_for, jaw_width, vise_boxes
 from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_gravity
 from lgpforce.nlp import TWIST_ANGLE
@@ -284,7 +285,7 @@ class _Solver:
     they evaluate to zero."""
 
     def __init__(self, model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
-                 n: int, slots: int, options: PathOptions):
+                 n: int, slots: int, options: PathOptions, wait: bool = False):
         start = time.perf_counter()
         kin = ArmKinematics(model)
         self.n, self.m = n, slots
@@ -394,12 +395,17 @@ class _Solver:
             ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
         shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
-        rows = ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
-                           [ca.vertcat(clear, arm)]).map("path_rows_n", "serial", n,
-                                                         [3 + k for k in shared], [])
-        rows_jac = ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc] + w_mid,
-                               [ca.densify(jac_r)]).map("path_rows_jac_n", "serial", n,
-                                                        [6 + k for k in shared], [])
+        rows = ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid, [ca.vertcat(clear, arm)])
+        # the Jacobian's two functions as compiled code where this machine has compiled them
+        # before (lgpforce.jit: about 7x faster than CasADi's virtual machine). The rows
+        # themselves stay in the virtual machine: CasADi finds the Jacobian's sparsity by
+        # propagation through them, which sees into SX functions only
+        rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
+                                            + w_mid, [ca.densify(jac_r)]), wait)
+        centres_jac = jit.compiled(centres_jac, wait)
+        self.compiled = sum(f.class_name() != "SXFunction" for f in (rows_jac, centres_jac))
+        rows = rows.map("path_rows_n", "serial", n, [3 + k for k in shared], [])
+        rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in shared], [])
         centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
         centres_jac_n = centres_jac.map("path_centres_jac_n", "serial", n + 1, [1, 2, 3], [])
 
@@ -513,6 +519,16 @@ def _scatter(block: ca.Sparsity, n: int, s: int, nq: int) -> tuple[ca.Sparsity, 
 
 
 _SOLVERS: dict[tuple, _Solver] = {}
+
+
+def compile_program(options: PathOptions | None = None) -> int:
+    """Compile the default path program's Jacobian functions (the Panda's, with the default
+    options) into the cache now, waiting for the compiler, so that fresh processes load them
+    (``lgpforce.jit``); how many are compiled (0 with the JIT off or no compiler). The
+    benchmarks call it first, so that no run pays or misses the one-time compilation."""
+    options = options or PathOptions()
+    return _Solver(load_arm("panda", 0.04), _link_spheres("panda", 0.04), options.waypoints,
+                   options.slots, options, wait=True).compiled
 
 
 def _solver(model_name: str, finger_opening: float, n: int, options: PathOptions) -> _Solver:

@@ -1,0 +1,173 @@
+"""CasADi functions compiled to machine code, once per machine, through the on-disk cache.
+
+The path program (``lgpforce.path``) evaluates the same few SX functions, one waypoint's
+constraint rows and their Jacobian, in every iteration of every segment it plans. CasADi's
+virtual machine runs them about 7x slower than the same expressions compiled by a C compiler,
+so :func:`compiled` swaps in a compiled copy where the cache holds one:
+
+- **Hit**: the library ``$LGPFORCE_CACHE/jit-<digest>.so`` is loaded with ``casadi.external``
+  and used only if it reproduces the function's own outputs bit for bit at fixed probe inputs.
+- **Miss**: the function itself is returned (this process runs it in CasADi's virtual
+  machine), and its C source is written and compiled in a detached background process
+  (``python -m lgpforce.jit``, niced), so later processes find the library. With
+  ``wait=True`` (or ``LGPFORCE_JIT=wait``) the compilation runs to its end first.
+
+The digest names the CasADi version, the compiler and its flags, the function's name, its
+sparsity and instruction count, and its outputs at the probe inputs: a changed function is a
+miss. ``LGPFORCE_JIT=off`` (or ``LGPFORCE_CACHE=off``, or no compiler on the ``PATH``) keeps
+every function in the virtual machine. The compiled code performs the same IEEE operations in
+the same order (no fast-math), so results are identical either way (``tests/test_jit.py``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from lgpforce.cache import cache_file
+
+#: Compiler flags of every library (``-O1``: a sixth of ``-O2``'s compile time, as fast here).
+FLAGS = ("-O1", "-fPIC", "-shared")
+#: A compilation lock older than this is taken to be left by a process that died [s].
+STALE_LOCK = 900.0
+#: Probe inputs per function (their outputs are part of the digest and checked on load).
+PROBES = 2
+
+
+def mode() -> str:
+    """``"off"``, ``"wait"`` or ``"background"`` (the default), from ``LGPFORCE_JIT``."""
+    value = os.environ.get("LGPFORCE_JIT", "").strip().lower()
+    if value in ("0", "off", "no", "false"):
+        return "off"
+    return "wait" if value == "wait" else "background"
+
+
+def compiler() -> str | None:
+    """The C compiler (``$CC``, else ``cc`` / ``gcc``) found on the ``PATH``, or None."""
+    for name in ([os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc"]):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def _probes(fn: Any) -> list[list[Any]]:
+    """Fixed pseudo-random inputs of ``fn`` (normal, spread 2, so branches of ``fmax`` and
+    ``fabs`` go both ways)."""
+    import casadi as ca
+    import numpy as np
+
+    rng = np.random.default_rng(20261214)
+    return [[ca.DM(fn.sparsity_in(i), rng.normal(0.0, 2.0, fn.nnz_in(i)))
+             for i in range(fn.n_in())] for _ in range(PROBES)]
+
+
+def _outputs(fn: Any, probes: list[list[Any]]) -> bytes:
+    import numpy as np
+
+    return b"".join(np.asarray(out.nonzeros(), dtype=float).tobytes()
+                    for args in probes for out in fn.call(args))
+
+
+def library_path(fn: Any, cc: str) -> Path | None:
+    """The cache entry of ``fn``'s compiled library (None with the cache off)."""
+    import casadi as ca
+
+    probes = _probes(fn)
+    sparsity = "|".join(s.serialize() for s in
+                        [fn.sparsity_in(i) for i in range(fn.n_in())]
+                        + [fn.sparsity_out(i) for i in range(fn.n_out())])
+    key = "\n".join([ca.__version__, cc, " ".join(FLAGS), fn.name(), fn.class_name(),
+                     str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
+                     hashlib.sha256(_outputs(fn, probes)).hexdigest()])
+    return cache_file("jit", key, ".so")
+
+
+def compiled(fn: Any, wait: bool = False) -> Any:
+    """``fn`` (an SX function) as compiled code where the cache holds it, else ``fn`` itself
+    (its compilation started in the background, or run first with ``wait``)."""
+    how = mode()
+    cc = compiler()
+    if how == "off" or cc is None or fn.class_name() != "SXFunction":
+        return fn
+    so = library_path(fn, cc)
+    if so is None:
+        return fn
+    if not so.exists():
+        started = _start(fn, so, cc)
+        if not (wait or how == "wait"):
+            return fn
+        if started is not None:
+            started.wait()
+        else:  # another process is compiling it
+            deadline = time.time() + STALE_LOCK
+            while (so.with_suffix(".lock").exists() and not so.exists()
+                   and time.time() < deadline):
+                time.sleep(0.1)
+    return _load(fn, so) if so.exists() else fn
+
+
+def _load(fn: Any, so: Path) -> Any:
+    """The library's function, if it reproduces ``fn`` at the probes; else ``fn``."""
+    import casadi as ca
+
+    try:
+        ext = ca.external(fn.name(), str(so))
+    except RuntimeError:
+        return fn
+    probes = _probes(fn)
+    return ext if _outputs(ext, probes) == _outputs(fn, probes) else fn
+
+
+def _start(fn: Any, so: Path, cc: str) -> subprocess.Popen | None:
+    """Write ``fn``'s C source beside ``so`` and start compiling it in a detached process;
+    None when another process holds the lock (or the cache is not writable)."""
+    import casadi as ca
+
+    lock = so.with_suffix(".lock")
+    try:
+        so.parent.mkdir(parents=True, exist_ok=True)
+        if lock.exists() and time.time() - lock.stat().st_mtime > STALE_LOCK:
+            lock.unlink(missing_ok=True)
+        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except OSError:
+        return None
+    # (the generator's name must be a C identifier)
+    source = so.with_name(f"{so.stem.replace('-', '_')}_{os.getpid()}.c")
+    try:
+        generator = ca.CodeGenerator(source.name, {})
+        generator.add(fn)
+        generator.generate(str(source.parent) + os.sep)
+    except (RuntimeError, OSError):
+        lock.unlink(missing_ok=True)
+        return None
+    return subprocess.Popen([sys.executable, "-m", "lgpforce.jit", cc, str(source), str(so)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def build(cc: str, source: Path, so: Path) -> int:
+    """Compile ``source`` into ``so`` (through a temporary name, so readers never load half
+    a library), then remove the source and the lock; the compiler's exit code."""
+    tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
+    try:
+        done = subprocess.run([cc, *FLAGS, str(source), "-o", str(tmp)],
+                              stdin=subprocess.DEVNULL, capture_output=True)
+        if done.returncode == 0:
+            os.replace(tmp, so)
+        return done.returncode
+    finally:
+        for left in (tmp, source, so.with_suffix(".lock")):
+            left.unlink(missing_ok=True)
+
+
+if __name__ == "__main__":  # the background compilation started by _start
+    if hasattr(os, "nice"):
+        os.nice(10)
+    sys.exit(build(sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])))

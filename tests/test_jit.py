@@ -1,0 +1,120 @@
+"""lgpforce.jit: compiled CasADi functions reproduce the virtual machine bit for bit, the cache
+refuses a library that does not, and every way of not compiling falls back to the function."""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from lgpforce import jit
+
+
+def _branchy() -> ca.Function:
+    """An SX function through the operations the path program uses (and some branches)."""
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2, 2)
+    d = ca.sqrt(ca.fmax(x[0], 0) ** 2 + ca.fmin(x[1], 0) ** 2 + 1e-10) - 1e-5
+    soft = -0.004 * ca.log(ca.exp(-x[2] / 0.004) + ca.exp(-ca.fabs(x[0]) / 0.004))
+    return ca.Function("jit_probe_fn", [x, y], [ca.vertcat(d, soft, ca.sin(x[2]) * y[0, 1]),
+                                                ca.mtimes(y, ca.vertcat(x[0], x[1]))])
+
+
+def _outputs(fn: ca.Function, args: list[np.ndarray]) -> list[np.ndarray]:
+    return [np.array(out) for out in fn.call([ca.DM(a) for a in args])]
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+    monkeypatch.delenv("LGPFORCE_JIT", raising=False)
+    if jit.compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    return tmp_path
+
+
+def test_compiled_reproduces_the_virtual_machine_bit_for_bit(cache):
+    fn = _branchy()
+    fast = jit.compiled(fn, wait=True)
+    assert fast.class_name() == "External"
+    assert [p.name for p in cache.iterdir()] == [jit.library_path(fn, jit.compiler()).name]
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        args = [rng.normal(0, 1e-2 * 10 ** rng.integers(0, 4), 3), rng.normal(0, 3, (2, 2))]
+        for a, b in zip(_outputs(fn, args), _outputs(fast, args), strict=True):
+            assert a.tobytes() == b.tobytes()
+
+
+def test_a_miss_compiles_in_the_background_for_the_next_process(cache):
+    fn = _branchy()
+    assert jit.compiled(fn).class_name() == "SXFunction"  # this process keeps the VM
+    so = jit.library_path(fn, jit.compiler())
+    assert so.with_suffix(".lock").exists()
+    deadline = time.time() + 120
+    while not so.exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert jit.compiled(fn).class_name() == "External"
+    while so.with_suffix(".lock").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert sorted(p.suffix for p in cache.iterdir()) == [".so"]  # source and lock removed
+
+
+def test_a_changed_function_is_a_miss_and_a_wrong_library_is_refused(cache):
+    fn = _branchy()
+    x = ca.SX.sym("x", 3)
+    other = ca.Function("jit_probe_fn", [x, ca.SX.sym("y", 2, 2)], [ca.vertcat(x[0], x[1], x[2]),
+                                                                  ca.SX.zeros(2, 1)])
+    assert jit.library_path(other, jit.compiler()) != jit.library_path(fn, jit.compiler())
+    wrong = jit.compiled(other, wait=True)
+    assert wrong.class_name() == "External"
+    # the other function's library where fn's belongs: same name and sparsity, other values
+    jit.library_path(other, jit.compiler()).rename(jit.library_path(fn, jit.compiler()))
+    assert jit.compiled(fn).class_name() == "SXFunction"
+
+
+@pytest.mark.parametrize("setting", ["off", "no compiler", "cache off"])
+def test_nothing_compiles_when_switched_off(cache, monkeypatch, setting):
+    if setting == "off":
+        monkeypatch.setenv("LGPFORCE_JIT", "off")
+    elif setting == "no compiler":
+        monkeypatch.setenv("CC", "lgpforce-no-such-compiler")
+        assert jit.compiler() is None
+    else:
+        monkeypatch.setenv("LGPFORCE_CACHE", "off")
+    assert jit.compiled(_branchy(), wait=True).class_name() == "SXFunction"
+    assert list(cache.iterdir()) == []
+
+
+def test_a_failed_compilation_leaves_no_library_and_no_lock(cache):
+    so = cache / "jit-broken.so"
+    source = cache / "jit_broken_1.c"
+    source.write_text("this is not C\n")
+    so.with_suffix(".lock").write_text("")
+    assert jit.build(jit.compiler(), source, so) != 0
+    assert list(cache.iterdir()) == []
+
+
+def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
+    """The path program with its Jacobian compiled: the same constraint values, Jacobian
+    sparsity (CasADi propagates it through the rows, kept in the VM) and Jacobian values, bit
+    for bit, at a point with every obstacle slot in use."""
+    from lgpforce import path
+    from lgpforce.robots import load_arm
+
+    def program(setting: str) -> path._Solver:
+        monkeypatch.setenv("LGPFORCE_JIT", setting)
+        return path._Solver(load_arm("panda", 0.04), path._link_spheres("panda", 0.04), 4, 2,
+                            path.PathOptions())
+
+    slow, fast = program("off"), program("wait")
+    assert (slow.compiled, fast.compiled) == (0, 2)
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1.5, 1.5, fast.solver.size_in("x0")[0])
+    p = rng.normal(0, 0.3, fast.solver.size_in("p")[0])
+    for name in ("nlp_g", "nlp_jac_g"):
+        a = slow.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
+        b = fast.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
+        for u, v in zip(a, b, strict=True):
+            assert u.sparsity() == v.sparsity()
+            assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
