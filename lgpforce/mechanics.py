@@ -644,7 +644,28 @@ def _core_nnls(core: Any) -> Callable[..., tuple[np.ndarray, float]]:
             raise RuntimeError("Maximum number of iterations reached.")
         return x, rnorm
 
+    nnls.core = core  # type: ignore[attr-defined]  # for _nnls_batch
     return nnls
+
+
+def _nnls_batch(A: np.ndarray, b: np.ndarray, maxiter: int) -> np.ndarray:
+    """The NNLS solutions ``(B, n)`` of the cases ``A[i] (m, n)``, ``b[i] (m,)``: what
+    :func:`_nnls` gives case by case, its inputs checked once for the whole batch (the
+    per-case checks were half the time of a Monte Carlo batch)."""
+    nnls = _nnls()
+    core = getattr(nnls, "core", None)
+    if core is None:  # scipy's own function
+        return np.array([nnls(A[i], b[i], maxiter=maxiter)[0] for i in range(A.shape[0])])
+    A = np.ascontiguousarray(A, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    if not (np.isfinite(A).all() and np.isfinite(b).all()):
+        raise ValueError("array must not contain infs or NaNs")
+    out = np.empty((A.shape[0], A.shape[2]))
+    for i in range(A.shape[0]):
+        out[i], _rnorm, info = core(A[i], b[i], maxiter)
+        if info == 3:
+            raise RuntimeError("Maximum number of iterations reached.")
+    return out
 
 
 def _feasible_tol(w_ext: np.ndarray, rtol: float) -> float:
@@ -793,13 +814,10 @@ def patch_feasible_batch(
     dirs = np.stack(_pyramid_directions(n, t1, t2, M[..., None]), axis=2)  # (B, k, 4, 3)
     pts = np.broadcast_to(P[:, :, None, :], dirs.shape)
     G = np.concatenate([dirs, np.cross(pts, dirs)], axis=-1).reshape(B, -1, 6)
-    G = np.swapaxes(G, 1, 2)  # (B, 6, 4k)
-    nnls = _nnls()
-    out = np.empty(B, bool)
-    for b in range(B):
-        lam, _ = nnls(G[b], -w[b], maxiter=50 * G.shape[2])
-        out[b] = np.linalg.norm(G[b] @ lam + w[b]) <= _feasible_tol(w[b], 1e-9)
-    return out
+    G = np.ascontiguousarray(np.swapaxes(G, 1, 2))  # (B, 6, 4k)
+    lam = _nnls_batch(G, -w, 50 * G.shape[2])
+    res = np.einsum("bij,bj->bi", G, lam) + w
+    return np.sqrt((res * res).sum(axis=1)) <= 1e-9 * np.sqrt((w * w).sum(axis=1)) + 1e-12
 
 
 # --------------------------------------------------------------------------------------

@@ -680,3 +680,26 @@ def test_nnls_falls_back_to_scipy_optimize_and_keeps_its_iteration_error(monkeyp
     for nnls in (wrapped, scipy.optimize.nnls):
         with pytest.raises(RuntimeError, match="Maximum number of iterations"):
             nnls(A, b, maxiter=1)
+
+
+@pytest.mark.parametrize("package", [False, True])
+def test_nnls_batch_is_the_case_by_case_nnls_bit_for_bit(monkeypatch, package: bool) -> None:
+    """``_nnls_batch`` (the Monte Carlo batches' NNLS, inputs checked once) gives what
+    ``_nnls`` gives case by case, through the compiled core or scipy's own function; a NaN
+    anywhere in the batch and the iteration limit raise as scipy does."""
+    import scipy.optimize
+
+    monkeypatch.setattr(mech, "_NNLS", scipy.optimize.nnls if package
+                        else mech._core_nnls(mech._load_nnls_core()))
+    rng = np.random.default_rng(7)
+    A = np.swapaxes(rng.normal(size=(300, 24, 6)), 1, 2)  # (300, 6, 24), not C-ordered
+    b = rng.normal(size=(300, 6))
+    got = mech._nnls_batch(A, b, 50 * 24)
+    for i in range(300):
+        assert got[i].tobytes() == mech._nnls()(A[i], b[i], maxiter=50 * 24)[0].tobytes()
+    bad = b.copy()
+    bad[123, 4] = np.nan
+    with pytest.raises(ValueError, match="infs or NaNs"):
+        mech._nnls_batch(A, bad, 50 * 24)
+    with pytest.raises(RuntimeError, match="Maximum number of iterations"):
+        mech._nnls_batch(np.eye(3)[None], np.array([[1.0, 2.0, 3.0]]), 1)
