@@ -1,22 +1,28 @@
 """CasADi functions compiled to machine code, once per machine, through the on-disk cache.
 
-The path program (``lgpforce.path``) evaluates the same few SX functions, one waypoint's
-constraint rows and their Jacobian, in every iteration of every segment it plans. CasADi's
-virtual machine runs them about 7x slower than the same expressions compiled by a C compiler,
-so :func:`compiled` swaps in a compiled copy where the cache holds one:
+The path program (``lgpforce.path``) evaluates the same few SX functions, the sphere centres
+and one waypoint's constraint rows with their Jacobians, in every iteration of every segment
+it plans. CasADi's virtual machine runs them about 7x slower than the same expressions
+compiled by a C compiler, so :func:`compiled` swaps in a compiled copy where the cache holds
+one:
 
 - **Hit**: the library ``$LGPFORCE_CACHE/jit-<digest>.so`` is loaded with ``casadi.external``
-  and used only if it reproduces the function's own outputs bit for bit at fixed probe inputs.
+  and used only if it reproduces the function's own outputs bit for bit at fixed probe inputs
+  and its Jacobian sparsity. The library declares that sparsity itself
+  (``jac_<name>_sparsity_out``, which ``casadi.external`` reads): CasADi propagates sparsity
+  through it as through the SX function, so a program built on it has the same Jacobian
+  pattern (without the declaration every block would be dense).
 - **Miss**: the function itself is returned (this process runs it in CasADi's virtual
   machine), and its C source is written and compiled in a detached background process
   (``python -m lgpforce.jit``, niced), so later processes find the library. With
   ``wait=True`` (or ``LGPFORCE_JIT=wait``) the compilation runs to its end first.
 
-The digest names the CasADi version, the compiler and its flags, the function's name, its
-sparsity and instruction count, and its outputs at the probe inputs: a changed function is a
-miss. ``LGPFORCE_JIT=off`` (or ``LGPFORCE_CACHE=off``, or no compiler on the ``PATH``) keeps
-every function in the virtual machine. The compiled code performs the same IEEE operations in
-the same order (no fast-math), so results are identical either way (``tests/test_jit.py``).
+The digest names the library layout, the CasADi version, the compiler and its flags, the
+function's name, its sparsity (Jacobian included) and instruction count, and its outputs at
+the probe inputs: a changed function is a miss. ``LGPFORCE_JIT=off`` (or
+``LGPFORCE_CACHE=off``, or no compiler on the ``PATH``) keeps every function in the virtual
+machine. The compiled code performs the same IEEE operations in the same order (no
+fast-math), so results are identical either way (``tests/test_jit.py``).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +43,8 @@ from lgpforce.cache import cache_file
 FLAGS = ("-O1", "-fPIC", "-shared")
 #: A compilation lock older than this is taken to be left by a process that died [s].
 STALE_LOCK = 900.0
+#: The layout of a library (part of its digest): the function and its Jacobian sparsity.
+FORMAT = "lgpforce.jit 2: function + jac sparsity"
 #: Probe inputs per function (their outputs are part of the digest and checked on load).
 PROBES = 2
 
@@ -57,15 +66,31 @@ def compiler() -> str | None:
     return None
 
 
-def _probes(fn: Any) -> list[list[Any]]:
-    """Fixed pseudo-random inputs of ``fn`` (normal, spread 2, so branches of ``fmax`` and
-    ``fabs`` go both ways)."""
-    import casadi as ca
-    import numpy as np
+@dataclass
+class _Fingerprint:
+    """What a library of ``fn`` must reproduce: its outputs at fixed pseudo-random inputs
+    (normal, spread 2, so branches of ``fmax`` and ``fabs`` go both ways) and its Jacobian
+    sparsity (every output by every input, output-major: CasADi finds it by propagating
+    through an SX function but cannot see into a compiled one)."""
 
-    rng = np.random.default_rng(20261214)
-    return [[ca.DM(fn.sparsity_in(i), rng.normal(0.0, 2.0, fn.nnz_in(i)))
-             for i in range(fn.n_in())] for _ in range(PROBES)]
+    probes: list[list[Any]]
+    outputs: bytes
+    jacobian: list[Any]
+
+    @classmethod
+    def of(cls, fn: Any) -> _Fingerprint:
+        import casadi as ca
+        import numpy as np
+
+        rng = np.random.default_rng(20261214)
+        probes = [[ca.DM(fn.sparsity_in(i), rng.normal(0.0, 2.0, fn.nnz_in(i)))
+                   for i in range(fn.n_in())] for _ in range(PROBES)]
+        return cls(probes, _outputs(fn, probes), _jacobian_sparsity(fn))
+
+    def matches(self, fn: Any) -> bool:
+        return (_outputs(fn, self.probes) == self.outputs
+                and all(a == b for a, b in zip(_jacobian_sparsity(fn), self.jacobian,
+                                               strict=True)))
 
 
 def _outputs(fn: Any, probes: list[list[Any]]) -> bytes:
@@ -75,18 +100,36 @@ def _outputs(fn: Any, probes: list[list[Any]]) -> bytes:
                     for args in probes for out in fn.call(args))
 
 
-def library_path(fn: Any, cc: str) -> Path | None:
+def _jacobian_sparsity(fn: Any) -> list[Any]:
+    return [fn.jac_sparsity(o, i) for o in range(fn.n_out()) for i in range(fn.n_in())]
+
+
+def library_path(fn: Any, cc: str, print_: _Fingerprint | None = None) -> Path | None:
     """The cache entry of ``fn``'s compiled library (None with the cache off)."""
     import casadi as ca
 
-    probes = _probes(fn)
+    print_ = print_ or _Fingerprint.of(fn)
     sparsity = "|".join(s.serialize() for s in
                         [fn.sparsity_in(i) for i in range(fn.n_in())]
-                        + [fn.sparsity_out(i) for i in range(fn.n_out())])
-    key = "\n".join([ca.__version__, cc, " ".join(FLAGS), fn.name(), fn.class_name(),
+                        + [fn.sparsity_out(i) for i in range(fn.n_out())] + print_.jacobian)
+    key = "\n".join([FORMAT, ca.__version__, cc, " ".join(FLAGS), fn.name(), fn.class_name(),
                      str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
-                     hashlib.sha256(_outputs(fn, probes)).hexdigest()])
+                     hashlib.sha256(print_.outputs).hexdigest()])
     return cache_file("jit", key, ".so")
+
+
+def _jacobian_sparsity_source(fn: Any, jacobian: list[Any]) -> str:
+    """C declaring ``fn``'s Jacobian sparsity the way ``casadi.external`` reads it (the
+    function ``jac_<name>_sparsity_out``, block ``o * n_in + i``), so that CasADi propagates
+    sparsity through the library as through the function itself."""
+    blocks = [sp.compress() for sp in jacobian]
+    lines = [f"static const casadi_int jit_jac_sp{k}[{len(c)}] = {{{', '.join(map(str, c))}}};"
+             for k, c in enumerate(blocks)]
+    lines.append(f"CASADI_SYMBOL_EXPORT const casadi_int* jac_{fn.name()}_sparsity_out"
+                 "(casadi_int i) {\n  switch (i) {")
+    lines += [f"    case {k}: return jit_jac_sp{k};" for k in range(len(blocks))]
+    lines.append("    default: return 0;\n  }\n}\n")
+    return "\n".join(lines)
 
 
 def compiled(fn: Any, wait: bool = False) -> Any:
@@ -96,11 +139,12 @@ def compiled(fn: Any, wait: bool = False) -> Any:
     cc = compiler()
     if how == "off" or cc is None or fn.class_name() != "SXFunction":
         return fn
-    so = library_path(fn, cc)
+    print_ = _Fingerprint.of(fn)
+    so = library_path(fn, cc, print_)
     if so is None:
         return fn
     if not so.exists():
-        started = _start(fn, so, cc)
+        started = _start(fn, so, cc, print_)
         if not (wait or how == "wait"):
             return fn
         if started is not None:
@@ -110,22 +154,21 @@ def compiled(fn: Any, wait: bool = False) -> Any:
             while (so.with_suffix(".lock").exists() and not so.exists()
                    and time.time() < deadline):
                 time.sleep(0.1)
-    return _load(fn, so) if so.exists() else fn
+    return _load(fn, so, print_) if so.exists() else fn
 
 
-def _load(fn: Any, so: Path) -> Any:
-    """The library's function, if it reproduces ``fn`` at the probes; else ``fn``."""
+def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
+    """The library's function, if it reproduces ``fn``'s fingerprint; else ``fn``."""
     import casadi as ca
 
     try:
         ext = ca.external(fn.name(), str(so))
     except RuntimeError:
         return fn
-    probes = _probes(fn)
-    return ext if _outputs(ext, probes) == _outputs(fn, probes) else fn
+    return ext if print_.matches(ext) else fn
 
 
-def _start(fn: Any, so: Path, cc: str) -> subprocess.Popen | None:
+def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen | None:
     """Write ``fn``'s C source beside ``so`` and start compiling it in a detached process;
     None when another process holds the lock (or the cache is not writable)."""
     import casadi as ca
@@ -144,6 +187,10 @@ def _start(fn: Any, so: Path, cc: str) -> subprocess.Popen | None:
         generator = ca.CodeGenerator(source.name, {})
         generator.add(fn)
         generator.generate(str(source.parent) + os.sep)
+        text = source.read_text()
+        end = text.rfind("#ifdef __cplusplus")  # the end of the generated extern "C" block
+        source.write_text(text[:end] + _jacobian_sparsity_source(fn, print_.jacobian)
+                          + text[end:])
     except (RuntimeError, OSError):
         lock.unlink(missing_ok=True)
         return None

@@ -395,15 +395,16 @@ class _Solver:
             ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
         shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
-        rows = ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid, [ca.vertcat(clear, arm)])
-        # the Jacobian's two functions as compiled code where this machine has compiled them
-        # before (lgpforce.jit: about 7x faster than CasADi's virtual machine). The rows
-        # themselves stay in the virtual machine: CasADi finds the Jacobian's sparsity by
-        # propagation through them, which sees into SX functions only
+        # the four per-waypoint functions as compiled code where this machine has compiled
+        # them before (lgpforce.jit: about 7x faster than CasADi's virtual machine; each
+        # library declares its Jacobian sparsity, so CasADi finds the program's as before)
+        rows = jit.compiled(ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
+                                        [ca.vertcat(clear, arm)]), wait)
         rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
                                             + w_mid, [ca.densify(jac_r)]), wait)
-        centres_jac = jit.compiled(centres_jac, wait)
-        self.compiled = sum(f.class_name() != "SXFunction" for f in (rows_jac, centres_jac))
+        centres, centres_jac = jit.compiled(centres, wait), jit.compiled(centres_jac, wait)
+        self.compiled = sum(f.class_name() != "SXFunction"
+                            for f in (rows, rows_jac, centres, centres_jac))
         rows = rows.map("path_rows_n", "serial", n, [3 + k for k in shared], [])
         rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in shared], [])
         centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])

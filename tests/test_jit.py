@@ -39,6 +39,11 @@ def test_compiled_reproduces_the_virtual_machine_bit_for_bit(cache):
     fast = jit.compiled(fn, wait=True)
     assert fast.class_name() == "External"
     assert [p.name for p in cache.iterdir()] == [jit.library_path(fn, jit.compiler()).name]
+    # the library declares the function's Jacobian sparsity (a bare one would be dense)
+    for o in range(fn.n_out()):
+        for i in range(fn.n_in()):
+            assert fast.jac_sparsity(o, i) == fn.jac_sparsity(o, i)
+    assert fn.jac_sparsity(0, 0).nnz() < fn.size1_out(0) * fn.nnz_in(0)
     rng = np.random.default_rng(1)
     for _ in range(200):
         args = [rng.normal(0, 1e-2 * 10 ** rng.integers(0, 4), 3), rng.normal(0, 3, (2, 2))]
@@ -96,9 +101,9 @@ def test_a_failed_compilation_leaves_no_library_and_no_lock(cache):
 
 
 def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
-    """The path program with its Jacobian compiled: the same constraint values, Jacobian
-    sparsity (CasADi propagates it through the rows, kept in the VM) and Jacobian values, bit
-    for bit, at a point with every obstacle slot in use."""
+    """The path program on its four compiled functions: the same constraint values,
+    Jacobian sparsity (CasADi propagates it through the libraries' declared sparsity) and
+    Jacobian values, bit for bit."""
     from lgpforce import path
     from lgpforce.robots import load_arm
 
@@ -108,7 +113,7 @@ def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
                             path.PathOptions())
 
     slow, fast = program("off"), program("wait")
-    assert (slow.compiled, fast.compiled) == (0, 2)
+    assert (slow.compiled, fast.compiled) == (0, 4)
     rng = np.random.default_rng(3)
     x = rng.uniform(-1.5, 1.5, fast.solver.size_in("x0")[0])
     p = rng.normal(0, 0.3, fast.solver.size_in("p")[0])
