@@ -75,22 +75,22 @@ class _Fingerprint:
 
     probes: list[list[Any]]
     outputs: bytes
-    jacobian: list[Any]
+    jacobian: list[Any]  # empty: not declared
 
     @classmethod
-    def of(cls, fn: Any) -> _Fingerprint:
+    def of(cls, fn: Any, sparsity: bool = True) -> _Fingerprint:
         import casadi as ca
         import numpy as np
 
         rng = np.random.default_rng(20261214)
         probes = [[ca.DM(fn.sparsity_in(i), rng.normal(0.0, 2.0, fn.nnz_in(i)))
                    for i in range(fn.n_in())] for _ in range(PROBES)]
-        return cls(probes, _outputs(fn, probes), _jacobian_sparsity(fn))
+        return cls(probes, _outputs(fn, probes), _jacobian_sparsity(fn) if sparsity else [])
 
     def matches(self, fn: Any) -> bool:
         return (_outputs(fn, self.probes) == self.outputs
-                and all(a == b for a, b in zip(_jacobian_sparsity(fn), self.jacobian,
-                                               strict=True)))
+                and all(a == b for a, b in zip(_jacobian_sparsity(fn) if self.jacobian else [],
+                                               self.jacobian, strict=True)))
 
 
 def _outputs(fn: Any, probes: list[list[Any]]) -> bytes:
@@ -112,8 +112,9 @@ def library_path(fn: Any, cc: str, print_: _Fingerprint | None = None) -> Path |
     sparsity = "|".join(s.serialize() for s in
                         [fn.sparsity_in(i) for i in range(fn.n_in())]
                         + [fn.sparsity_out(i) for i in range(fn.n_out())] + print_.jacobian)
-    key = "\n".join([FORMAT, ca.__version__, cc, " ".join(FLAGS), fn.name(), fn.class_name(),
-                     str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
+    key = "\n".join([FORMAT, str(bool(print_.jacobian)), ca.__version__, cc, " ".join(FLAGS),
+                     fn.name(), fn.class_name(), str(fn.n_instructions()),
+                     hashlib.sha256(sparsity.encode()).hexdigest(),
                      hashlib.sha256(print_.outputs).hexdigest()])
     return cache_file("jit", key, ".so")
 
@@ -132,14 +133,17 @@ def _jacobian_sparsity_source(fn: Any, jacobian: list[Any]) -> str:
     return "\n".join(lines)
 
 
-def compiled(fn: Any, wait: bool = False) -> Any:
+def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
     """``fn`` (an SX function) as compiled code where the cache holds it, else ``fn`` itself
-    (its compilation started in the background, or run first with ``wait``)."""
+    (its compilation started in the background, or run first with ``wait``). ``sparsity``:
+    declare its Jacobian sparsity (without, CasADi takes every block of the library as dense:
+    enough for a function nothing differentiates, and 10 ms less per process for a large
+    one)."""
     how = mode()
     cc = compiler()
     if how == "off" or cc is None or fn.class_name() != "SXFunction":
         return fn
-    print_ = _Fingerprint.of(fn)
+    print_ = _Fingerprint.of(fn, sparsity)
     so = library_path(fn, cc, print_)
     if so is None:
         return fn
@@ -189,8 +193,9 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
         generator.generate(str(source.parent) + os.sep)
         text = source.read_text()
         end = text.rfind("#ifdef __cplusplus")  # the end of the generated extern "C" block
-        source.write_text(text[:end] + _jacobian_sparsity_source(fn, print_.jacobian)
-                          + text[end:])
+        if print_.jacobian:
+            source.write_text(text[:end] + _jacobian_sparsity_source(fn, print_.jacobian)
+                              + text[end:])
     except (RuntimeError, OSError):
         lock.unlink(missing_ok=True)
         return None

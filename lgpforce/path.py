@@ -396,12 +396,14 @@ class _Solver:
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
         shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
         # the four per-waypoint functions as compiled code where this machine has compiled
-        # them before (lgpforce.jit: about 7x faster than CasADi's virtual machine; each
-        # library declares its Jacobian sparsity, so CasADi finds the program's as before)
+        # them before (lgpforce.jit: about 7x faster than CasADi's virtual machine; the rows'
+        # and centres' libraries declare their Jacobian sparsity, so CasADi finds the
+        # program's as before)
         rows = jit.compiled(ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
                                         [ca.vertcat(clear, arm)]), wait)
         rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
-                                            + w_mid, [ca.densify(jac_r)]), wait)
+                                            + w_mid, [ca.densify(jac_r)]), wait,
+                                sparsity=False)  # (only the custom Jacobian calls it)
         centres, centres_jac = jit.compiled(centres, wait), jit.compiled(centres_jac, wait)
         self.compiled = sum(f.class_name() != "SXFunction"
                             for f in (rows, rows_jac, centres, centres_jac))

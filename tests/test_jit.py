@@ -123,3 +123,21 @@ def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
         for u, v in zip(a, b, strict=True):
             assert u.sparsity() == v.sparsity()
             assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
+
+
+def test_without_the_sparsity_declaration_casadi_sees_a_dense_library(cache):
+    """``sparsity=False`` (a function nothing differentiates): the same values, another
+    cache entry, and CasADi takes every Jacobian block of the library as dense — why the
+    declaration is needed wherever sparsity is propagated."""
+    fn = _branchy()
+    bare = jit.compiled(fn, wait=True, sparsity=False)
+    assert bare.class_name() == "External"
+    assert bare.jac_sparsity(0, 0).nnz() == fn.size1_out(0) * fn.nnz_in(0)
+    assert fn.jac_sparsity(0, 0).nnz() < bare.jac_sparsity(0, 0).nnz()
+    args = [np.array([0.3, -0.2, 0.01]), np.eye(2)]
+    for a, b in zip(_outputs(fn, args), _outputs(bare, args), strict=True):
+        assert a.tobytes() == b.tobytes()
+    cc = jit.compiler()
+    declared = jit.library_path(fn, cc)
+    assert not declared.exists() and declared != jit.library_path(
+        fn, cc, jit._Fingerprint.of(fn, sparsity=False))
