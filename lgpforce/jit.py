@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lgpforce.cache import cache_file
+from lgpforce.cache import cache_file, write_atomically
 
 #: Compiler flags of every library (``-O1``: a sixth of ``-O2``'s compile time, as fast here).
 FLAGS = ("-O1", "-fPIC", "-shared")
@@ -145,7 +145,7 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
         return fn
     print_ = _Fingerprint.of(fn, sparsity)
     so = library_path(fn, cc, print_)
-    if so is None:
+    if so is None or so.with_suffix(".failed").exists():
         return fn
     if not so.exists():
         started = _start(fn, so, cc, print_)
@@ -206,13 +206,17 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
 
 def build(cc: str, source: Path, so: Path) -> int:
     """Compile ``source`` into ``so`` (through a temporary name, so readers never load half
-    a library), then remove the source and the lock; the compiler's exit code."""
+    a library), then remove the source and the lock; the compiler's exit code. A failure
+    leaves ``<digest>.failed`` with the compiler's messages, so that no later process tries
+    that function again (delete the file to retry)."""
     tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
     try:
         done = subprocess.run([cc, *FLAGS, str(source), "-o", str(tmp)],
                               stdin=subprocess.DEVNULL, capture_output=True)
         if done.returncode == 0:
             os.replace(tmp, so)
+        else:
+            write_atomically(so.with_suffix(".failed"), done.stderr[-4000:])
         return done.returncode
     finally:
         for left in (tmp, source, so.with_suffix(".lock")):

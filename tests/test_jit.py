@@ -91,13 +91,19 @@ def test_nothing_compiles_when_switched_off(cache, monkeypatch, setting):
     assert list(cache.iterdir()) == []
 
 
-def test_a_failed_compilation_leaves_no_library_and_no_lock(cache):
-    so = cache / "jit-broken.so"
+def test_a_failed_compilation_is_not_tried_again(cache):
+    """A compiler error leaves no library, no lock and no source, only the compiler's
+    messages, after which that function stays in the virtual machine (no new attempt)."""
+    fn = _branchy()
+    so = jit.library_path(fn, jit.compiler())
     source = cache / "jit_broken_1.c"
     source.write_text("this is not C\n")
     so.with_suffix(".lock").write_text("")
     assert jit.build(jit.compiler(), source, so) != 0
-    assert list(cache.iterdir()) == []
+    assert [p.suffix for p in cache.iterdir()] == [".failed"]
+    assert b"error" in so.with_suffix(".failed").read_bytes()
+    assert jit.compiled(fn, wait=True).class_name() == "SXFunction"
+    assert [p.suffix for p in cache.iterdir()] == [".failed"]
 
 
 def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
