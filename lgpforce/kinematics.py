@@ -153,6 +153,10 @@ def _frame_id(model: pin.Model, frame: str) -> int:
     )
 
 
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-9 + 1e-5 * _EYE3
+
+
 def _as_base(base: pin.SE3 | np.ndarray | None) -> pin.SE3:
     if base is None:
         return pin.SE3.Identity()
@@ -167,9 +171,11 @@ def _as_base(base: pin.SE3 | np.ndarray | None) -> pin.SE3:
             )
         se3 = pin.SE3(arr[:3, :3].copy(), arr[:3, 3].copy())
     rot = se3.rotation
+    # (np.allclose(rot.T @ rot, I, atol=1e-9) written out: |d| <= 1e-9 + 1e-5 |I|, a tenth of
+    # the time on these 3 x 3 matrices, which every numeric FK and Jacobian call checks)
     if (
-        not np.all(np.isfinite(se3.homogeneous))
-        or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-9)
+        not np.isfinite(se3.homogeneous).all()
+        or not (np.abs(rot.T @ rot - _EYE3) <= _ORTHO_TOL).all()
         or np.linalg.det(rot) <= 0.0
     ):
         raise KinematicsError("base pose rotation must be a proper rotation matrix")

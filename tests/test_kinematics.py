@@ -524,3 +524,30 @@ def test_reach_sphere_holds_every_configuration(panda: pin.Model) -> None:
     # the Panda's first joint sits 0.333 m above its base, on the base's z axis
     np.testing.assert_allclose(centre, [0.0, 0.0, 0.333], atol=1e-12)
     assert reach_sphere(load_urdf_model("panda"), "panda_leftfinger") is None
+
+
+def test_base_pose_check_is_allclose_of_the_rotation():
+    """A base pose is accepted exactly when ``np.allclose(R^T R, I, atol=1e-9)`` holds, its
+    determinant is positive and it is finite (the check written out for speed)."""
+    from lgpforce.kinematics import KinematicsError, _as_base
+
+    rng = np.random.default_rng(5)
+    for scale in (1e-12, 3e-10, 1e-9, 3e-9, 1e-6, 1e-5, 3e-5):
+        for _ in range(40):
+            T = np.eye(4)
+            T[:3, :3] = pin.utils.rpyToMatrix(*rng.uniform(-3, 3, 3)) + rng.normal(0, scale,
+                                                                                   (3, 3))
+            R = T[:3, :3]
+            want = np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+            try:
+                _as_base(T)
+                got = True
+            except KinematicsError:
+                got = False
+            assert got == want
+    mirrored = np.diag([1.0, 1.0, -1.0, 1.0])
+    broken = np.eye(4)
+    broken[0, 3] = np.nan
+    for bad in (mirrored, broken):
+        with pytest.raises(KinematicsError, match="proper rotation"):
+            _as_base(bad)
