@@ -1701,10 +1701,13 @@ class _Lender:
         self.planner.timing["worker_segments"] += 1
 
     def transits(self, queue: list[_Segment]) -> None:
-        """Plan the transits ``queue`` (and the lent one): this process from the first."""
-        queue = list(queue)
+        """Plan the transits ``queue`` (and the lent one): this process from the first, the
+        worker the one lent to it (which leaves the queue: planned here only if the worker
+        fails or is too slow, in :meth:`collect`)."""
+        queue = [s for s in queue if s is not self.lent]
         while queue or self.lent is not None:
             self.offer(queue)
+            queue = [s for s in queue if s is not self.lent]
             if self.lent is not None and (not queue or self.worker.finished()):
                 self.collect(wait=True)
                 continue

@@ -76,6 +76,44 @@ def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch)
     worker.close()
 
 
+def test_no_segment_is_planned_twice(monkeypatch) -> None:
+    """A plan with more transits than the worker takes at once (the pusher's four), this
+    process slowed down so that the worker finishes first: every segment is planned once, here
+    or in the worker (a lent segment leaves this process's queue), and the trajectory is the
+    serial one."""
+    problem = load_problem(ROOT / "problems" / "bottle_pushtwist_mat_tool.yaml")
+    result = solve_skeleton(problem, str(ROOT / "skeletons" / "bottle_pusher.txt"), paths=False)
+    assert result.solved, result.summary()
+    plan = json.loads(json.dumps(result.plan))
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    worker = _ready_worker(monkeypatch)
+    here: list[int] = []
+    sent: list[int] = []
+    timed, submit = P._Lender.timed, path_worker.PathWorker.submit
+
+    def timed_slowly(self, seg):
+        here.append(seg.index)
+        out = timed(self, seg)
+        time.sleep(0.3)
+        return out
+
+    def submit_counted(self, *args):
+        sent.append(args[-1].index)
+        return submit(self, *args)
+
+    monkeypatch.setattr(P._Lender, "timed", timed_slowly)
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_counted)
+    both = _plan(plan, problem)
+    assert sum(s["kind"] == "transit" for s in both.segments) >= 4
+    assert len(sent) >= 2 and len(set(sent)) == len(sent)  # the worker took two, once each
+    assert not set(sent) & set(here) and len(set(here)) == len(here)
+    assert sorted(here + sent) == list(range(len(both.segments)))
+    assert both.timing["worker_segments"] == len(sent)
+    assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+    worker.close()
+
+
 def _serial_and_worker(plan_and_problem, monkeypatch, after_submit):
     """The serial trajectory, and a ready worker whose every task is followed by
     ``after_submit(worker)``."""
