@@ -39,8 +39,10 @@ from typing import Any
 
 from lgpforce.cache import cache_file, write_atomically
 
-#: Compiler flags of every library (``-O1``: a sixth of ``-O2``'s compile time, as fast here).
-FLAGS = ("-O1", "-fPIC", "-shared")
+#: Compiler flags of every library (``-O1``: a sixth of ``-O2``'s compile time, as fast here;
+#: ``-ffp-contract=off``: no fused multiply-adds, which C compilers form by default where the
+#: machine has them, e.g. on aarch64, and which round differently from CasADi's VM).
+FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
 #: A compilation lock older than this is taken to be left by a process that died [s].
 STALE_LOCK = 900.0
 #: The layout of a library (part of its digest): the function and its Jacobian sparsity.
@@ -162,14 +164,19 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
 
 
 def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
-    """The library's function, if it reproduces ``fn``'s fingerprint; else ``fn``."""
+    """The library's function, if it reproduces ``fn``'s fingerprint; else ``fn``, and the
+    library is marked ``.failed`` so that later processes do not load it again."""
     import casadi as ca
 
     try:
         ext = ca.external(fn.name(), str(so))
+        if print_.matches(ext):
+            return ext
     except RuntimeError:
-        return fn
-    return ext if print_.matches(ext) else fn
+        pass
+    write_atomically(so.with_suffix(".failed"), b"the library does not reproduce the function "
+                     b"at the probe inputs (values or Jacobian sparsity)\n")
+    return fn
 
 
 def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen | None:
@@ -193,15 +200,21 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
         generator.generate(str(source.parent) + os.sep)
         text = source.read_text()
         end = text.rfind("#ifdef __cplusplus")  # the end of the generated extern "C" block
+        end = len(text) if end < 0 else end
         if print_.jacobian:
             source.write_text(text[:end] + _jacobian_sparsity_source(fn, print_.jacobian)
                               + text[end:])
     except (RuntimeError, OSError):
         lock.unlink(missing_ok=True)
         return None
-    return subprocess.Popen([sys.executable, "-m", "lgpforce.jit", cc, str(source), str(so)],
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        return subprocess.Popen([sys.executable, "-m", "lgpforce.jit", cc, str(source),
+                                 str(so)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError:
+        source.unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)
+        return None
 
 
 def build(cc: str, source: Path, so: Path) -> int:

@@ -74,8 +74,11 @@ def test_a_changed_function_is_a_miss_and_a_wrong_library_is_refused(cache):
     wrong = jit.compiled(other, wait=True)
     assert wrong.class_name() == "External"
     # the other function's library where fn's belongs: same name and sparsity, other values
-    jit.library_path(other, jit.compiler()).rename(jit.library_path(fn, jit.compiler()))
+    so = jit.library_path(fn, jit.compiler())
+    jit.library_path(other, jit.compiler()).rename(so)
     assert jit.compiled(fn).class_name() == "SXFunction"
+    assert so.with_suffix(".failed").exists()  # not loaded again by later processes
+    assert not so.with_suffix(".lock").exists()  # nor compiled again
 
 
 @pytest.mark.parametrize("setting", ["off", "no compiler", "cache off"])
