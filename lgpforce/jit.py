@@ -43,7 +43,8 @@ from lgpforce.cache import cache_file, write_atomically
 #: ``-ffp-contract=off``: no fused multiply-adds, which C compilers form by default where the
 #: machine has them, e.g. on aarch64, and which round differently from CasADi's VM).
 FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
-#: A compilation lock older than this is taken to be left by a process that died [s].
+#: A compilation lock older than this is taken to be left by a process that died, whatever
+#: process it names [s].
 STALE_LOCK = 900.0
 #: The layout of a library (part of its digest): the function and its Jacobian sparsity.
 FORMAT = "lgpforce.jit 2: function + jac sparsity"
@@ -155,10 +156,14 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
             return fn
         if started is not None:
             started.wait()
-        else:  # another process is compiling it
-            deadline = time.time() + STALE_LOCK
-            while (so.with_suffix(".lock").exists() and not so.exists()
-                   and time.time() < deadline):
+        else:  # another process is compiling it (or died doing so: then compile it here)
+            lock = so.with_suffix(".lock")
+            while lock.exists() and not so.exists():
+                if _stale(lock):
+                    started = _start(fn, so, cc, print_)
+                    if started is not None:
+                        started.wait()
+                    break
                 time.sleep(0.1)
     return _load(fn, so, print_) if so.exists() else fn
 
@@ -187,9 +192,13 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
     lock = so.with_suffix(".lock")
     try:
         so.parent.mkdir(parents=True, exist_ok=True)
-        if lock.exists() and time.time() - lock.stat().st_mtime > STALE_LOCK:
+        if lock.exists() and _stale(lock):
             lock.unlink(missing_ok=True)
-        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            for left in so.parent.glob(f"{so.stem.replace('-', '_')}_*.c"):
+                left.unlink(missing_ok=True)  # the source a dead compilation left
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
     except OSError:
         return None
     # (the generator's name must be a C identifier)
@@ -208,13 +217,34 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
         lock.unlink(missing_ok=True)
         return None
     try:
-        return subprocess.Popen([sys.executable, "-m", "lgpforce.jit", cc, str(source),
-                                 str(so)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True)
+        child = subprocess.Popen([sys.executable, "-m", "lgpforce.jit", cc, str(source),
+                                  str(so)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL, start_new_session=True)
+        lock.write_text(str(child.pid))  # the compiling process owns the lock now
+        return child
     except OSError:
         source.unlink(missing_ok=True)
         lock.unlink(missing_ok=True)
         return None
+
+
+def _stale(lock: Path) -> bool:
+    """Whether ``lock`` was left by a compilation that is not running any more: the process it
+    names has exited (or it names none and is older than :data:`STALE_LOCK`)."""
+    try:
+        text = lock.read_text().strip()
+        age = time.time() - lock.stat().st_mtime
+    except OSError:
+        return False  # gone meanwhile: not stale, just done
+    if not text.isdigit():
+        return age > STALE_LOCK
+    try:
+        os.kill(int(text), 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # alive, another user's
+        return False
+    return age > STALE_LOCK
 
 
 def build(cc: str, source: Path, so: Path) -> int:

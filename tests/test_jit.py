@@ -3,6 +3,7 @@ refuses a library that does not, and every way of not compiling falls back to th
 
 from __future__ import annotations
 
+import os
 import time
 
 import casadi as ca
@@ -150,3 +151,23 @@ def test_without_the_sparsity_declaration_casadi_sees_a_dense_library(cache):
     declared = jit.library_path(fn, cc)
     assert not declared.exists() and declared != jit.library_path(
         fn, cc, jit._Fingerprint.of(fn, sparsity=False))
+
+
+def test_a_lock_left_by_a_dead_compilation_is_taken_over(cache):
+    """A compilation killed midway leaves its lock (naming its process) and its source: a
+    process that waits for the library notices that the process is gone, compiles it itself
+    and removes the leftovers; a lock of a live process is waited for."""
+    import subprocess
+
+    fn = _branchy()
+    so = jit.library_path(fn, jit.compiler())
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    so.with_suffix(".lock").write_text(str(gone.pid))
+    (cache / f"{so.stem.replace('-', '_')}_{gone.pid}.c").write_text("half a source")
+    assert jit._stale(so.with_suffix(".lock"))
+    assert jit.compiled(fn, wait=True).class_name() == "External"
+    assert [p.suffix for p in cache.iterdir()] == [".so"]
+    alive = cache / "jit-other.lock"
+    alive.write_text(str(os.getpid()))
+    assert not jit._stale(alive)
