@@ -333,7 +333,6 @@ class _Solver:
         # itself: that chord is exactly zero, and so are its derivatives).
         C = ca.cse(ca.vec(Cw))
         centres = ca.Function("path_centres", [q, Rb, pb, Hc], [C])
-        centres_jac = ca.Function("path_centres_jac", [q, Rb, pb, Hc], [C, ca.jacobian(C, q)])
         ca_v, ci_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Ci", "Cc"))
         Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, ci_v, cc_v))
         qb = ca.SX.sym("q", nq)
@@ -384,33 +383,18 @@ class _Solver:
                                                              Er[0, 2] - Er[2, 0],
                                                              Er[1, 0] - Er[0, 1]))
         arm = ca.vertcat(taui / lim, track)  # the rows that depend on q directly
-        # the Jacobian by (qa, q, qc): a clearance depends on its sphere's three centres only,
-        # so reverse mode takes all of them in one sweep; chained with the centres' Jacobians
-        ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
-        j_clear = ca.jacobian(clear, ca.vertcat(ca_v, ci_v, cc_v),
-                              {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
-        jac_r = ca.vertcat(
-            ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
-                       j_clear[:, 6 * s:] @ jc),
-            ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
         w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
         shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
-        # the four per-waypoint functions as compiled code where this machine has compiled
-        # them before (lgpforce.jit: about 7x faster than CasADi's virtual machine; the rows'
-        # and centres' libraries declare their Jacobian sparsity, so CasADi finds the
-        # program's as before)
+        # the per-waypoint functions as compiled code where this machine has compiled them
+        # before (lgpforce.jit: about 7x faster than CasADi's virtual machine; the rows' and
+        # centres' libraries declare their Jacobian sparsity, so CasADi finds the program's
+        # as before)
         rows = jit.compiled(ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
                                         [ca.vertcat(clear, arm)]), wait)
-        rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
-                                            + w_mid, [ca.densify(jac_r)]), wait,
-                                sparsity=False)  # (only the custom Jacobian calls it)
-        centres, centres_jac = jit.compiled(centres, wait), jit.compiled(centres_jac, wait)
-        self.compiled = sum(f.class_name() != "SXFunction"
-                            for f in (rows, rows_jac, centres, centres_jac))
+        centres = jit.compiled(centres, wait)
+        self.compiled = sum(f.class_name() != "SXFunction" for f in (rows, centres))
         rows = rows.map("path_rows_n", "serial", n, [3 + k for k in shared], [])
-        rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in shared], [])
         centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
-        centres_jac_n = centres_jac.map("path_centres_jac_n", "serial", n + 1, [1, 2, 3], [])
 
         # the program: x = vec(Q), Q the waypoints (nq x n+1); p the parameters in this order
         sizes = [("Rb", 9), ("pb", 3), ("gl", 3), ("Hc", 3 * HELD_SPHERES), ("Hr", HELD_SPHERES),
@@ -429,46 +413,83 @@ class _Solver:
             return [M[:, :w * n], M[:, w:], ca.horzcat(M[:, 2 * w:], M[:, w * n:])]
 
         Cs = centres_n(Q, Rb_, part["pb"], Hc_)  # 3s x n+1
-        Cj, JCs = centres_jac_n(Q, Rb_, part["pb"], Hc_)  # the same, and 3s x nq (n+1)
         rest = [Q[:, 1:], Rb_, part["pb"], part["gl"], Hc_, part["Hr"], part["L"], part["lim"],
                 part["zt"], part["sw"].T, ca.reshape(part["P"], 18, n * s * slots),
                 ca.reshape(part["Off"], s, n * slots), ca.reshape(part["Offz"], s, n),
                 ca.reshape(part["T"], 12, n)]
         R = rows(*around(Cs, 1), *rest)  # n_rows x n: waypoint i's rows in column i
         g = ca.vertcat(ca.vec(R[:s, :]), ca.vec(R[s:s + nq, :]), ca.vec(R[s + nq:, :]))
-        # the constraints' Jacobian by x assembled from the waypoints' blocks. Its block by
-        # the parameters is declared empty: nothing differentiates by them (Ipopt's lam_p is
-        # off), and any derivative by p of this program is therefore silently zero, so do
-        # not switch on calc_lam_p or ask it for parametric sensitivities
-        jac_sparsity, scatter = _scatter(jac_r.sparsity(), n, s, nq)
-        jac_x = ca.MX(jac_sparsity,
-                      ca.mtimes(scatter, ca.vec(rows_jac(*around(Cj, 1), *around(JCs, nq), *rest))))
-        out_g = ca.MX.sym("out_g", g.shape[0])
-        jac = ca.Function("jac_path_g", [x, p, out_g], [jac_x, ca.MX(g.shape[0], p.shape[0])],
-                          ["x", "p", "out_g"], ["jac_g_x", "jac_g_p"])
-        g_fn = ca.Function("path_g", [x, p], [g], ["x", "p"], ["g"],
-                           {"custom_jacobian": jac, "jac_penalty": 0, "never_inline": True})
-        g = g_fn(x, p)
-        # the objective, smoothness, once in SX: the program calls it, and its constant
-        # Hessian is the Gauss-Newton Hessian of the Lagrangian
-        xs = ca.SX.sym("x", nq * (n + 1))
-        Qs = ca.reshape(xs, nq, n + 1)
-        smooth = ca.sumsqr(Qs[:, 1:] - Qs[:, :-1])
-        f = ca.Function("path_smoothness", [xs], [smooth])(x)
-        ps = ca.SX.sym("p", p.shape[0])
-        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
-        hess = ca.Function("path_gn_hessian", [xs, ps, lam_f, lam_g],
-                           [ca.triu(lam_f * ca.hessian(smooth, xs)[0])],
-                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-        ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
-                 "max_iter": options.max_iter} | IPOPT_OPTIONS
-        self.solver = ca.nlpsol("path", "ipopt", {"x": x, "p": p, "f": f, "g": g},
-                                {"ipopt": ipopt, "print_time": False, "error_on_fail": False,
-                                 "hess_lag": hess, "calc_lam_p": False})
+        # the constraints alone, for checking a guess: the solver (its derivatives, the
+        # Jacobian's functions, Ipopt) is built on the first solve, which a plan whose every
+        # guess is feasible never needs (53 of the 130 ms a build takes)
+        self._check = ca.Function("path_g_check", [x, p], [g])
+
+        def derivatives() -> Any:
+            """The solver: the Jacobian by (qa, q, qc) of the rows, then Ipopt."""
+            start = time.perf_counter()
+            # a clearance depends on its sphere's three centres only, so reverse mode takes
+            # all of them in one sweep; chained with the centres' Jacobians
+            ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
+            j_clear = ca.jacobian(clear, ca.vertcat(ca_v, ci_v, cc_v),
+                                  {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
+            jac_r = ca.vertcat(
+                ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
+                           j_clear[:, 6 * s:] @ jc),
+                ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
+            rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
+                                                + w_mid, [ca.densify(jac_r)]), wait,
+                                    sparsity=False)  # (only the custom Jacobian calls it)
+            centres_jac = jit.compiled(ca.Function("path_centres_jac", [q, Rb, pb, Hc],
+                                                   [C, ca.jacobian(C, q)]), wait)
+            self.compiled += sum(f.class_name() != "SXFunction" for f in (rows_jac, centres_jac))
+            rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in shared], [])
+            centres_jac_n = centres_jac.map("path_centres_jac_n", "serial", n + 1, [1, 2, 3],
+                                            [])
+            Cj, JCs = centres_jac_n(Q, Rb_, part["pb"], Hc_)  # the centres, and 3s x nq (n+1)
+            # the constraints' Jacobian by x assembled from the waypoints' blocks. Its block
+            # by the parameters is declared empty: nothing differentiates by them (Ipopt's
+            # lam_p is off), and any derivative by p of this program is therefore silently
+            # zero, so do not switch on calc_lam_p or ask it for parametric sensitivities
+            jac_sparsity, scatter = _scatter(jac_r.sparsity(), n, s, nq)
+            jac_x = ca.MX(jac_sparsity, ca.mtimes(scatter, ca.vec(
+                rows_jac(*around(Cj, 1), *around(JCs, nq), *rest))))
+            out_g = ca.MX.sym("out_g", g.shape[0])
+            jac = ca.Function("jac_path_g", [x, p, out_g],
+                              [jac_x, ca.MX(g.shape[0], p.shape[0])],
+                              ["x", "p", "out_g"], ["jac_g_x", "jac_g_p"])
+            g_fn = ca.Function("path_g", [x, p], [g], ["x", "p"], ["g"],
+                               {"custom_jacobian": jac, "jac_penalty": 0, "never_inline": True})
+            # the objective, smoothness, once in SX: the program calls it, and its constant
+            # Hessian is the Gauss-Newton Hessian of the Lagrangian
+            xs = ca.SX.sym("x", nq * (n + 1))
+            Qs = ca.reshape(xs, nq, n + 1)
+            smooth = ca.sumsqr(Qs[:, 1:] - Qs[:, :-1])
+            f = ca.Function("path_smoothness", [xs], [smooth])(x)
+            ps = ca.SX.sym("p", p.shape[0])
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+            hess = ca.Function("path_gn_hessian", [xs, ps, lam_f, lam_g],
+                               [ca.triu(lam_f * ca.hessian(smooth, xs)[0])],
+                               ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+            ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
+                     "max_iter": options.max_iter} | IPOPT_OPTIONS
+            solver = ca.nlpsol("path", "ipopt", {"x": x, "p": p, "f": f, "g": g_fn(x, p)},
+                               {"ipopt": ipopt, "print_time": False, "error_on_fail": False,
+                                "hess_lag": hess, "calc_lam_p": False})
+            self.build_seconds += time.perf_counter() - start
+            return solver
+
+        self._derivatives: Any = derivatives
+        self._solver: Any = None
         self.ng = (s * n, nq * n, 6 * n)
         self.nq = nq
-        self._g: Any = None  # the constraint function, for checking a guess
         self.build_seconds = time.perf_counter() - start
+
+    @property
+    def solver(self) -> Any:
+        """The Ipopt solver of the program, built on first use."""
+        if self._solver is None:
+            self._solver = self._derivatives()
+        return self._solver
 
     def feasible(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
                  lbg: np.ndarray, ubg: np.ndarray) -> bool:
@@ -476,11 +497,9 @@ class _Solver:
         :data:`GUESS_TOL`): such a guess is kept as it is (a straight line is then also the
         optimum of the smoothness objective; a guess through the home configuration or along
         an IK path is feasible but not smoothed)."""
-        if self._g is None:
-            self._g = self.solver.get_function("nlp_g")
         if np.any(x0 < lbx - GUESS_TOL) or np.any(x0 > ubx + GUESS_TOL):
             return False
-        g = np.array(self._g(x0, p)).reshape(-1)
+        g = np.array(self._check(x0, p)).reshape(-1)
         return bool(np.all(g >= lbg - GUESS_TOL) and np.all(g <= ubg + GUESS_TOL))
 
     def solve(self, x0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray,
@@ -530,8 +549,10 @@ def compile_program(options: PathOptions | None = None) -> int:
     (``lgpforce.jit``); how many are compiled (0 with the JIT off or no compiler). The
     benchmarks call it first, so that no run pays or misses the one-time compilation."""
     options = options or PathOptions()
-    return _Solver(load_arm("panda", 0.04), _link_spheres("panda", 0.04), options.waypoints,
-                   options.slots, options, wait=True).compiled
+    program = _Solver(load_arm("panda", 0.04), _link_spheres("panda", 0.04), options.waypoints,
+                      options.slots, options, wait=True)
+    _ = program.solver  # the Jacobian's functions are compiled with the solver
+    return program.compiled
 
 
 def _solver(model_name: str, finger_opening: float, n: int, options: PathOptions) -> _Solver:
@@ -1385,8 +1406,7 @@ class _PathPlanner:
         t0 = time.perf_counter()
         key_before = len(_SOLVERS)
         solver = _solver(arm.model_name, arm.opening, n, o)
-        if len(_SOLVERS) > key_before:
-            self.timing["build"] += solver.build_seconds
+        built = 0.0 if len(_SOLVERS) > key_before else solver.build_seconds
         m, s = solver.m, solver.s
         guess = np.clip(paths[robot], arm.lower, arm.upper)
         q0 = seg.start[robot]
@@ -1539,6 +1559,7 @@ class _PathPlanner:
             worst = min(worst, float(np.min(plane_gaps(Q)[1:n] - plane_lb[1:n], initial=np.inf)))
             if worst > -ACTIVATION_TOL:
                 break
+        self.timing["build"] += solver.build_seconds - built  # (the Ipopt part on first use)
         self.timing["nlp"] += time.perf_counter() - t0
         return Q, statuses[-1] + (f" ({len(statuses)} solves)" if len(statuses) > 1 else "")
 

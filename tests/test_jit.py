@@ -119,14 +119,21 @@ def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
 
     def program(setting: str) -> path._Solver:
         monkeypatch.setenv("LGPFORCE_JIT", setting)
-        return path._Solver(load_arm("panda", 0.04), path._link_spheres("panda", 0.04), 4, 2,
-                            path.PathOptions())
+        built = path._Solver(load_arm("panda", 0.04), path._link_spheres("panda", 0.04), 4, 2,
+                             path.PathOptions())
+        assert built.compiled == (2 if setting == "wait" else 0)  # the rows and centres
+        _ = built.solver  # with the solver, the Jacobian's two functions
+        return built
 
     slow, fast = program("off"), program("wait")
     assert (slow.compiled, fast.compiled) == (0, 4)
     rng = np.random.default_rng(3)
     x = rng.uniform(-1.5, 1.5, fast.solver.size_in("x0")[0])
     p = rng.normal(0, 0.3, fast.solver.size_in("p")[0])
+    # the guess check (built without the solver) gives the solver's constraints bit for bit
+    check = fast._check.call([ca.DM(x), ca.DM(p)])[0]
+    nlp_g = slow.solver.get_function("nlp_g").call([ca.DM(x), ca.DM(p)])[0]
+    assert np.array(check.nonzeros()).tobytes() == np.array(nlp_g.nonzeros()).tobytes()
     for name in ("nlp_g", "nlp_jac_g"):
         a = slow.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
         b = fast.solver.get_function(name).call([ca.DM(x), ca.DM(p)])

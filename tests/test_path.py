@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from lgpforce import load_problem, solve_skeleton
+from lgpforce import load_problem, path_worker, solve_skeleton
 from lgpforce.collision import SceneCollisionChecker, jaw_width
 from lgpforce.kinematics import numeric_frame_jacobian, numeric_frame_pose, numeric_gravity
 from lgpforce.path import GUESS_FEASIBLE, PathOptions, plan_paths
@@ -403,6 +403,30 @@ def test_a_clear_straight_line_is_kept_without_ipopt() -> None:
     checker = SceneCollisionChecker(problem)
     pose = {"block": world_pose(problem, "block")}
     assert all(checker.check({"left": q}, pose) == [] for _t, q in _dense(Q, DENSE))
+
+
+def test_a_feasible_guess_needs_no_solver(cutting, monkeypatch) -> None:
+    """The guess check evaluates the constraints without the solver: planning a straight line
+    that is kept as is builds the program's constraints but not its derivatives and Ipopt,
+    which the first segment that needs Ipopt then builds (its build time counted), with the
+    trajectory planned before."""
+    from lgpforce import path
+
+    monkeypatch.setattr(path, "_SOLVERS", {})
+    monkeypatch.setattr(path, "_PLANNED", path._PLANNED.__class__())
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    problem = _scene_with_block([-0.6, 0.0, 0.0], [0.08, 0.08, 0.25])
+    a, b = (np.array([j1, -0.3, 0.0, -1.8, 0.0, 1.6, 0.785]) for j1 in (-0.6, 0.6))
+    kept = plan_paths(_two_keyframe_plan(problem, a, b), problem, dense=DENSE)
+    assert kept.trajectory["segments"][0]["ipopt_status"] == GUESS_FEASIBLE
+    (program,) = path._SOLVERS.values()
+    assert program._solver is None and kept.timing["build"] == program.build_seconds
+    problem, plan, before = cutting
+    again = plan_paths(plan, problem, dense=DENSE)
+    assert any(s["ipopt_status"] != GUESS_FEASIBLE for s in again.segments)
+    assert program._solver is not None and again.timing["build"] > 0
+    assert program.build_seconds == pytest.approx(kept.timing["build"] + again.timing["build"])
+    assert again.trajectory["robots"] == before.trajectory["robots"]
 
 
 def test_an_endpoint_in_collision_is_reported_with_the_colliding_pair() -> None:
