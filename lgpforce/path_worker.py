@@ -252,7 +252,8 @@ def _serve(answer_fd: int) -> None:
     inp = os.fdopen(os.dup(0), "rb", buffering=0)
     from lgpforce import path
 
-    path._solver("panda", 0.04, path.PathOptions().waypoints, path.PathOptions())
+    # the whole program, Ipopt included (the planning process builds that on first need)
+    _ = path._solver("panda", 0.04, path.PathOptions().waypoints, path.PathOptions()).solver
     _write(out, ("ready", _source()))
     planners: dict[str, Any] = {}
     while True:
