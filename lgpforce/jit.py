@@ -39,7 +39,7 @@ from typing import Any
 
 from lgpforce.cache import cache_file, write_atomically
 
-#: Compiler flags of every library (``-O1``: a sixth of ``-O2``'s compile time, as fast here;
+#: Compiler flags of every library (``-O1``: 30% less compile time than ``-O2``, as fast here;
 #: ``-ffp-contract=off``: no fused multiply-adds, which C compilers form by default where the
 #: machine has them, e.g. on aarch64, and which round differently from CasADi's VM).
 FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
@@ -47,7 +47,7 @@ FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
 #: process it names [s].
 STALE_LOCK = 900.0
 #: The layout of a library (part of its digest): the function and its Jacobian sparsity.
-FORMAT = "lgpforce.jit 2: function + jac sparsity"
+FORMAT = "lgpforce.jit 3: function + jac sparsity, canonical NaN"
 #: Probe inputs per function (their outputs are part of the digest and checked on load).
 PROBES = 2
 
@@ -97,10 +97,13 @@ class _Fingerprint:
 
 
 def _outputs(fn: Any, probes: list[list[Any]]) -> bytes:
+    """The outputs at the probes as bytes, every NaN the same NaN (its sign and payload
+    depend on the operation that made it, not on the value)."""
     import numpy as np
 
-    return b"".join(np.asarray(out.nonzeros(), dtype=float).tobytes()
-                    for args in probes for out in fn.call(args))
+    values = [np.asarray(out.nonzeros(), dtype=float) for args in probes
+              for out in fn.call(args)]
+    return b"".join(np.where(np.isnan(v), np.nan, v).tobytes() for v in values)
 
 
 def _jacobian_sparsity(fn: Any) -> list[Any]:

@@ -22,6 +22,18 @@ def _branchy() -> ca.Function:
                                                 ca.mtimes(y, ca.vertcat(x[0], x[1]))])
 
 
+def test_nans_compare_as_nans_whatever_their_sign_bit():
+    """A NaN's sign bit depends on the operation that made it (here a negation), not on the
+    value: the fingerprint compares NaNs as NaNs, so such a function is not refused."""
+    x = ca.SX.sym("x", 3)
+    nan = ca.sqrt(-1 - x * x)
+    plus, minus = (ca.Function("jit_nan", [x], [ca.vertcat(x, sign * nan)]) for sign in (1, -1))
+    probes = jit._Fingerprint.of(plus).probes
+    raw = [np.array(f.call(probes[0])[0]).tobytes() for f in (plus, minus)]
+    assert raw[0] != raw[1] and np.isnan(np.array(plus.call(probes[0])[0])[3:]).all()
+    assert jit._outputs(plus, probes) == jit._outputs(minus, probes)
+
+
 def _outputs(fn: ca.Function, args: list[np.ndarray]) -> list[np.ndarray]:
     return [np.array(out) for out in fn.call([ca.DM(a) for a in args])]
 
