@@ -599,7 +599,22 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         # the path worker's imports run beside this process's own (docs/path.md)
         path_worker.prestart()
-    return int(args.func(args))
+    code = int(args.func(args))
+    if args.func is _cmd_solve and not (args.quiet or args.json):
+        _note_compiling()
+    return code
+
+
+def _note_compiling() -> None:
+    """Say so when this run planned paths in CasADi's VM while their compiled functions were
+    being built in the background (once per machine, ``lgpforce.jit``)."""
+    jit = sys.modules.get("lgpforce.jit")
+    if jit is not None and jit.pending():
+        from lgpforce.cache import cache_dir
+
+        print("note: the path level's CasADi functions are being compiled in the background "
+              f"(once per machine, about 10 s); later runs load them from {cache_dir()} and "
+              "plan paths faster", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -52,6 +52,17 @@ FORMAT = "lgpforce.jit 3: function + jac sparsity, canonical NaN"
 PROBES = 2
 
 
+#: Names of the functions this process runs in the VM because their compilation was started
+#: (by it or another process) and had not finished: :func:`pending`.
+_PENDING: list[str] = []
+
+
+def pending() -> list[str]:
+    """The functions this process runs in CasADi's VM while their compilation runs in the
+    background (empty once the cache holds them all: a later process loads them)."""
+    return list(_PENDING)
+
+
 def mode() -> str:
     """``"off"``, ``"wait"`` or ``"background"`` (the default), from ``LGPFORCE_JIT``."""
     value = os.environ.get("LGPFORCE_JIT", "").strip().lower()
@@ -156,6 +167,8 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
     if not so.exists():
         started = _start(fn, so, cc, print_)
         if not (wait or how == "wait"):
+            if started is not None or so.with_suffix(".lock").exists():
+                _PENDING.append(fn.name())
             return fn
         if started is not None:
             started.wait()

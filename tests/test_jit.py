@@ -42,6 +42,7 @@ def _outputs(fn: ca.Function, args: list[np.ndarray]) -> list[np.ndarray]:
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
     monkeypatch.delenv("LGPFORCE_JIT", raising=False)
+    monkeypatch.setattr(jit, "_PENDING", [])
     if jit.compiler() is None:
         pytest.skip("no C compiler on this machine")
     return tmp_path
@@ -67,12 +68,14 @@ def test_compiled_reproduces_the_virtual_machine_bit_for_bit(cache):
 def test_a_miss_compiles_in_the_background_for_the_next_process(cache):
     fn = _branchy()
     assert jit.compiled(fn).class_name() == "SXFunction"  # this process keeps the VM
+    assert jit.pending() == [fn.name()]
     so = jit.library_path(fn, jit.compiler())
     assert so.with_suffix(".lock").exists()
     deadline = time.time() + 120
     while not so.exists() and time.time() < deadline:
         time.sleep(0.1)
     assert jit.compiled(fn).class_name() == "External"
+    assert jit.pending() == [fn.name()]  # (only the miss)
     while so.with_suffix(".lock").exists() and time.time() < deadline:
         time.sleep(0.1)
     assert sorted(p.suffix for p in cache.iterdir()) == [".so"]  # source and lock removed
@@ -190,3 +193,27 @@ def test_a_lock_left_by_a_dead_compilation_is_taken_over(cache):
     alive = cache / "jit-other.lock"
     alive.write_text(str(os.getpid()))
     assert not jit._stale(alive)
+
+
+@pytest.mark.parametrize("compiling", [True, False])
+def test_lgpforce_solve_says_when_it_ran_while_compiling(cache, monkeypatch, capsys, compiling):
+    """``lgpforce solve`` ends with a note on stderr when it planned paths in the VM while the
+    compiled functions were being built (a first run on a machine), and says nothing once
+    they are in the cache or with --quiet / --json."""
+    from lgpforce import cli
+
+    def solve(args):  # what a solve leaves behind, without solving
+        if compiling:
+            jit._PENDING.append("path_rows")
+        return 0
+
+    from lgpforce import path_worker
+
+    monkeypatch.setattr(cli, "_cmd_solve", solve)
+    monkeypatch.setattr(path_worker, "prestart", lambda: None)
+    for flags in ([], ["--quiet"], ["--json"]):
+        jit._PENDING.clear()
+        assert cli.main(["solve", "problems/nut_fingers.yaml", *flags]) == 0
+        err = capsys.readouterr().err
+        assert ("being compiled in the background" in err) == (compiling and not flags)
+        assert str(cache) in err or not (compiling and not flags)
