@@ -170,17 +170,14 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
             if started is not None or so.with_suffix(".lock").exists():
                 _PENDING.append(fn.name())
             return fn
+        lock = so.with_suffix(".lock")
+        while started is None and lock.exists() and not so.exists():  # another process's
+            if _stale(lock):  # it died compiling: compile it here (one attempt)
+                started = _start(fn, so, cc, print_)
+                break
+            time.sleep(0.1)
         if started is not None:
             started.wait()
-        else:  # another process is compiling it (or died doing so: then compile it here)
-            lock = so.with_suffix(".lock")
-            while lock.exists() and not so.exists():
-                if _stale(lock):
-                    started = _start(fn, so, cc, print_)
-                    if started is not None:
-                        started.wait()
-                    break
-                time.sleep(0.1)
     return _load(fn, so, print_) if so.exists() else fn
 
 
@@ -206,19 +203,19 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
     import casadi as ca
 
     lock = so.with_suffix(".lock")
+    stem = so.stem.replace("-", "_")  # of the sources (the generator's name: a C identifier)
     try:
         so.parent.mkdir(parents=True, exist_ok=True)
         if lock.exists() and _stale(lock):
             lock.unlink(missing_ok=True)
-            for left in so.parent.glob(f"{so.stem.replace('-', '_')}_*.c"):
+            for left in so.parent.glob(f"{stem}_*.c"):
                 left.unlink(missing_ok=True)  # the source a dead compilation left
         fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         os.write(fd, str(os.getpid()).encode())
         os.close(fd)
     except OSError:
         return None
-    # (the generator's name must be a C identifier)
-    source = so.with_name(f"{so.stem.replace('-', '_')}_{os.getpid()}.c")
+    source = so.with_name(f"{stem}_{os.getpid()}.c")
     try:
         generator = ca.CodeGenerator(source.name, {})
         generator.add(fn)

@@ -817,6 +817,7 @@ def patch_feasible_batch(
     G = np.ascontiguousarray(np.swapaxes(G, 1, 2))  # (B, 6, 4k)
     lam = _nnls_batch(G, -w, 50 * G.shape[2])
     res = np.einsum("bij,bj->bi", G, lam) + w
+    # (each case's residual norm against _feasible_tol(w, 1e-9), for the whole batch at once)
     return np.sqrt((res * res).sum(axis=1)) <= 1e-9 * np.sqrt((w * w).sum(axis=1)) + 1e-12
 
 

@@ -541,6 +541,9 @@ def _scatter(block: ca.Sparsity, n: int, s: int, nq: int) -> tuple[ca.Sparsity, 
 
 
 _SOLVERS: dict[tuple, _Solver] = {}
+#: The arm (model, finger opening) of every shipped problem: the program that the path worker
+#: builds before its first task and that :func:`compile_program` compiles.
+DEFAULT_ARM = ("panda", 0.04)
 
 
 def compile_program(options: PathOptions | None = None) -> int:
@@ -549,18 +552,21 @@ def compile_program(options: PathOptions | None = None) -> int:
     (``lgpforce.jit``); how many are compiled (0 with the JIT off or no compiler). The
     benchmarks call it first, so that no run pays or misses the one-time compilation."""
     options = options or PathOptions()
-    program = _Solver(load_arm("panda", 0.04), _link_spheres("panda", 0.04), options.waypoints,
-                      options.slots, options, wait=True)
+    program = _new_solver(*DEFAULT_ARM, options.waypoints, options, wait=True)
     _ = program.solver  # the Jacobian's functions are compiled with the solver
     return program.compiled
+
+
+def _new_solver(model_name: str, finger_opening: float, n: int, options: PathOptions,
+                wait: bool = False) -> _Solver:
+    return _Solver(load_arm(model_name, finger_opening),
+                   _link_spheres(model_name, finger_opening), n, options.slots, options, wait)
 
 
 def _solver(model_name: str, finger_opening: float, n: int, options: PathOptions) -> _Solver:
     key = (model_name, float(finger_opening), n, options.slots, options.max_iter)
     if key not in _SOLVERS:
-        model = load_arm(model_name, finger_opening)
-        _SOLVERS[key] = _Solver(model, _link_spheres(model_name, finger_opening), n,
-                                options.slots, options)
+        _SOLVERS[key] = _new_solver(model_name, finger_opening, n, options)
     return _SOLVERS[key]
 
 

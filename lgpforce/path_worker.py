@@ -253,7 +253,7 @@ def _serve(answer_fd: int) -> None:
     from lgpforce import path
 
     # the whole program, Ipopt included (the planning process builds that on first need)
-    _ = path._solver("panda", 0.04, path.PathOptions().waypoints, path.PathOptions()).solver
+    _ = path._solver(*path.DEFAULT_ARM, path.PathOptions().waypoints, path.PathOptions()).solver
     _write(out, ("ready", _source()))
     planners: dict[str, Any] = {}
     while True:
