@@ -10,10 +10,11 @@ those variables alone (the *closure*). Dropping every other row relaxes the prog
 the closure has no feasible point neither has the skeleton: it is rejected in milliseconds
 instead of after a full elastic Ipopt solve.
 
-The closure is solved as an elastic program (every row relaxed by a slack, the sum of the
-slacks minimised, each slack starting at its row's excess so the start is feasible) from the
-skeleton's initial guess and from one perturbed start; only when both
-need slack, and a whole constraint group is violated at the optimum, is the skeleton pruned.
+A closure whose rows all hold at the skeleton's initial guess passes as it is. Any other is
+solved as an elastic program (every row relaxed by a slack, the sum of the slacks minimised,
+each slack starting at its row's excess so the start is feasible) from the initial guess and
+from one perturbed start; only when both need slack, and a whole constraint group is violated
+at the optimum, is the skeleton pruned.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
 """
 
@@ -172,7 +173,13 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                 y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0),
                              lo, hi)
             n = len(cl.rows)
-            s0 = np.array(_AtLevel(cl.solver.excess, level)(y0)).reshape(-1) + SLACK_PAD
+            excess = np.array(_AtLevel(cl.solver.excess, level)(y0)).reshape(-1)
+            if not attempt and np.all(excess == 0.0):
+                # the guess satisfies every row of the closure (NaN rows do not count): it
+                # proves nothing, and the elastic solve would only confirm it
+                proven = False
+                break
+            s0 = excess + SLACK_PAD
             sol = _AtLevel(cl.solver, level)(
                 x0=np.concatenate([y0, s0]),
                 lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),

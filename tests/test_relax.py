@@ -194,3 +194,40 @@ def test_the_closures_start_feasible_for_their_slacks() -> None:
         np.testing.assert_allclose(s0 - relax.SLACK_PAD, need, rtol=1e-12, atol=1e-12)
         checked += int(np.any(s0 > relax.SLACK_PAD))
     assert checked  # some closure starts outside its bounds
+
+
+def test_a_closure_its_guess_satisfies_is_not_solved() -> None:
+    """A closure whose rows all hold at the guess proves nothing: the bound passes it without
+    an elastic solve (the push-twist with the pusher: every closure of its plan starts
+    inside its bounds), and solves the ones that start outside (the nut beam's)."""
+    from lgpforce import relax
+
+    def solves(problem_file: str, skeleton: str) -> tuple[list, int, int]:
+        c = compile_skeleton(load_problem(ROOT / "problems" / problem_file), skeleton)
+        program = build_program(c, SolveOptions())
+        x0 = np.clip(program.bounds["x0"], program.bounds["lbx"], program.bounds["ubx"])
+        calls, inside = [], 0
+        for cl in relax.closures(c, program):
+            inside += int(np.all(np.array(cl.solver.excess(x0[cl.columns])) == 0.0))
+            solver = cl.solver
+
+            class Counted:
+                lo, hi, excess = solver.lo, solver.hi, solver.excess
+
+                def __call__(self, *args, _solver=solver, **kw):
+                    calls.append(1)
+                    return _solver(*args, **kw)
+
+                def stats(self, _solver=solver):
+                    return _solver.stats()
+
+            cl.solver = Counted()
+        return stability_bound(c, program)[0], len(calls), inside
+
+    violations, calls, inside = solves(
+        "bottle_pushtwist_mat_tool.yaml", "pick left pusher side; tool_twist left pusher cap "
+        "bottle; place left pusher red_mat; remove_cap left cap bottle top")
+    assert violations == [] and inside >= 1 and calls == 0
+    violations, calls, inside = solves("nut_second_arm.yaml",
+                                       "pick left spanner side; tool_twist left spanner nut bolt")
+    assert violations and inside == 0 and calls >= 2  # the beam's closure, and its restart
