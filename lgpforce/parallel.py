@@ -79,19 +79,25 @@ class SolveRecord:
     violations: list[Violation] | None
     estimate: PlanEstimate | None
     seconds: float
+    infeasible_prefix: int | None = None  # SolveResult.infeasible_prefix
 
     @classmethod
     def of(cls, r: PlanResult) -> SolveRecord:
         violations = None if r.solve is None else list(r.solve.violations)
-        return cls(r.solved, r.plan, list(r.reasons), violations, r.estimate, r.seconds)
+        prefix = None if r.solve is None else r.solve.infeasible_prefix
+        return cls(r.solved, r.plan, list(r.reasons), violations, r.estimate, r.seconds, prefix)
 
     def result(self) -> PlanResult:
-        solve = None if self.violations is None else SimpleNamespace(violations=self.violations)
+        solve = None if self.violations is None else SimpleNamespace(
+            violations=self.violations, infeasible_prefix=self.infeasible_prefix)
         return PlanResult(self.solved, self.plan, list(self.reasons), solve,  # type: ignore[arg-type]
                           None, self.seconds, self.estimate)
 
 
-Snapshot = tuple[dict[tuple, str], dict[tuple[str, float], tuple[bool, str, float | None]]]
+#: The evaluator's caches (``_Evaluator.caches``): infeasible sub-problem keys, prefix verdicts,
+#: infeasible prefixes.
+Snapshot = tuple[dict[tuple, str], dict[tuple[str, float], tuple[bool, str, float | None]],
+                 dict[tuple[str, float], str]]
 
 
 # --- worker side ---------------------------------------------------------------------------
@@ -137,7 +143,7 @@ def _init_worker(problem: Problem, seed: int, threshold: float) -> None:
 def _evaluate(sk: Skeleton, snapshot: Snapshot) -> tuple[dict[SolveKey, SolveRecord], float]:
     """Task: the candidate's margin ladder on the given caches; the solves it needed."""
     ev = _WORKER["evaluator"]
-    ev.infeasible_keys, ev.prefix_verdict = dict(snapshot[0]), dict(snapshot[1])
+    ev.restore(snapshot)
     ev.records = {}
     t0 = time.perf_counter()
     evaluate_candidate(ev, sk, ev.threshold)
@@ -167,7 +173,7 @@ class _Replayer(_Evaluator):
         return record.result()
 
     def snapshot(self) -> Snapshot:
-        return dict(self.infeasible_keys), dict(self.prefix_verdict)
+        return self.caches()
 
     def replay(self, sk: Skeleton, records: dict[SolveKey, SolveRecord], commit: bool
                ) -> tuple[Attempt, PlanResult | None, float] | None:
@@ -178,12 +184,12 @@ class _Replayer(_Evaluator):
         try:
             outcome, verdict, best = evaluate_candidate(self, sk, self.threshold)
         except _Missing:
-            self.infeasible_keys, self.prefix_verdict = saved
+            self.restore(saved)
             return None
         finally:
             self.records = {}
         if not commit:
-            self.infeasible_keys, self.prefix_verdict = saved
+            self.restore(saved)
         outcome.seconds = sum(r.seconds for r in self.used)
         return outcome, verdict, best
 

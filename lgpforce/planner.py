@@ -38,7 +38,7 @@ from lgpforce.nlp import (
 from lgpforce.nlp import compile_skeleton as _compile
 from lgpforce.plan import certificate
 from lgpforce.problem import Problem
-from lgpforce.relax import stability_bound
+from lgpforce.relax import bound_verdict
 from lgpforce.robust import PlanEstimate, attach, certify, format_cost
 from lgpforce.scene import Scene
 from lgpforce.skeleton import Skeleton, SkeletonError, check_skeleton, load_skeleton
@@ -284,8 +284,12 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
         bounds = program.bounds
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
         status = "infeasible (reach bound)"
+        # a grasp out of reach after the actions before it, whatever comes next
+        last = max(v.keyframe for v in violations)
+        prefix = last if last < c.k else None
     else:
-        violations, x = stability_bound(c, program, margin if c.robust else None, options.seed)
+        violations, x, prefix = bound_verdict(c, program, margin if c.robust else None,
+                                              options.seed)
         status = "infeasible (stability bound)"
     if not violations:
         return None
@@ -293,7 +297,7 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
     return SolveResult(success=False, compiler=c, x=x, violations=violations,
                        seconds=time.perf_counter() - start, iterations=0, attempts=0,
                        n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
-                       status=status)
+                       status=status, infeasible_prefix=prefix)
 
 
 def goal_reached(c: Compiler) -> list[str]:

@@ -16,6 +16,11 @@ each slack starting at its row's excess so the start is feasible) from the initi
 from one perturbed start; only when both need slack, and a whole constraint group is violated
 at the optimum, is the skeleton pruned.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
+
+When the violations of a pruning closure all lie before the skeleton's last keyframe, the
+closure's rows in those keyframes are solved alone too: if they need slack by themselves, the
+skeleton's leading actions up to there are infeasible whatever follows, and the search prunes
+every candidate that starts with them (:func:`bound_verdict`).
 """
 
 from __future__ import annotations
@@ -142,55 +147,40 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
     point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
     closure is feasible. The verdict is kept on the program per level, and per seed only
     when a seeded restart decided it (else it holds for every seed)."""
+    violations, x, _prefix = bound_verdict(c, program, level, seed)
+    return violations, x
+
+
+def bound_verdict(c: Compiler, program: Program, level: float | None = None, seed: int = 0
+                  ) -> tuple[list[Violation], np.ndarray | None, int | None]:
+    """:func:`stability_bound`'s violations and point, and how many leading actions of the
+    skeleton are proven infeasible on their own (None unless fewer than all of them): the
+    rows of the violating closure that those actions' keyframes hold need slack by
+    themselves, so every skeleton starting with these actions is infeasible."""
     for key in ((level, None), (level, seed)):
         if key in program.bound_verdicts:
             break
     else:
-        violations, x, seeded = _stability_bound(c, program, level, seed)
+        violations, x, prefix, seeded = _stability_bound(c, program, level, seed)
         key = (level, seed if seeded else None)
-        program.bound_verdicts[key] = (violations, x)
-    violations, x = program.bound_verdicts[key]
-    return list(violations), None if x is None else x.copy()
+        program.bound_verdicts[key] = (violations, x, prefix)
+    violations, x, prefix = program.bound_verdicts[key]
+    return list(violations), None if x is None else x.copy(), prefix
 
 
 def _stability_bound(c: Compiler, program: Program, level: float | None, seed: int
-                     ) -> tuple[list[Violation], np.ndarray | None, bool]:
-    """The verdict, its point, and whether a restart drawn from ``seed`` ran."""
+                     ) -> tuple[list[Violation], np.ndarray | None, int | None, bool]:
+    """The verdict, its point, its infeasible prefix (:func:`bound_verdict`), and whether a
+    restart drawn from ``seed`` ran."""
     bounds = program.bounds
-    lbx, ubx = bounds["lbx"], bounds["ubx"]
-    x0 = np.clip(bounds["x0"], lbx, ubx)
+    x0 = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
     rng = np.random.default_rng(seed)
     report = _AtLevel(program.report, level)
     seeded = False
     for cl in closures(c, program):
-        proven = True
-        for attempt in range(2):
-            y0 = x0[cl.columns]
-            lo, hi = lbx[cl.columns], ubx[cl.columns]
-            if attempt:
-                seeded = True
-                span = np.where(np.isfinite(hi - lo), hi - lo, 2.0)
-                y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0),
-                             lo, hi)
-            n = len(cl.rows)
-            excess = np.array(_AtLevel(cl.solver.excess, level)(y0)).reshape(-1)
-            if not attempt and np.all(excess == 0.0):
-                # the guess satisfies every row of the closure (NaN rows do not count): it
-                # proves nothing, and the elastic solve would only confirm it
-                proven = False
-                break
-            s0 = excess + SLACK_PAD
-            sol = _AtLevel(cl.solver, level)(
-                x0=np.concatenate([y0, s0]),
-                lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),
-                lbg=cl.solver.lo, ubg=cl.solver.hi)
-            z = np.array(sol["x"]).reshape(-1)
-            x = x0.copy()
-            x[cl.columns] = np.clip(z[: len(cl.columns)], lo, hi)
-            if float(np.sum(z[len(cl.columns):])) <= INFEASIBLE_SLACK:
-                proven = False
-                break
-        if not proven:
+        x, restarted = _needs_slack(cl.solver, cl.columns, x0, bounds, level, rng)
+        seeded |= restarted
+        if x is None:
             continue
         values = np.array(report(x)).reshape(-1)
         out = []
@@ -203,6 +193,8 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                                      grp.keyframe, grp.action, v, grp.limit, grp.kind))
         if out:
             out.sort(key=lambda vi: -(vi.value - vi.limit))
+            prefix = _infeasible_prefix(c, program, cl, max(v.keyframe for v in out), x0,
+                                        level, rng)
             # the other side of the conflict: stability groups of the closure at their limits
             for gi in cl.groups:
                 grp, v = c.groups[gi], float(values[gi])
@@ -210,5 +202,60 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                         and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
                     out.append(Violation(grp.label, grp.keyframe, grp.action, v, grp.limit,
                                          "binding"))
-            return out, x, seeded
-    return [], None, seeded
+            return out, x, prefix, seeded
+    return [], None, None, seeded
+
+
+def _needs_slack(solver: Any, columns: np.ndarray, x0: np.ndarray, bounds: dict,
+                 level: float | None, rng: np.random.Generator
+                 ) -> tuple[np.ndarray | None, bool]:
+    """The elastic closure ``solver`` (over ``x[columns]``) from the guess ``x0`` and, if
+    that needs slack, from one perturbed start: the point of the second optimum (``x0``
+    with the closure's variables set) when both need slack, else None; and whether the
+    perturbed start was drawn from ``rng``."""
+    lo, hi = bounds["lbx"][columns], bounds["ubx"][columns]
+    for attempt in range(2):
+        y0 = x0[columns]
+        if attempt:
+            span = np.where(np.isfinite(hi - lo), hi - lo, 2.0)
+            y0 = np.clip(y0 + rng.normal(0.0, 0.25, y0.shape) * np.minimum(span, 2.0), lo, hi)
+        excess = np.array(_AtLevel(solver.excess, level)(y0)).reshape(-1)  # one per row
+        n = len(excess)
+        if not attempt and np.all(excess == 0.0):
+            # the guess satisfies every row of the closure (NaN rows do not count): it
+            # proves nothing, and the elastic solve would only confirm it
+            return None, False
+        sol = _AtLevel(solver, level)(
+            x0=np.concatenate([y0, excess + SLACK_PAD]),
+            lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),
+            lbg=solver.lo, ubg=solver.hi)
+        z = np.array(sol["x"]).reshape(-1)
+        if float(np.sum(z[len(columns):])) <= INFEASIBLE_SLACK:
+            return None, bool(attempt)
+    x = x0.copy()
+    x[columns] = np.clip(z[: len(columns)], lo, hi)
+    return x, True
+
+
+def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
+                       x0: np.ndarray, level: float | None, rng: np.random.Generator
+                       ) -> int | None:
+    """``last`` (the latest keyframe the violations of ``cl`` lie in) when it comes before
+    the skeleton's end and the rows of ``cl`` in keyframes ``1..last`` need slack without
+    the later ones; else None. Those rows, their variables and their bounds are compiled
+    from the first ``last`` actions alone, the same in every skeleton starting with them."""
+    if last >= c.k:
+        return None
+    row_keyframe = np.concatenate([np.full(grp.expr.shape[0], grp.keyframe)
+                                   for grp in c.groups])
+    rows = cl.rows[row_keyframe[cl.rows] <= last]
+    if len(rows) == len(cl.rows):
+        return last  # the closure itself lies in those keyframes
+    if not len(rows):
+        return None
+    nlp = program.nlp
+    rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
+    columns = np.array(sorted(set(cols)), dtype=int)
+    solver = _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, program.bounds)
+    x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng)
+    return None if x is None else last

@@ -6,7 +6,9 @@ Bounds, in order, for each candidate skeleton:
 1. **cache**: a forceful action whose *sub-problem key* — the action with its arguments, how
    the acted-on object is held still (resting where, held by whom, clamped, weighted) and
    how any tool in play was grasped — was already found infeasible prunes the candidate: one
-   infeasible fixturing method prunes every skeleton that relies on it;
+   infeasible fixturing method prunes every skeleton that relies on it; so does a prefix
+   that an earlier candidate's reach or stability bound proved infeasible on its own
+   (``SolveResult.infeasible_prefix``);
 2. **pose bound**: the prefix up to and including the first forceful action, solved alone
    (its verdict is cached by the prefix; every longer skeleton contains its constraints);
 3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification;
@@ -274,6 +276,8 @@ class _Evaluator:
         self.threshold = threshold
         self.infeasible_keys: dict[tuple, str] = {}
         self.prefix_verdict: dict[tuple[str, float], tuple[bool, str, float | None]] = {}
+        #: (leading actions, margin) proven infeasible on their own -> the reason
+        self.infeasible_prefixes: dict[tuple[str, float], str] = {}
         self.phases: dict[str, float] = {}  # summed over the solves (SearchResult.phases)
 
     def __call__(self, sk: Skeleton, forceful: list[int], margin: float
@@ -282,6 +286,9 @@ class _Evaluator:
         keys = {i: (margin, subproblem_key(self.problem, sk, i)) for i in forceful}
         cached = next((self.infeasible_keys[k] for k in keys.values()
                        if k in self.infeasible_keys), None)
+        if cached is None:
+            cached = next((self.infeasible_prefixes[k] for k in _prefix_keys(sk, margin)
+                           if k in self.infeasible_prefixes), None)
         if cached is not None:
             return None, Attempt(text, "cache", False, 0.0, cached, margin=margin)
         n_prefix = prefix_length(sk)
@@ -290,6 +297,7 @@ class _Evaluator:
             key = (str(prefix), margin)
             if key not in self.prefix_verdict:
                 pre = self._timed(prefix, False, margin)
+                self._note_prefix(prefix, pre, margin)
                 cost = plan_cost(pre.plan) if pre.solved else None
                 why = pre.reasons[0] if pre.reasons else ""
                 if pre.solved and cost is not None and cost > self.threshold:
@@ -304,6 +312,7 @@ class _Evaluator:
             if not ok:
                 return None, Attempt(text, "pose", False, 0.0, why, cost, margin)
         verdict = self._timed(sk, True, margin)
+        self._note_prefix(sk, verdict, margin)
         if verdict.solved:
             cost = plan_cost(verdict.plan)
             if cost <= self.threshold:
@@ -319,6 +328,22 @@ class _Evaluator:
             if _only_at(verdict, i + 1) and bound == "sequence":
                 self.infeasible_keys[keys[i]] = why
         return None, Attempt(text, bound, False, 0.0, why, margin=margin)
+
+    def caches(self) -> tuple[dict, dict, dict]:
+        """Copies of the caches (the parallel search snapshots and restores them)."""
+        return dict(self.infeasible_keys), dict(self.prefix_verdict), dict(self.infeasible_prefixes)
+
+    def restore(self, caches: tuple[dict, dict, dict]) -> None:
+        """Set the caches to copies of ``caches`` (from :meth:`caches`)."""
+        self.infeasible_keys, self.prefix_verdict, self.infeasible_prefixes = (
+            dict(cache) for cache in caches)
+
+    def _note_prefix(self, sk: Skeleton, result: PlanResult, margin: float) -> None:
+        """Keep the leading actions of ``sk`` that ``result``'s bounds proved infeasible on
+        their own (``SolveResult.infeasible_prefix``), with its reason."""
+        n = getattr(result.solve, "infeasible_prefix", None)
+        if not result.solved and n is not None and result.reasons:
+            self.infeasible_prefixes[(str(Skeleton(sk.actions[:n])), margin)] = result.reasons[0]
 
     def _timed(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """:meth:`_solve`, its phases added to :attr:`phases`."""
@@ -342,6 +367,11 @@ LEVEL_SEEDS = 1
 def level_options(options: SolveOptions, margin: float) -> SolveOptions:
     """The solve options at margin level ``margin`` (fewer restarts above the nominal)."""
     return replace(options, seeds=min(options.seeds, LEVEL_SEEDS)) if margin > 0 else options
+
+
+def _prefix_keys(sk: Skeleton, margin: float) -> list[tuple[str, float]]:
+    """The keys of ``sk``'s proper prefixes in :attr:`_Evaluator.infeasible_prefixes`."""
+    return [(str(Skeleton(sk.actions[:n])), margin) for n in range(1, len(sk))]
 
 
 def _only_at(result: PlanResult, keyframe: int) -> bool:

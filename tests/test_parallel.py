@@ -187,3 +187,27 @@ def test_cli_sweep_missing_problem_and_unreachable_cluster(tmp_path, capsys, mon
     monkeypatch.setattr(sweep, "CONNECT_TIMEOUT", "1s")
     with pytest.raises(SweepError, match="could not reach the Dask scheduler"):
         run_sweep([SURFACES], [math.inf], 1, address="tcp://127.0.0.1:9")
+
+
+def test_a_replayed_solve_carries_its_infeasible_prefix() -> None:
+    """A worker's record of a solve whose bound proved a prefix infeasible carries it, and the
+    main process's replay of that record prunes a later candidate with the same prefix
+    without any record (as the serial search does)."""
+    from lgpforce.nlp import SolveOptions
+    from lgpforce.parallel import _Recorder, _Replayer
+    from lgpforce.search import evaluate_candidate
+    from lgpforce.skeleton import parse_skeleton
+
+    problem = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    first = parse_skeleton("pick left cucumber top; place left cucumber vise; close_vise vise "
+                           "cucumber; pick left knife side; slice_cut left knife cucumber")
+    later = parse_skeleton("pick left cucumber top; place left cucumber vise; pick left knife "
+                           "top; close_vise vise cucumber; slice_cut left knife cucumber")
+    worker = _Recorder(problem, SolveOptions(), math.inf)
+    evaluate_candidate(worker, first, math.inf)
+    assert [r.infeasible_prefix for r in worker.records.values()] == [2]
+    main_process = _Replayer(problem, SolveOptions(), math.inf)
+    attempt, verdict, _best = main_process.replay(first, worker.records, commit=True)
+    assert verdict is None and attempt.bound == "sequence"
+    pruned, verdict, _best = main_process.replay(later, {}, commit=True)
+    assert verdict is None and (pruned.bound, pruned.reason) == ("cache", attempt.reason)

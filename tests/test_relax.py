@@ -231,3 +231,29 @@ def test_a_closure_its_guess_satisfies_is_not_solved() -> None:
     violations, calls, inside = solves("nut_second_arm.yaml",
                                        "pick left spanner side; tool_twist left spanner nut bolt")
     assert violations and inside == 0 and calls >= 2  # the beam's closure, and its restart
+
+
+def test_the_bounds_name_the_prefix_that_is_infeasible_on_its_own() -> None:
+    """The reach bound's grasp and the stability bound's closure rows fix how many leading
+    actions are infeasible whatever follows: the cucumber into the occupied vise (the
+    closure's rows of keyframes 1-2 need slack alone), the right arm's grasp on the far
+    spanner (keyframe 1); none when the violation is at the skeleton's last action."""
+    from lgpforce.planner import _compiled, bounded
+
+    def prefix(problem_file: str, skeleton: str) -> int | None:
+        problem = load_problem(ROOT / "problems" / problem_file)
+        from lgpforce.planner import check
+
+        c, program = _compiled(problem, check(problem, skeleton), 0.0, SolveOptions())
+        result = bounded(c, program, SolveOptions(), 0.0)
+        assert result is not None and not result.success
+        return result.infeasible_prefix
+
+    assert prefix("cutting_vise_block.yaml",
+                  "pick left cucumber top; place left cucumber vise; close_vise vise cucumber; "
+                  "pick left knife side; slice_cut left knife cucumber") == 2
+    assert prefix("nut_second_arm.yaml",
+                  "pick left beam top; pick right spanner side; tool_twist right spanner nut "
+                  "bolt") == 2
+    assert prefix("nut_second_arm.yaml",
+                  "pick left spanner side; tool_twist left spanner nut bolt") is None

@@ -84,13 +84,37 @@ def test_second_arm_or_weight_fixtures_the_beam() -> None:
     assert fixing[0].startswith("held by right") or fixing[0] == "weight on table"
 
 
-def test_cutting_moves_the_block_then_vises_the_vegetable() -> None:
-    _result, skeleton, fixing = found("cutting_vise_block.yaml", 7)
+@pytest.fixture(scope="module")
+def vise_block():
+    return found("cutting_vise_block.yaml", 7)
+
+
+def test_cutting_moves_the_block_then_vises_the_vegetable(vise_block) -> None:
+    _result, skeleton, fixing = vise_block
     actions = skeleton.split("; ")
     assert actions[0] == "pick left block top" and actions[1].startswith("place left block")
     assert "place left cucumber vise" in skeleton and "close_vise vise cucumber" in skeleton
     assert actions[-1] == "slice_cut left knife cucumber"
     assert fixing == ["vise vise", "vise vise"]
+
+
+def test_a_prefix_infeasible_on_its_own_prunes_the_candidates_that_start_with_it(
+        vise_block) -> None:
+    """The block fills the vise: once a candidate's stability bound shows that its first two
+    actions (the cucumber into the vise) are infeasible by themselves, every later candidate
+    starting with them is pruned by that reason, without a compile. The whole keyframe NLP of
+    the two actions (not the bound) agrees that they are infeasible."""
+    result, _skeleton, _fixing = vise_block
+    start = "pick left cucumber top; place left cucumber vise"
+    tried = [a for a in result.attempts if a.skeleton.startswith(start + "; ")]
+    assert len(tried) >= 3
+    first, rest = tried[0], tried[1:]
+    assert first.bound == "sequence" and "cucumber clear of block" in first.reason
+    assert "at keyframe 2" in first.reason
+    assert all(a.bound == "cache" and a.reason == first.reason for a in rest)
+    problem = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    prefix = solve_skeleton(problem, start, require_goal=False)
+    assert not prefix.solved and prefix.solve.status == "infeasible"  # the NLP's verdict
 
 
 def _cli(*args: str):
