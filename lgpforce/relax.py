@@ -244,7 +244,7 @@ def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
     the skeleton's end and the rows of ``cl`` in keyframes ``1..last`` need slack without
     the later ones; else None. Those rows, their variables and their bounds are compiled
     from the first ``last`` actions alone, the same in every skeleton starting with them."""
-    if last >= c.k:
+    if not 1 <= last < c.k:
         return None
     row_keyframe = np.concatenate([np.full(grp.expr.shape[0], grp.keyframe)
                                    for grp in c.groups])
