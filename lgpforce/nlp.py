@@ -1304,8 +1304,8 @@ class SolveResult:
     seeded: bool = False
     #: taken from an identical earlier solve of the same program (``lgpforce.planner``)
     reused: bool = False
-    #: how many leading actions the reach or stability bound proved infeasible on their own,
-    #: when fewer than the skeleton's (every skeleton starting with them is infeasible too)
+    #: how many leading actions (all of them, or fewer) the reach or stability bound proved
+    #: infeasible on their own: every skeleton starting with them is infeasible too
     infeasible_prefix: int | None = None
 
     def evaluate(self, expr: Any) -> Any:

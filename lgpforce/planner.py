@@ -285,8 +285,7 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
         status = "infeasible (reach bound)"
         # a grasp out of reach after the actions before it, whatever comes next
-        last = max(v.keyframe for v in violations)
-        prefix = last if last < c.k else None
+        prefix = min(v.keyframe for v in violations)
     else:
         violations, x, prefix = bound_verdict(c, program, margin if c.robust else None,
                                               options.seed)

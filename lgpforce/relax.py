@@ -17,10 +17,10 @@ from one perturbed start; only when both need slack, and a whole constraint grou
 at the optimum, is the skeleton pruned.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
 
-When the violations of a pruning closure all lie before the skeleton's last keyframe, the
-closure's rows in those keyframes are solved alone too: if they need slack by themselves, the
-skeleton's leading actions up to there are infeasible whatever follows, and the search prunes
-every candidate that starts with them (:func:`bound_verdict`).
+A pruning closure also tells how many leading actions are infeasible whatever follows: those
+up to the latest keyframe its violations lie in, when the closure's rows in those keyframes
+need slack by themselves (the whole closure, or those rows solved alone). The search then
+prunes every candidate that starts with them (:func:`bound_verdict`).
 """
 
 from __future__ import annotations
@@ -154,8 +154,8 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
 def bound_verdict(c: Compiler, program: Program, level: float | None = None, seed: int = 0
                   ) -> tuple[list[Violation], np.ndarray | None, int | None]:
     """:func:`stability_bound`'s violations and point, and how many leading actions of the
-    skeleton are proven infeasible on their own (None unless fewer than all of them): the
-    rows of the violating closure that those actions' keyframes hold need slack by
+    skeleton (all of them, or fewer; None if none are proven) are infeasible on their own:
+    the rows of the violating closure that those actions' keyframes hold need slack by
     themselves, so every skeleton starting with these actions is infeasible."""
     for key in ((level, None), (level, seed)):
         if key in program.bound_verdicts:
@@ -183,14 +183,7 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
         if x is None:
             continue
         values = np.array(report(x)).reshape(-1)
-        out = []
-        for gi in cl.groups:
-            grp = c.groups[gi]
-            tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
-            v = float(values[gi])
-            if not np.isfinite(v) or v > grp.limit + tol:
-                out.append(Violation(f"{grp.label} (stability bound: whatever the arms do)",
-                                     grp.keyframe, grp.action, v, grp.limit, grp.kind))
+        out = _violated(c, cl.groups, values)
         if out:
             out.sort(key=lambda vi: -(vi.value - vi.limit))
             prefix = _infeasible_prefix(c, program, cl, max(v.keyframe for v in out), x0,
@@ -206,13 +199,28 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
     return [], None, None, seeded
 
 
+def _violated(c: Compiler, groups: list[int], values: np.ndarray) -> list[Violation]:
+    """The groups among ``groups`` (indices into ``c.groups``) that ``values`` (the report
+    at a closure's optimum) violate beyond their tolerance, as bound violations."""
+    out = []
+    for gi in groups:
+        grp = c.groups[gi]
+        tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
+        v = float(values[gi])
+        if not np.isfinite(v) or v > grp.limit + tol:
+            out.append(Violation(f"{grp.label} (stability bound: whatever the arms do)",
+                                 grp.keyframe, grp.action, v, grp.limit, grp.kind))
+    return out
+
+
 def _needs_slack(solver: Any, columns: np.ndarray, x0: np.ndarray, bounds: dict,
-                 level: float | None, rng: np.random.Generator
+                 level: float | None, rng: np.random.Generator, converged: bool = False
                  ) -> tuple[np.ndarray | None, bool]:
     """The elastic closure ``solver`` (over ``x[columns]``) from the guess ``x0`` and, if
     that needs slack, from one perturbed start: the point of the second optimum (``x0``
     with the closure's variables set) when both need slack, else None; and whether the
-    perturbed start was drawn from ``rng``."""
+    perturbed start was drawn from ``rng``. With ``converged`` a solve that Ipopt does not
+    report as converged proves nothing either."""
     lo, hi = bounds["lbx"][columns], bounds["ubx"][columns]
     for attempt in range(2):
         y0 = x0[columns]
@@ -222,15 +230,16 @@ def _needs_slack(solver: Any, columns: np.ndarray, x0: np.ndarray, bounds: dict,
         excess = np.array(_AtLevel(solver.excess, level)(y0)).reshape(-1)  # one per row
         n = len(excess)
         if not attempt and np.all(excess == 0.0):
-            # the guess satisfies every row of the closure (NaN rows do not count): it
-            # proves nothing, and the elastic solve would only confirm it
+            # the guess satisfies every row of the closure (or a row is NaN there, which
+            # fmax reads as 0): it proves nothing, and passing a closure never prunes
             return None, False
         sol = _AtLevel(solver, level)(
             x0=np.concatenate([y0, excess + SLACK_PAD]),
             lbx=np.concatenate([lo, np.zeros(n)]), ubx=np.concatenate([hi, np.full(n, np.inf)]),
             lbg=solver.lo, ubg=solver.hi)
         z = np.array(sol["x"]).reshape(-1)
-        if float(np.sum(z[len(columns):])) <= INFEASIBLE_SLACK:
+        if (float(np.sum(z[len(columns):])) <= INFEASIBLE_SLACK
+                or (converged and not solver.stats().get("success", False))):
             return None, bool(attempt)
     x = x0.copy()
     x[columns] = np.clip(z[: len(columns)], lo, hi)
@@ -240,22 +249,29 @@ def _needs_slack(solver: Any, columns: np.ndarray, x0: np.ndarray, bounds: dict,
 def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
                        x0: np.ndarray, level: float | None, rng: np.random.Generator
                        ) -> int | None:
-    """``last`` (the latest keyframe the violations of ``cl`` lie in) when it comes before
-    the skeleton's end and the rows of ``cl`` in keyframes ``1..last`` need slack without
-    the later ones; else None. Those rows, their variables and their bounds are compiled
-    from the first ``last`` actions alone, the same in every skeleton starting with them."""
-    if not 1 <= last < c.k:
+    """``last`` (the latest keyframe the violations of ``cl`` lie in) when the rows of ``cl``
+    in keyframes ``1..last`` are infeasible without the later ones: the whole closure when it
+    lies in those keyframes, else those rows solved alone as the closure was (from the guess
+    and a perturbed start, both converged, a whole group violated at the optimum). Those
+    rows, their variables and bounds are compiled from the first ``last`` actions alone, the
+    same in every skeleton starting with them; else None."""
+    if not 1 <= last <= c.k:
         return None
     row_keyframe = np.concatenate([np.full(grp.expr.shape[0], grp.keyframe)
                                    for grp in c.groups])
     rows = cl.rows[row_keyframe[cl.rows] <= last]
     if len(rows) == len(cl.rows):
         return last  # the closure itself lies in those keyframes
-    if not len(rows):
+    groups = [gi for gi in cl.groups if c.groups[gi].keyframe <= last]
+    if not len(rows) or not groups:
         return None
     nlp = program.nlp
-    rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
+    _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
     columns = np.array(sorted(set(cols)), dtype=int)
     solver = _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, program.bounds)
-    x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng)
-    return None if x is None else last
+    x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng,
+                                 converged=True)
+    if x is None:
+        return None
+    values = np.array(_AtLevel(program.report, level)(x)).reshape(-1)
+    return last if _violated(c, groups, values) else None

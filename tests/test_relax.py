@@ -236,8 +236,9 @@ def test_a_closure_its_guess_satisfies_is_not_solved() -> None:
 def test_the_bounds_name_the_prefix_that_is_infeasible_on_its_own() -> None:
     """The reach bound's grasp and the stability bound's closure rows fix how many leading
     actions are infeasible whatever follows: the cucumber into the occupied vise (the
-    closure's rows of keyframes 1-2 need slack alone), the right arm's grasp on the far
-    spanner (keyframe 1); none when the violation is at the skeleton's last action."""
+    closure's rows of keyframes 1-2 need slack alone, not those of the slice at 5), the
+    right arm's grasp on the far spanner (action 2, the first out of reach), the whole
+    spanner twist on the bare beam (its closure lies in its two keyframes)."""
     from lgpforce.planner import _compiled, bounded
 
     def prefix(problem_file: str, skeleton: str) -> int | None:
@@ -256,4 +257,4 @@ def test_the_bounds_name_the_prefix_that_is_infeasible_on_its_own() -> None:
                   "pick left beam top; pick right spanner side; tool_twist right spanner nut "
                   "bolt") == 2
     assert prefix("nut_second_arm.yaml",
-                  "pick left spanner side; tool_twist left spanner nut bolt") is None
+                  "pick left spanner side; tool_twist left spanner nut bolt") == 2
