@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from lgpforce import __version__
+from lgpforce.outputs import unwritable, write_text
 
 if TYPE_CHECKING:
     from lgpforce.problem import Problem
@@ -254,17 +255,24 @@ def _cmd_skeletons(args: argparse.Namespace) -> int:
 
 def _load_plan(args: argparse.Namespace) -> tuple[dict, Problem] | None:
     """The plan certificate ``args.plan`` and its problem, or None after printing why not."""
-    from lgpforce.plan import load
+    from lgpforce.plan import load, mismatch
     from lgpforce.problem import ProblemError, load_problem
 
     try:
         plan = load(args.plan)
-        return plan, load_problem(args.problem or plan["problem"]["file"])
+        problem = load_problem(args.problem or plan["problem"]["file"])
     except ProblemError as exc:
         print(f"error: {exc}", file=sys.stderr)
-    except (OSError, ValueError, KeyError) as exc:
+        return None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"error: {args.plan}: not a readable plan certificate ({exc})", file=sys.stderr)
-    return None
+        return None
+    wrong = mismatch(plan, problem)
+    if wrong:
+        given = f"--problem {args.problem}" if args.problem else str(problem.source)
+        print(f"error: {args.plan}: not a plan of {given}: {wrong}", file=sys.stderr)
+        return None
+    return plan, problem
 
 
 def load_solved_plan(args: argparse.Namespace, verb: str):
@@ -423,7 +431,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.out:
-        Path(args.out).write_text(table + "\n")
+        write_text(args.out, table + "\n")
         print(f"table written to {args.out}")
     else:
         print(table)
@@ -590,16 +598,53 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return cmd_simulate(args)
 
 
+#: The output options of the commands: option, attribute, whether it names a directory
+#: (``solve --json`` is a flag, ``simulate --json FILE`` a file: only text values are paths).
+OUTPUT_OPTIONS = (("--out", "out", False), ("--html", "html", False), ("--json", "json", False),
+                  ("--mjcf", "mjcf", True))
+
+
+def bad_arguments(args: argparse.Namespace) -> str | None:
+    """What is wrong with arguments that argparse cannot check, before any work is done: an
+    output that cannot be written, a length or time limit that allows nothing."""
+    for option, attr, directory in OUTPUT_OPTIONS:
+        value = getattr(args, attr, None)
+        if isinstance(value, str):
+            why = unwritable(value, option, directory)
+            if why:
+                return why
+    if args.command == "export" and args.format is None and not str(args.out).lower(
+            ).endswith((".json", ".csv")):
+        return f"--out: expected a .json or .csv file name (or give --format), got {args.out}"
+    max_length = getattr(args, "max_length", None)
+    if max_length is not None and max_length < 1:
+        return f"--max-length: expected a positive number of actions, got {max_length}"
+    time_limit = getattr(args, "time_limit", None)
+    if time_limit is not None and not time_limit > 0:
+        return f"--time-limit: expected seconds > 0, got {time_limit}"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``lgpforce`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    wrong = bad_arguments(args)
+    if wrong:
+        print(f"error: {wrong}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.func is _cmd_solve and args.workers == 1:
         from lgpforce import path_worker
 
         # the path worker's imports run beside this process's own (docs/path.md)
         path_worker.prestart()
-    code = int(args.func(args))
+    try:
+        code = int(args.func(args))
+    except BrokenPipeError:  # the reader of the output went away (``| head``): stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_NO_PLAN
     if args.func is _cmd_solve and not (args.quiet or args.json):
         _note_compiling()
     return code

@@ -43,6 +43,7 @@ from typing import Any, Protocol
 import numpy as np
 import pinocchio as pin
 
+from lgpforce.outputs import write_text
 from lgpforce.problem import Box, Cylinder, Problem, root_object
 from lgpforce.spatial import homogeneous, inverse, list_to_pose, pose_to_list
 
@@ -1179,14 +1180,14 @@ def export(plan: dict[str, Any], problem: Problem, fmt: str = "json",
     doc = _export_doc(plan, problem, model)
     if fmt == "json":
         if path is not None:
-            Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+            write_text(path, json.dumps(doc, indent=1) + "\n")
         return doc
     files = _csv_files(doc)
     if path is not None:
         p = Path(path)
         stem = p.with_suffix("") if p.suffix else p
         for name, text in files.items():
-            Path(f"{stem}_{name}").write_text(text)
+            write_text(f"{stem}_{name}", text)
     return files
 
 

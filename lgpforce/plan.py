@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
@@ -19,6 +19,9 @@ from lgpforce.nlp import ChainJoint, Compiler, SolveResult
 from lgpforce.scene import GRASP_FRAME
 from lgpforce.skeleton import Action
 from lgpforce.spatial import homogeneous, inverse, pose_to_list
+
+if TYPE_CHECKING:
+    from lgpforce.problem import Problem
 
 FORMAT = 1
 _SYMBOLIC = (ca.SX, ca.DM, ca.MX)
@@ -222,12 +225,45 @@ def _joint_doc(j: ChainJoint, refs: dict[str, Any], values: list[np.ndarray]) ->
 
 def save(doc: dict[str, Any], path: str | Path) -> None:
     """Write a certificate as pretty JSON."""
-    Path(path).write_text(json.dumps(doc, indent=1, allow_nan=True) + "\n")
+    from lgpforce.outputs import write_text
+
+    write_text(path, json.dumps(doc, indent=1, allow_nan=True) + "\n")
 
 
 def load(path: str | Path) -> dict[str, Any]:
     """Read a certificate, checking its format version."""
     doc = json.loads(Path(path).read_text())
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object (a plan certificate), got "
+                         f"{type(doc).__name__}")
     if doc.get("format") != FORMAT:
         raise ValueError(f"{path}: plan format {doc.get('format')!r}, expected {FORMAT}")
     return doc
+
+
+def mismatch(plan: dict[str, Any], problem: Problem) -> str | None:
+    """Why ``plan`` cannot be a plan of ``problem`` (None if it can): another domain, or a
+    robot, object, vise or task operation the plan names and the problem does not have."""
+    made_for = plan.get("problem") or {}
+    domain = made_for.get("domain")
+    if domain is not None and domain != problem.domain:
+        return (f"the plan is for the {domain} domain, the problem {problem.name!r} for the "
+                f"{problem.domain} domain")
+    keyframes = plan.get("keyframes") or []
+    named = {
+        "robot": ({r.get("name") for r in plan.get("robots") or []}
+                  | {r for kf in keyframes for r in kf.get("q") or {}},
+                  {r.name for r in problem.robots}),
+        "object": ({o for kf in keyframes for o in kf.get("objects") or {}},
+                   {o.name for o in problem.objects}),
+        "vise": ({v for kf in keyframes for v in kf.get("vises") or {}},
+                 {v.name for v in problem.vises}),
+        "task operation": ({op.get("operation") for op in plan.get("forceful_operations") or []},
+                           set(problem.task.operations)),
+    }
+    for kind, (used, known) in named.items():
+        missing = sorted(str(n) for n in used - known)
+        if missing:
+            return (f"the plan names the {kind} {missing[0]!r}, which problem {problem.name!r} "
+                    f"does not have (the plan was made for {made_for.get('name')!r})")
+    return None

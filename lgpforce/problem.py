@@ -347,8 +347,28 @@ def _describe(err: dict) -> str:
 _SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
+class _DuplicateKey(yaml.constructor.ConstructorError):
+    """A mapping names the same key twice (YAML would keep the last one silently)."""
+
+
 class _Loader(_SafeLoader):  # type: ignore[misc, valid-type]
-    """YAML 1.2 booleans: only true/false. YAML 1.1 would read the key ``on:`` as True."""
+    """YAML 1.2 booleans: only true/false. YAML 1.1 would read the key ``on:`` as True. A key
+    given twice in one mapping is an error, not the last one winning."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        lines: dict[object, int] = {}
+        for key_node, _value in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # ``<<: *anchor``: its keys may be overridden here
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                first = lines.setdefault(key, key_node.start_mark.line)
+            except TypeError:  # an unhashable key: the constructor names it
+                break
+            if first != key_node.start_mark.line:
+                raise _DuplicateKey(None, None, f"key {key!r} given twice (lines {first + 1} "
+                                    f"and {key_node.start_mark.line + 1})", key_node.start_mark)
+        return super().construct_mapping(node, deep)
 
 
 _Loader.yaml_implicit_resolvers = {
@@ -371,6 +391,8 @@ def _read_yaml(path: Path) -> object:
         raise ProblemError(path, [("", f"cannot read the file ({exc})")]) from None
     try:
         return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except _DuplicateKey as exc:
+        raise ProblemError(path, [("", f"{exc.problem}: remove one")]) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -599,4 +621,12 @@ def _task_checks(p: Problem, objects: dict[str, Object]) -> list[tuple[str, str]
             issues.append((f"task.operations.{name}.object", f"unknown object {op.object!r}"))
         if not all(math.isfinite(x) for x in op.wrench):
             issues.append((f"task.operations.{name}.wrench", "expected finite numbers"))
+    if p.task.forbid:
+        from lgpforce.logic import load_domain  # deferred: the symbolic layer, only here
+
+        actions = load_domain(p.domain).actions
+        for i, name in enumerate(p.task.forbid):
+            if name not in actions:
+                issues.append((f"task.forbid[{i}]", f"unknown action {name!r} for domain "
+                               f"{p.domain}: expected one of {', '.join(sorted(actions))}"))
     return issues

@@ -56,6 +56,7 @@ import mujoco
 import numpy as np
 
 from lgpforce import mechanics as mech
+from lgpforce.outputs import write_text
 from lgpforce.problem import Box, Cylinder, Problem, shape_height
 from lgpforce.robust import Perturbation, edge_distance, wilson_interval
 from lgpforce.spatial import cross3, inverse, list_to_pose, rot_z
@@ -1569,7 +1570,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             path.write_text(scene_xml(plan, problem, o.keyframe))
             print(f"  scene of keyframe {o.keyframe} written to {path}")
     if args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=1, default=float) + "\n")
+        write_text(args.json, json.dumps(doc, indent=1, default=float) + "\n")
     return 0 if report.nominal_held else 1
 
 

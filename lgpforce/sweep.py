@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from lgpforce.outputs import write_text
 from lgpforce.problem import Problem, load_problem
 
 #: How long to wait for the scheduler of an existing cluster (``--address``).
@@ -214,8 +215,7 @@ def write_rows(rows: Sequence[SweepRow], out: str | Path, title: str = "") -> Pa
     """Write ``.csv`` as CSV, anything else as markdown."""
     path = Path(out)
     text = rows_csv(rows) if path.suffix.lower() == ".csv" else rows_markdown(rows, title) + "\n"
-    path.write_text(text)
-    return path
+    return write_text(path, text)
 
 
 def describe_run(workers: int, address: str | None, seconds: float, cells: int) -> str:

@@ -258,6 +258,10 @@ def _check_operation(report: VerifyReport, problem: Problem, robots: PlanRobots,
                      q: dict[str, np.ndarray], poses: dict[str, np.ndarray], kf: dict) -> None:
     where = f"keyframe {op['keyframe']} {op['operation']}"
     task = np.array(op["task_wrench"], float)
+    spec = problem.task.operations[op["operation"]]
+    report.expect(np.array_equal(task, np.array(spec.wrench, float)),
+                  f"{where}: the plan's task wrench {task.tolist()} is not the problem's "
+                  f"{list(spec.wrench)}")
     local = np.array(op["exerted_wrench_local"], float)
     extra = local - task
     decision = op["decision"]
@@ -272,7 +276,6 @@ def _check_operation(report: VerifyReport, problem: Problem, robots: PlanRobots,
     report.expect(_close_wrench(mech.transform_wrench(F[:3, :3], F[:3, 3], local),
                                 op["exerted_wrench_world"]),
                   f"{where}: exerted wrench in world does not match its task frame")
-    spec = problem.task.operations[op["operation"]]
     obj = problem.object(spec.object)
     T = poses[obj.name]
     if problem.domain == "cutting":  # the cut point is chosen along the vegetable's top

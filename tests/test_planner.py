@@ -259,6 +259,56 @@ def test_cli_solve_exit_codes(tmp_path: Path) -> None:
     assert "bottle-table limit surface" in infeasible.stdout
 
 
+def test_cli_bad_outputs_and_limits_exit_2_before_any_work(tmp_path: Path) -> None:
+    """Outputs that cannot be written and limits that allow nothing are refused before the
+    search runs (no plan is computed and then lost); a missing directory is created."""
+    from lgpforce.cli import main
+
+    problem = str(PROBLEMS / "nut_fingers.yaml")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    cases = [(["solve", problem, "--out", str(tmp_path)], "is a directory; expected a file"),
+             (["solve", problem, "--out", str(blocker / "plan.json")], "is a file, so"),
+             (["solve", problem, "--html", str(tmp_path)], "--html:"),
+             (["solve", problem, "--max-length", "0"], "--max-length: expected a positive"),
+             (["skeletons", problem, "--max-length", "-2"], "--max-length:"),
+             (["solve", problem, "--time-limit", "-5"], "--time-limit: expected seconds > 0"),
+             (["simulate", "plan.json", "--mjcf", str(blocker)], "is a file; expected a dir"),
+             (["export", "plan.json", "--out", "x.txt"], "expected a .json or .csv file")]
+    for argv, message in cases:
+        result = _cli(*argv)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, argv
+        assert message in result.stderr and "searching" not in result.stderr, argv
+    out = tmp_path / "new" / "dir" / "plan.json"
+    assert main(["solve", problem, "--quiet", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["status"] == "solved"
+
+
+def test_cli_a_plan_checked_against_another_problem(tmp_path: Path) -> None:
+    """A plan read with ``--problem`` of another domain, or naming objects the problem lacks,
+    is refused (exit 2); of a problem with the same scene but another task, verify fails on
+    the task wrench (the loose nut's 3 N*m plan is not a plan for the 12.5 N*m nut)."""
+    out = tmp_path / "plan.json"
+    assert _cli("solve", str(PROBLEMS / "nut_fingers.yaml"), "--quiet", "--out",
+                str(out)).returncode == 0
+    other = _cli("verify", str(out), "--problem", str(PROBLEMS / "bottle_fixturing_two_arms.yaml"))
+    assert other.returncode == 2 and "Traceback" not in other.stderr
+    assert "the plan is for the nut domain" in other.stderr
+    plan = json.loads(out.read_text())
+    plan["keyframes"][1]["objects"]["teapot"] = plan["keyframes"][1]["objects"]["nut"]
+    (tmp_path / "teapot.json").write_text(json.dumps(plan))
+    teapot = _cli("view", str(tmp_path / "teapot.json"), "--html", str(tmp_path / "a.html"))
+    assert teapot.returncode == 2 and "names the object 'teapot'" in teapot.stderr
+    assert not (tmp_path / "a.html").exists()
+    tight = _cli("verify", str(out), "--problem", str(PROBLEMS / "nut_weight_spanner.yaml"))
+    assert tight.returncode == 1
+    assert "the plan's task wrench [0.0, 0.0, 0.0, 0.0, 0.0, 3.0] is not the problem's [0.0, " \
+           "0.0, 0.0, 0.0, 0.0, 12.5]" in tight.stdout
+    (tmp_path / "list.json").write_text("[]")
+    listed = _cli("verify", str(tmp_path / "list.json"))
+    assert listed.returncode == 2 and "expected a JSON object" in listed.stderr
+
+
 def test_time_by_phase_lists_the_phases_in_pipeline_order_with_their_shares() -> None:
     from lgpforce.planner import time_by_phase
 

@@ -174,6 +174,30 @@ def test_duplicate_names(tmp_path: Path) -> None:
         error_of(tmp_path, data))
 
 
+def test_a_key_given_twice_is_an_error(tmp_path: Path) -> None:
+    """YAML keeps the last of two equal keys; a problem file names both lines instead (a
+    mass of 1.5 kg overridden by a later -4 is not reported as a negative mass)."""
+    text = BASE.read_text()
+    mass = next(line for line in text.splitlines() if line.strip().startswith("mass:"))
+    path = tmp_path / "p.yaml"
+    path.write_text(text.replace(mass, mass + "\n" + mass.replace(mass.strip(), "mass: -4"), 1))
+    with pytest.raises(ProblemError) as info:
+        load_problem(path)
+    first = text.splitlines().index(mass) + 1
+    assert str(info.value) == (f"{path}: key 'mass' given twice (lines {first} and "
+                               f"{first + 1}): remove one")
+    # a merge key's values may be overridden: the shipped files use `<<: *anchor`
+    assert "<<:" in text and load_problem(BASE).name
+
+
+def test_unknown_forbidden_action(tmp_path: Path) -> None:
+    data = base_data()
+    data["task"]["forbid"] = ["pick", "fly"]
+    message = str(error_of(tmp_path, data))
+    assert "task.forbid[1]: unknown action 'fly' for domain bottle: expected one of" in message
+    assert "grasp_twist" in message and "forbid[0]" not in message
+
+
 def test_attachment_cycle(tmp_path: Path) -> None:
     data = base_data()
     bottle = data["objects"][0]
