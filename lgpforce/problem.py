@@ -325,7 +325,11 @@ def _describe(err: dict) -> str:
     if kind in ("float_type", "float_parsing", "int_type", "int_parsing"):
         return f"expected a number{shown}"
     if kind in ("too_short", "too_long"):
-        return f"{err['msg'].lower()}{shown}"
+        most = "at least" if kind == "too_short" else "at most"
+        limit = ctx.get("min_length" if kind == "too_short" else "max_length", "?")
+        count = ctx.get("actual_length")
+        return f"expected {most} {limit} values" + (f", got {count}" if count is not None
+                                                    else shown)
     if kind == "literal_error":
         return f"expected {ctx.get('expected', 'one of the allowed values')}{shown}"
     if kind in ("list_type",):
