@@ -1,5 +1,5 @@
 """``python -m lgpforce`` is the ``lgpforce`` command."""
 
-from lgpforce.cli import main
+from lgpforce.cli import console
 
-raise SystemExit(main())
+console()

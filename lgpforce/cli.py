@@ -662,5 +662,33 @@ def _note_compiling() -> None:
               "plan paths faster", file=sys.stderr)
 
 
+#: Commands that end without tearing the interpreter down (:func:`console`): they leave no
+#: server, thread or cluster behind.
+QUICK_EXIT = frozenset({"check", "solve", "skeletons", "verify", "certify", "export"})
+
+
+def console() -> None:
+    """The ``lgpforce`` command: :func:`main`, then, after the commands of
+    :data:`QUICK_EXIT`, an exit that skips the interpreter's teardown. Freeing a run's
+    CasADi graphs, solvers and Pinocchio models one by one takes 0.1-0.13 s a command (a
+    fourteenth of a search's); by then the outputs are written and closed, and the path
+    worker is stopped here, as the exit handlers would."""
+    import os
+
+    argv = sys.argv[1:]
+    code = main(argv)
+    if argv and argv[0] in QUICK_EXIT:
+        from lgpforce import path_worker
+
+        path_worker.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (BrokenPipeError, OSError, ValueError):
+                pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -236,13 +236,14 @@ class PathWorker:
             pass
 
 
-def _shutdown() -> None:
+def shutdown() -> None:
+    """Stop this process's path worker, if one runs (at exit; ``lgpforce.cli.console``)."""
     worker = _WORKER[0]
     if worker is not None and not worker.dead:
         worker.close()
 
 
-atexit.register(_shutdown)
+atexit.register(shutdown)
 
 
 def _serve(answer_fd: int) -> None:

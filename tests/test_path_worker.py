@@ -204,3 +204,46 @@ def test_lgpforce_solve_starts_the_worker_before_the_heavy_imports() -> None:
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, env=dict(os.environ, **{path_worker.ENV: "0"}))
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def _processes_with(marker: str) -> list[int]:
+    """PIDs of the processes whose environment holds ``marker`` (Linux ``/proc``)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if marker.encode() in (entry / "environ").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs Linux /proc")
+def test_the_command_exits_quickly_with_its_output_whole_and_no_worker_left(tmp_path) -> None:
+    """``lgpforce solve`` leaves without the interpreter's teardown (``cli.console``): its
+    JSON line and plan file are complete, and the path worker it started is gone with it."""
+    import subprocess
+    import sys
+    import uuid
+
+    marker = f"LGPFORCE_TEST_{uuid.uuid4().hex}"
+    env = {**os.environ, marker: "1"}  # the worker inherits it (``PathWorker`` copies environ)
+    probe = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"], env=env)
+    try:
+        assert _processes_with(marker) == [probe.pid]  # the scan sees a marked process
+    finally:
+        probe.kill()
+        probe.wait()
+    out = tmp_path / "plan.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "lgpforce", "solve", str(ROOT / "problems" / "nut_fingers.yaml"),
+         "--json", "--out", str(out)], capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    line = json.loads(result.stdout)
+    assert line["status"] == "solved" and line["out"] == str(out)
+    assert json.loads(out.read_text())["status"] == "solved"
+    deadline = time.monotonic() + 5.0
+    while _processes_with(marker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_with(marker) == []
