@@ -171,7 +171,8 @@ def certificate(result: SolveResult, timing: dict[str, Any] | None = None) -> di
         doc["holding_chains"].append({"keyframe": k} | _joint_doc(j, refs, values))
     n = len(c.keyframes)
     doc["trajectory"] = {
-        "method": "keyframes only (path optimisation is not part of this release)",
+        "method": "keyframes only (the path level has not run: an infeasible plan, or one "
+                  "solved without paths)",
         "robots": {r: [doc["keyframes"][i]["q"][r] for i in range(n)] for r in c.scene.robots}}
     return doc
 

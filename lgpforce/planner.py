@@ -362,15 +362,19 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
             result = _solve_program(problem, sk, c, program, options, margin)
-    def certified() -> dict[str, Any]:
+    def certified(seconds: float | None = None) -> dict[str, Any]:
         with _phase(phases, "certificate"):
             plan = certificate(result)
         plan["timing"]["phases"] = phases
+        if seconds is not None:  # the whole call's, not the bound's or the NLP's alone
+            plan["timing"]["total_seconds"] = seconds
         return plan
 
     if not result.success:
-        return PlanResult(False, certified, [str(v) for v in result.violations[:8]], result,
-                          seconds=time.perf_counter() - start, phases=phases)
+        elapsed = time.perf_counter() - start
+        return PlanResult(False, lambda: certified(elapsed),
+                          [str(v) for v in result.violations[:8]], result, seconds=elapsed,
+                          phases=phases)
     plan = certified()
     with _phase(phases, "verify"):
         report = verify(plan, problem, collisions=check_collisions)

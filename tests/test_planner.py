@@ -309,6 +309,19 @@ def test_cli_a_plan_checked_against_another_problem(tmp_path: Path) -> None:
     assert listed.returncode == 2 and "expected a JSON object" in listed.stderr
 
 
+def test_a_rejected_skeleton_reports_the_whole_call_as_its_time() -> None:
+    """A skeleton the stability bound rejects: its certificate's total time is the whole
+    solve_skeleton call (compile, build, bound), not the bound's few milliseconds alone."""
+    problem = load_problem(PROBLEMS / "bottle_fixturing_two_arms.yaml")
+    result = solve_skeleton(problem, str(SKELETONS / "bottle_table.txt"))
+    assert not result.solved and result.solve.status == "infeasible (stability bound)"
+    timing = result.plan["timing"]
+    before = sum(v for k, v in timing["phases"].items() if k != "certificate")
+    assert timing["total_seconds"] == result.seconds
+    assert before <= timing["total_seconds"] + 1e-9
+    assert timing["total_seconds"] > result.solve.seconds  # more than the bound's own time
+
+
 def test_time_by_phase_lists_the_phases_in_pipeline_order_with_their_shares() -> None:
     from lgpforce.planner import time_by_phase
 
