@@ -181,6 +181,17 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
     return _load(fn, so, print_) if so.exists() else fn
 
 
+#: The libraries this process loaded and verified: id of the function -> (function, library).
+_LOADED: dict[int, tuple[Any, Path]] = {}
+
+
+def loaded_from(fn: Any) -> Path | None:
+    """The library ``fn`` was loaded from by :func:`compiled` (verified against its SX
+    function), or None (``fn`` runs in the VM)."""
+    entry = _LOADED.get(id(fn))
+    return entry[1] if entry is not None and entry[0] is fn else None
+
+
 def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
     """The library's function, if it reproduces ``fn``'s fingerprint; else ``fn``, and the
     library is marked ``.failed`` so that later processes do not load it again."""
@@ -189,6 +200,7 @@ def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
     try:
         ext = ca.external(fn.name(), str(so))
         if print_.matches(ext):
+            _LOADED[id(ext)] = (ext, so)
             return ext
     except RuntimeError:
         pass

@@ -73,6 +73,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -279,6 +280,240 @@ def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray
 # --- the NLP -------------------------------------------------------------------------------
 
 
+@dataclass
+class _WaypointFunctions:
+    """The per-waypoint functions a path program is assembled from (compiled where the cache
+    holds them, ``lgpforce.jit``): the sphere centres of a configuration and one waypoint's
+    rows; their Jacobians on first need (:meth:`jacobians`)."""
+
+    rows: Any
+    centres: Any
+    radii: np.ndarray  # of the arm's spheres (the held ones' are parameters)
+    s: int  # spheres per configuration, the held ones included
+    nq: int
+    #: builds (or loads) the rows' and centres' Jacobian functions and the sparsity of the
+    #: rows' Jacobian block by (qa, q, qc): called once, by the first solver that needs them
+    make_jacobians: Any
+    _jacobians: tuple[Any, Any, Any] | None = None
+
+    def jacobians(self) -> tuple[Any, Any, Any]:
+        if self._jacobians is None:
+            self._jacobians = self.make_jacobians()
+        return self._jacobians
+
+
+#: The inputs of a waypoint's rows (after its centres, and their Jacobians) that every waypoint
+#: shares: the base, the load, the held spheres, the limits and the floor.
+_SHARED = range(1, 9)
+
+
+def _waypoint_functions(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
+                        slots: int, wait: bool = False) -> _WaypointFunctions:
+    """The per-waypoint functions of ``model`` with ``link_spheres`` and ``slots`` obstacle
+    slots: from the cache's stamp of their compiled libraries (:func:`_stamped`: no SX to
+    build, 0.04 instead of 0.16 s in a fresh process), else built here (and stamped once all
+    four are compiled)."""
+    key = _stamp_key(model, link_spheres, slots)
+    return _stamped(key) or _built(model, link_spheres, slots, wait, key)
+
+
+def _built(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
+           slots: int, wait: bool, key: str) -> _WaypointFunctions:
+    """The per-waypoint functions built from the arm's SX kinematics."""
+    kin = ArmKinematics(model)
+    nq = model.nq
+    q = ca.SX.sym("q", nq)
+    Rb, pb, gl = ca.SX.sym("Rb", 3, 3), ca.SX.sym("pb", 3), ca.SX.sym("gl", 3)
+    Hc, Hr = ca.SX.sym("Hc", 3, HELD_SPHERES), ca.SX.sym("Hr", HELD_SPHERES)
+    L = ca.SX.sym("L", 21)
+    cents, radii = [], []
+    for frame, centres, rs in link_spheres:
+        R, p = kin.frame_pose(q, frame)
+        for c, r in zip(centres, rs, strict=True):
+            cents.append(R @ ca.DM(c) + p)
+            radii.append(float(r))
+    Rt, pt = kin.frame_pose(q, GRASP_FRAME)
+    held = Rt @ Hc + ca.repmat(pt, 1, HELD_SPHERES)
+    C = ca.horzcat(*cents, held)
+    s = C.shape[1]
+    Cw = Rb @ C + ca.repmat(pb, 1, s)
+    Rtw, ptw = Rb @ Rt, Rb @ pt + pb
+    # joint torques: J^T w + g, w at the grasp-frame origin (world axes, here rotated into
+    # the base axes of the Jacobian)
+    Wc, f_ex, t_ex, a_ex, f_g, com = (L[6 * 0:6], L[6:9], L[9:12], L[12:15], L[15:18],
+                                      L[18:21])
+    force = Wc[:3] + f_ex + f_g
+    moment = (Wc[3:] - ca.cross(ptw, Wc[:3]) + t_ex + ca.cross(Rtw @ a_ex, f_ex)
+              + ca.cross(Rtw @ com, f_g))
+    J = kin.frame_jacobian(q, GRASP_FRAME)
+    tau = J.T @ ca.vertcat(Rb.T @ force, Rb.T @ moment)
+    for jid in range(1, model.njoints):
+        inertia = model.inertias[jid]
+        if float(inertia.mass) == 0.0:
+            continue
+        Jc = kin.point_jacobian(q, model.names[jid], np.asarray(inertia.lever))
+        tau = tau - float(inertia.mass) * (Jc.T @ gl)
+    fk = ca.Function("path_fk", [q, Rb, pb, gl, Hc, L], [ca.cse(ca.vertcat(
+        ca.vec(Cw), ca.vec(Rtw), ptw, tau))])
+    radii_arr = np.array(radii)
+
+    # The program is assembled from two functions mapped over the waypoints, so that it
+    # is differentiated once for a generic waypoint instead of once per waypoint in one
+    # large graph: the sphere centres of a configuration with their Jacobian, and one
+    # waypoint's rows (clearances, torques, grasp-frame tracking) from its configuration
+    # and the centres at it and at its neighbours (at the last waypoint the next one is
+    # itself: that chord is exactly zero, and so are its derivatives).
+    C = ca.cse(ca.vec(Cw))
+    centres = ca.Function("path_centres", [q, Rb, pb, Hc], [C])
+    ca_v, ci_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Ci", "Cc"))
+    Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, ci_v, cc_v))
+    qb = ca.SX.sym("q", nq)
+    zt, lim = ca.SX.sym("zt"), ca.SX.sym("lim", nq)
+    sw_i, P_i = ca.SX.sym("sw"), ca.SX.sym("P", 18, s * slots)
+    Off_i, Offz_i, T_i = ca.SX.sym("Off", s, slots), ca.SX.sym("Offz", s), ca.SX.sym("T", 12)
+    rad = ca.vertcat(ca.DM(radii_arr), Hr)
+    rrep = ca.repmat(rad.T, 1, slots)
+    out = fk(qb, Rb, pb, gl, Hc, L)
+
+    def step2(a: ca.SX, b: ca.SX) -> ca.SX:  # per sphere: its squared move (1 x s)
+        return ca.sum1((b - a) ** 2)
+
+    # swept margin: a sphere's chord to a neighbouring waypoint stays clear when both ends
+    # keep half its length (distance functions are 1-Lipschitz); the root of the sum of
+    # both squared chords bounds the larger one, smoothly
+    moves = step2(Ca, Ci) + step2(Ci, Cc)
+    sweep = 0.5 * sw_i * ca.sqrt(moves + 1e-12).T
+    Ri = ca.reshape(out[3 * s:3 * s + 9], 3, 3)
+    pi = out[3 * s + 9:3 * s + 12]
+    taui = out[3 * s + 12:]
+    d = ca.repmat(Ci, 1, slots) - P_i[9:12, :]
+    lx = P_i[0, :] * d[0, :] + P_i[1, :] * d[1, :] + P_i[2, :] * d[2, :]
+    ly = P_i[3, :] * d[0, :] + P_i[4, :] * d[1, :] + P_i[5, :] * d[2, :]
+    lz = P_i[6, :] * d[0, :] + P_i[7, :] * d[1, :] + P_i[8, :] * d[2, :]
+    hx, hy, hz, ro, box, rnd = (P_i[12 + k, :] for k in range(6))
+    cyl = ca.sqrt(lx**2 + ly**2 + 1e-12) - ro
+    c1 = box * (ca.fabs(lx) - hx) + (1 - box) * cyl
+    c2 = box * (ca.fabs(ly) - hy) - (1 - box)
+    c3 = ca.fabs(lz) - hz
+    dist = ca.sqrt(ca.fmax(c1, 0) ** 2 + ca.fmax(c2, 0) ** 2 + ca.fmax(c3, 0) ** 2
+                   + 1e-10) - 1e-5
+    inside = ca.fmin(ca.fmax(c1, ca.fmax(c2, c3)), 0)
+    gap = dist + inside - rnd - rrep
+    # the slots and the floor (half-space above the standing surface's top), merged
+    E = ca.horzcat(ca.reshape(gap, s, slots) - Off_i,
+                   Ci[2, :].T - rad - zt - Offz_i) - ca.repmat(sweep, 1, slots + 1)
+    low = E[:, 0]
+    for k in range(1, slots + 1):
+        low = ca.fmin(low, E[:, k])
+    acc = 0
+    for k in range(slots + 1):
+        acc = acc + ca.exp(-(E[:, k] - low) / SOFTMIN_TAU)
+    clear = low - SOFTMIN_TAU * ca.log(acc)
+    Rg = ca.reshape(T_i[:9], 3, 3)
+    Er = Rg.T @ Ri
+    track = ca.vertcat(pi - T_i[9:12], 0.5 * ca.vertcat(Er[2, 1] - Er[1, 2],
+                                                         Er[0, 2] - Er[2, 0],
+                                                         Er[1, 0] - Er[0, 1]))
+    arm = ca.vertcat(taui / lim, track)  # the rows that depend on q directly
+    w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
+    # the per-waypoint functions as compiled code where this machine has compiled them
+    # before (lgpforce.jit: about 7x faster than CasADi's virtual machine; the rows' and
+    # centres' libraries declare their Jacobian sparsity, so CasADi finds the program's
+    # as before)
+    rows = jit.compiled(ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
+                                    [ca.vertcat(clear, arm)]), wait)
+    centres = jit.compiled(centres, wait)
+
+    def make_jacobians() -> tuple[Any, Any, Any]:
+        """The Jacobian by (qa, q, qc) of the rows, and the centres' Jacobian."""
+        # a clearance depends on its sphere's three centres only, so reverse mode takes
+        # all of them in one sweep; chained with the centres' Jacobians
+        ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
+        j_clear = ca.jacobian(clear, ca.vertcat(ca_v, ci_v, cc_v),
+                              {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
+        jac_r = ca.vertcat(
+            ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
+                       j_clear[:, 6 * s:] @ jc),
+            ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
+        rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
+                                            + w_mid, [ca.densify(jac_r)]), wait,
+                                sparsity=False)  # (only the custom Jacobian calls it)
+        centres_jac = jit.compiled(ca.Function("path_centres_jac", [q, Rb, pb, Hc],
+                                               [C, ca.jacobian(C, q)]), wait)
+        _stamp(key, (rows, centres, rows_jac, centres_jac), s, radii_arr, nq, jac_r.sparsity())
+        return rows_jac, centres_jac, jac_r.sparsity()
+
+    return _WaypointFunctions(rows, centres, radii_arr, s, nq, make_jacobians)
+
+
+#: The layout of a stamp (part of its key).
+STAMP_FORMAT = "lgpforce.path stamp 1"
+_FUNCTION_NAMES = ("path_rows", "path_centres", "path_rows_jac", "path_centres_jac")
+
+
+def _stamp_key(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
+               slots: int) -> str:
+    """What the per-waypoint functions are made from: lgpforce's own source (every module,
+    so that no change to how they are built can be missed), the versions of CasADi,
+    Pinocchio and numpy, the compiler and its flags, the arm model (Pinocchio's own
+    serialisation of it), its spheres and the slot count."""
+    import lgpforce
+
+    digest = hashlib.sha256()
+    for source in sorted(Path(lgpforce.__file__).parent.glob("*.py")):
+        digest.update(source.name.encode() + b"\0" + source.read_bytes())
+    for frame, centres, radii in link_spheres:
+        digest.update(frame.encode() + np.asarray(centres, float).tobytes()
+                      + np.asarray(radii, float).tobytes())
+    digest.update(model.saveToString().encode())
+    return "\n".join([STAMP_FORMAT, ca.__version__, pin.__version__, np.__version__,
+                      jit.FORMAT, str(jit.compiler()), " ".join(jit.FLAGS), str(slots),
+                      digest.hexdigest()])
+
+
+def _stamp(key: str, functions: tuple[Any, ...], s: int, radii: np.ndarray, nq: int,
+           block: Any) -> None:
+    """Record the compiled libraries of the four per-waypoint functions under ``key`` (only
+    when all four are: each was verified bit for bit against its SX function on loading),
+    with what a program needs besides them, so that later processes skip the SX."""
+    from lgpforce.cache import cache_file, write_atomically
+
+    libraries = [jit.loaded_from(f) for f in functions]
+    path = cache_file("path-functions", key, ".json")
+    if path is None or None in libraries or jit.mode() == "off":
+        return
+    stamp = {"libraries": [[str(so), so.stat().st_size, so.stat().st_mtime_ns]
+                           for so in libraries],
+             "s": s, "radii": radii.tolist(), "nq": nq, "block": block.serialize()}
+    write_atomically(path, json.dumps(stamp).encode())
+
+
+def _stamped(key: str) -> _WaypointFunctions | None:
+    """The per-waypoint functions from the stamp under ``key``, their libraries loaded as
+    they were when stamped (same size and modification time), else None."""
+    from lgpforce.cache import cache_file
+
+    path = cache_file("path-functions", key, ".json")
+    if path is None or jit.mode() == "off" or jit.compiler() is None or not path.exists():
+        return None
+    try:
+        stamp = json.loads(path.read_bytes())
+        libraries = []
+        for (so, size, mtime), name in zip(stamp["libraries"], _FUNCTION_NAMES, strict=True):
+            info = Path(so).stat()
+            if (info.st_size, info.st_mtime_ns) != (size, mtime):
+                return None
+            libraries.append(ca.external(name, so))
+        block = ca.Sparsity.deserialize(stamp["block"])
+        radii = np.array(stamp["radii"], float)
+        s, nq = int(stamp["s"]), int(stamp["nq"])
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        return None
+    rows, centres, rows_jac, centres_jac = libraries
+    return _WaypointFunctions(rows, centres, radii, s, nq,
+                              lambda: (rows_jac, centres_jac, block))
+
+
 class _Solver:
     """The path NLP of one arm model for ``n`` waypoint intervals (see the module docstring
     and docs/path.md, *Assembly*). Its derivatives by the parameters ``p`` are not provided:
@@ -287,114 +522,14 @@ class _Solver:
     def __init__(self, model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
                  n: int, slots: int, options: PathOptions, wait: bool = False):
         start = time.perf_counter()
-        kin = ArmKinematics(model)
+        fns = _waypoint_functions(model, link_spheres, slots, wait)
         self.n, self.m = n, slots
-        nq = model.nq
-        q = ca.SX.sym("q", nq)
-        Rb, pb, gl = ca.SX.sym("Rb", 3, 3), ca.SX.sym("pb", 3), ca.SX.sym("gl", 3)
-        Hc, Hr = ca.SX.sym("Hc", 3, HELD_SPHERES), ca.SX.sym("Hr", HELD_SPHERES)
-        L = ca.SX.sym("L", 21)
-        cents, radii = [], []
-        for frame, centres, rs in link_spheres:
-            R, p = kin.frame_pose(q, frame)
-            for c, r in zip(centres, rs, strict=True):
-                cents.append(R @ ca.DM(c) + p)
-                radii.append(float(r))
-        Rt, pt = kin.frame_pose(q, GRASP_FRAME)
-        held = Rt @ Hc + ca.repmat(pt, 1, HELD_SPHERES)
-        C = ca.horzcat(*cents, held)
-        self.s = s = C.shape[1]
-        Cw = Rb @ C + ca.repmat(pb, 1, s)
-        Rtw, ptw = Rb @ Rt, Rb @ pt + pb
-        # joint torques: J^T w + g, w at the grasp-frame origin (world axes, here rotated into
-        # the base axes of the Jacobian)
-        Wc, f_ex, t_ex, a_ex, f_g, com = (L[6 * 0:6], L[6:9], L[9:12], L[12:15], L[15:18],
-                                          L[18:21])
-        force = Wc[:3] + f_ex + f_g
-        moment = (Wc[3:] - ca.cross(ptw, Wc[:3]) + t_ex + ca.cross(Rtw @ a_ex, f_ex)
-                  + ca.cross(Rtw @ com, f_g))
-        J = kin.frame_jacobian(q, GRASP_FRAME)
-        tau = J.T @ ca.vertcat(Rb.T @ force, Rb.T @ moment)
-        for jid in range(1, model.njoints):
-            inertia = model.inertias[jid]
-            if float(inertia.mass) == 0.0:
-                continue
-            Jc = kin.point_jacobian(q, model.names[jid], np.asarray(inertia.lever))
-            tau = tau - float(inertia.mass) * (Jc.T @ gl)
-        fk = ca.Function("path_fk", [q, Rb, pb, gl, Hc, L], [ca.cse(ca.vertcat(
-            ca.vec(Cw), ca.vec(Rtw), ptw, tau))])
-        self.radii = np.array(radii)
-
-        # The program is assembled from two functions mapped over the waypoints, so that it
-        # is differentiated once for a generic waypoint instead of once per waypoint in one
-        # large graph: the sphere centres of a configuration with their Jacobian, and one
-        # waypoint's rows (clearances, torques, grasp-frame tracking) from its configuration
-        # and the centres at it and at its neighbours (at the last waypoint the next one is
-        # itself: that chord is exactly zero, and so are its derivatives).
-        C = ca.cse(ca.vec(Cw))
-        centres = ca.Function("path_centres", [q, Rb, pb, Hc], [C])
-        ca_v, ci_v, cc_v = (ca.SX.sym(name, 3 * s) for name in ("Ca", "Ci", "Cc"))
-        Ca, Ci, Cc = (ca.reshape(v, 3, s) for v in (ca_v, ci_v, cc_v))
-        qb = ca.SX.sym("q", nq)
-        zt, lim = ca.SX.sym("zt"), ca.SX.sym("lim", nq)
-        sw_i, P_i = ca.SX.sym("sw"), ca.SX.sym("P", 18, s * slots)
-        Off_i, Offz_i, T_i = ca.SX.sym("Off", s, slots), ca.SX.sym("Offz", s), ca.SX.sym("T", 12)
-        rad = ca.vertcat(ca.DM(self.radii), Hr)
-        rrep = ca.repmat(rad.T, 1, slots)
-        out = fk(qb, Rb, pb, gl, Hc, L)
-
-        def step2(a: ca.SX, b: ca.SX) -> ca.SX:  # per sphere: its squared move (1 x s)
-            return ca.sum1((b - a) ** 2)
-
-        # swept margin: a sphere's chord to a neighbouring waypoint stays clear when both ends
-        # keep half its length (distance functions are 1-Lipschitz); the root of the sum of
-        # both squared chords bounds the larger one, smoothly
-        moves = step2(Ca, Ci) + step2(Ci, Cc)
-        sweep = 0.5 * sw_i * ca.sqrt(moves + 1e-12).T
-        Ri = ca.reshape(out[3 * s:3 * s + 9], 3, 3)
-        pi = out[3 * s + 9:3 * s + 12]
-        taui = out[3 * s + 12:]
-        d = ca.repmat(Ci, 1, slots) - P_i[9:12, :]
-        lx = P_i[0, :] * d[0, :] + P_i[1, :] * d[1, :] + P_i[2, :] * d[2, :]
-        ly = P_i[3, :] * d[0, :] + P_i[4, :] * d[1, :] + P_i[5, :] * d[2, :]
-        lz = P_i[6, :] * d[0, :] + P_i[7, :] * d[1, :] + P_i[8, :] * d[2, :]
-        hx, hy, hz, ro, box, rnd = (P_i[12 + k, :] for k in range(6))
-        cyl = ca.sqrt(lx**2 + ly**2 + 1e-12) - ro
-        c1 = box * (ca.fabs(lx) - hx) + (1 - box) * cyl
-        c2 = box * (ca.fabs(ly) - hy) - (1 - box)
-        c3 = ca.fabs(lz) - hz
-        dist = ca.sqrt(ca.fmax(c1, 0) ** 2 + ca.fmax(c2, 0) ** 2 + ca.fmax(c3, 0) ** 2
-                       + 1e-10) - 1e-5
-        inside = ca.fmin(ca.fmax(c1, ca.fmax(c2, c3)), 0)
-        gap = dist + inside - rnd - rrep
-        # the slots and the floor (half-space above the standing surface's top), merged
-        E = ca.horzcat(ca.reshape(gap, s, slots) - Off_i,
-                       Ci[2, :].T - rad - zt - Offz_i) - ca.repmat(sweep, 1, slots + 1)
-        low = E[:, 0]
-        for k in range(1, slots + 1):
-            low = ca.fmin(low, E[:, k])
-        acc = 0
-        for k in range(slots + 1):
-            acc = acc + ca.exp(-(E[:, k] - low) / SOFTMIN_TAU)
-        clear = low - SOFTMIN_TAU * ca.log(acc)
-        Rg = ca.reshape(T_i[:9], 3, 3)
-        Er = Rg.T @ Ri
-        track = ca.vertcat(pi - T_i[9:12], 0.5 * ca.vertcat(Er[2, 1] - Er[1, 2],
-                                                             Er[0, 2] - Er[2, 0],
-                                                             Er[1, 0] - Er[0, 1]))
-        arm = ca.vertcat(taui / lim, track)  # the rows that depend on q directly
-        w_mid = [qb, Rb, pb, gl, Hc, Hr, L, lim, zt, sw_i, P_i, Off_i, Offz_i, T_i]
-        shared = range(1, 9)  # w_mid's base, load, held spheres, limits and floor
-        # the per-waypoint functions as compiled code where this machine has compiled them
-        # before (lgpforce.jit: about 7x faster than CasADi's virtual machine; the rows' and
-        # centres' libraries declare their Jacobian sparsity, so CasADi finds the program's
-        # as before)
-        rows = jit.compiled(ca.Function("path_rows", [ca_v, ci_v, cc_v] + w_mid,
-                                        [ca.vertcat(clear, arm)]), wait)
-        centres = jit.compiled(centres, wait)
-        self.compiled = sum(f.class_name() != "SXFunction" for f in (rows, centres))
-        rows = rows.map("path_rows_n", "serial", n, [3 + k for k in shared], [])
-        centres_n = centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
+        self.s = s = fns.s
+        self.radii = fns.radii
+        nq = fns.nq
+        self.compiled = sum(f.class_name() != "SXFunction" for f in (fns.rows, fns.centres))
+        rows = fns.rows.map("path_rows_n", "serial", n, [3 + k for k in _SHARED], [])
+        centres_n = fns.centres.map("path_centres_n", "serial", n + 1, [1, 2, 3], [])
 
         # the program: x = vec(Q), Q the waypoints (nq x n+1); p the parameters in this order
         sizes = [("Rb", 9), ("pb", 3), ("gl", 3), ("Hc", 3 * HELD_SPHERES), ("Hr", HELD_SPHERES),
@@ -427,22 +562,9 @@ class _Solver:
         def derivatives() -> Any:
             """The solver: the Jacobian by (qa, q, qc) of the rows, then Ipopt."""
             start = time.perf_counter()
-            # a clearance depends on its sphere's three centres only, so reverse mode takes
-            # all of them in one sweep; chained with the centres' Jacobians
-            ja, jb, jc = (ca.SX.sym(name, 3 * s, nq) for name in ("JCa", "JCb", "JCc"))
-            j_clear = ca.jacobian(clear, ca.vertcat(ca_v, ci_v, cc_v),
-                                  {"helper_options": {"ad_weight": 1, "ad_weight_sp": 1}})
-            jac_r = ca.vertcat(
-                ca.horzcat(j_clear[:, :3 * s] @ ja, j_clear[:, 3 * s:6 * s] @ jb,
-                           j_clear[:, 6 * s:] @ jc),
-                ca.horzcat(ca.SX(nq + 6, nq), ca.jacobian(arm, qb), ca.SX(nq + 6, nq)))
-            rows_jac = jit.compiled(ca.Function("path_rows_jac", [ca_v, ci_v, cc_v, ja, jb, jc]
-                                                + w_mid, [ca.densify(jac_r)]), wait,
-                                    sparsity=False)  # (only the custom Jacobian calls it)
-            centres_jac = jit.compiled(ca.Function("path_centres_jac", [q, Rb, pb, Hc],
-                                                   [C, ca.jacobian(C, q)]), wait)
+            rows_jac, centres_jac, block = fns.jacobians()
             self.compiled += sum(f.class_name() != "SXFunction" for f in (rows_jac, centres_jac))
-            rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in shared], [])
+            rows_jac = rows_jac.map("path_rows_jac_n", "serial", n, [6 + k for k in _SHARED], [])
             centres_jac_n = centres_jac.map("path_centres_jac_n", "serial", n + 1, [1, 2, 3],
                                             [])
             Cj, JCs = centres_jac_n(Q, Rb_, part["pb"], Hc_)  # the centres, and 3s x nq (n+1)
@@ -450,7 +572,7 @@ class _Solver:
             # by the parameters is declared empty: nothing differentiates by them (Ipopt's
             # lam_p is off), and any derivative by p of this program is therefore silently
             # zero, so do not switch on calc_lam_p or ask it for parametric sensitivities
-            jac_sparsity, scatter = _scatter(jac_r.sparsity(), n, s, nq)
+            jac_sparsity, scatter = _scatter(block, n, s, nq)
             jac_x = ca.MX(jac_sparsity, ca.mtimes(scatter, ca.vec(
                 rows_jac(*around(Cj, 1), *around(JCs, nq), *rest))))
             out_g = ca.MX.sym("out_g", g.shape[0])

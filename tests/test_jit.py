@@ -142,19 +142,65 @@ def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
 
     slow, fast = program("off"), program("wait")
     assert (slow.compiled, fast.compiled) == (0, 4)
+    # with all four compiled and verified, the functions are stamped: a later program is
+    # assembled from the stamp without building any SX
+    monkeypatch.setattr(path, "_built", lambda *args: pytest.fail("built from SX"))
+    stamped = program("wait")
     rng = np.random.default_rng(3)
     x = rng.uniform(-1.5, 1.5, fast.solver.size_in("x0")[0])
     p = rng.normal(0, 0.3, fast.solver.size_in("p")[0])
-    # the guess check (built without the solver) gives the solver's constraints bit for bit
-    check = fast._check.call([ca.DM(x), ca.DM(p)])[0]
-    nlp_g = slow.solver.get_function("nlp_g").call([ca.DM(x), ca.DM(p)])[0]
-    assert np.array(check.nonzeros()).tobytes() == np.array(nlp_g.nonzeros()).tobytes()
-    for name in ("nlp_g", "nlp_jac_g"):
-        a = slow.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
-        b = fast.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
-        for u, v in zip(a, b, strict=True):
-            assert u.sparsity() == v.sparsity()
-            assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
+    for other in (fast, stamped):
+        # the guess check (built without the solver) gives the solver's constraints bit for bit
+        check = other._check.call([ca.DM(x), ca.DM(p)])[0]
+        nlp_g = slow.solver.get_function("nlp_g").call([ca.DM(x), ca.DM(p)])[0]
+        assert np.array(check.nonzeros()).tobytes() == np.array(nlp_g.nonzeros()).tobytes()
+        for name in ("nlp_g", "nlp_jac_g"):
+            a = slow.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
+            b = other.solver.get_function(name).call([ca.DM(x), ca.DM(p)])
+            for u, v in zip(a, b, strict=True):
+                assert u.sparsity() == v.sparsity()
+                assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
+    assert (stamped.s, stamped.radii.tobytes()) == (slow.s, slow.radii.tobytes())
+
+
+def test_a_stamp_is_not_taken_after_its_library_or_the_source_changed(cache, monkeypatch,
+                                                                    tmp_path_factory):
+    """The stamp of the path functions names their libraries as they were (size and
+    modification time) and is keyed by every lgpforce source file: a touched library, or
+    another source, is a miss (the functions are built from SX again)."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    import lgpforce
+    from lgpforce import path
+    from lgpforce.cache import cache_file
+    from lgpforce.robots import load_arm
+
+    model, spheres = load_arm("panda", 0.04), path._link_spheres("panda", 0.04)
+    key = path._stamp_key(model, spheres, 2)
+    fn = _branchy()  # a small compiled function stands in for the four
+    monkeypatch.setenv("LGPFORCE_JIT", "wait")
+    ext = jit.compiled(fn, wait=True)
+    so = jit.loaded_from(ext)
+    assert so is not None and jit.loaded_from(fn) is None  # the VM function has no library
+    block = ca.Sparsity.dense(2, 3)
+    monkeypatch.setattr(path, "_FUNCTION_NAMES", (fn.name(),) * 4)
+    path._stamp(key, (ext,) * 4, 9, np.arange(3.0), 7, block)
+    loaded = path._stamped(key)
+    assert loaded is not None and (loaded.s, loaded.nq, loaded.radii.tolist()) == (9, 7, [0, 1, 2])
+    assert loaded.jacobians()[2] == block
+    assert json.loads(cache_file("path-functions", key, ".json").read_bytes())["s"] == 9
+    info = so.stat()
+    os.utime(so, ns=(info.st_atime_ns, info.st_mtime_ns + 1000))
+    assert path._stamped(key) is None  # the library changed after the stamp
+    copy = tmp_path_factory.mktemp("src") / "lgpforce"
+    shutil.copytree(Path(lgpforce.__file__).parent, copy,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    (copy / "relax.py").write_text((copy / "relax.py").read_text() + "\n# changed\n")
+    monkeypatch.setattr(lgpforce, "__file__", str(copy / "__init__.py"))
+    assert path._stamp_key(model, spheres, 2) != key
+    assert path._stamp_key(model, spheres, 3) != path._stamp_key(model, spheres, 2)
 
 
 def test_without_the_sparsity_declaration_casadi_sees_a_dense_library(cache):
