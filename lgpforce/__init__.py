@@ -18,6 +18,18 @@ from typing import Any
 
 __version__ = "0.1.0"
 
+
+def _source_digest() -> str:
+    from lgpforce.cache import source_digest
+
+    return source_digest()
+
+
+#: The digest of lgpforce's source files when the package was imported, before any of its
+#: modules: the code this process runs, unless a file has changed since (which the stamped
+#: path functions check before they record anything, ``lgpforce.path``).
+SOURCE_DIGEST = _source_digest()
+
 #: The public names and the modules they live in. They are imported on first use (PEP 562),
 #: so that ``import lgpforce.<light module>`` does not pull in CasADi, Pinocchio and coal:
 #: ``lgpforce solve`` starts its path worker (``lgpforce.path_worker``) before those imports.

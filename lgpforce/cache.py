@@ -19,6 +19,14 @@ def cache_dir() -> pathlib.Path | None:
     return pathlib.Path(root)
 
 
+def source_digest() -> str:
+    """A digest of the bytes of every ``lgpforce/*.py`` file as they are on disk now."""
+    digest = hashlib.sha256()
+    for source in sorted(pathlib.Path(__file__).parent.glob("*.py")):
+        digest.update(source.name.encode() + b"\0" + source.read_bytes())
+    return digest.hexdigest()
+
+
 def cache_file(kind: str, key: str, suffix: str) -> pathlib.Path | None:
     """The entry of ``kind`` for ``key`` (a text naming every input), or None."""
     root = cache_dir()

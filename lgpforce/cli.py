@@ -681,11 +681,16 @@ def console() -> None:
         from lgpforce import path_worker
 
         path_worker.shutdown()
+        viewer = sys.modules.get("lgpforce.viewer")
+        if viewer is not None:  # a live viewer a closed pipe kept from being stopped
+            viewer.stop_live_viewers()
         for stream in (sys.stdout, sys.stderr):
             try:
                 stream.flush()
-            except (BrokenPipeError, OSError, ValueError):
+            except BrokenPipeError:  # the reader went away: nothing more to say
                 pass
+            except (OSError, ValueError):
+                code = 120  # what Python's own exit gives when its final flush fails
         os._exit(code)
     sys.exit(code)
 

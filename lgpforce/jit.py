@@ -181,15 +181,17 @@ def compiled(fn: Any, wait: bool = False, sparsity: bool = True) -> Any:
     return _load(fn, so, print_) if so.exists() else fn
 
 
-#: The libraries this process loaded and verified: id of the function -> (function, library).
-_LOADED: dict[int, tuple[Any, Path]] = {}
+#: The libraries this process loaded and verified: id of the function -> (function, library,
+#: its size and modification time when loaded).
+_LOADED: dict[int, tuple[Any, Path, int, int]] = {}
 
 
-def loaded_from(fn: Any) -> Path | None:
+def loaded_from(fn: Any) -> tuple[Path, int, int] | None:
     """The library ``fn`` was loaded from by :func:`compiled` (verified against its SX
-    function), or None (``fn`` runs in the VM)."""
+    function), with its size and modification time [ns] then; None if ``fn`` runs in the
+    VM."""
     entry = _LOADED.get(id(fn))
-    return entry[1] if entry is not None and entry[0] is fn else None
+    return entry[1:] if entry is not None and entry[0] is fn else None
 
 
 def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
@@ -198,10 +200,13 @@ def _load(fn: Any, so: Path, print_: _Fingerprint) -> Any:
     import casadi as ca
 
     try:
+        info = so.stat()
         ext = ca.external(fn.name(), str(so))
         if print_.matches(ext):
-            _LOADED[id(ext)] = (ext, so)
+            _LOADED[id(ext)] = (ext, so, info.st_size, info.st_mtime_ns)
             return ext
+    except OSError:  # gone since it was found (the cache cleared): nothing to mark
+        return fn
     except RuntimeError:
         pass
     write_atomically(so.with_suffix(".failed"), b"the library does not reproduce the function "

@@ -453,15 +453,13 @@ _FUNCTION_NAMES = ("path_rows", "path_centres", "path_rows_jac", "path_centres_j
 
 def _stamp_key(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarray]],
                slots: int) -> str:
-    """What the per-waypoint functions are made from: lgpforce's own source (every module,
-    so that no change to how they are built can be missed), the versions of CasADi,
-    Pinocchio and numpy, the compiler and its flags, the arm model (Pinocchio's own
-    serialisation of it), its spheres and the slot count."""
+    """What the per-waypoint functions are made from: lgpforce's own source as this process
+    imported it (every module, so that no change to how they are built can be missed), the
+    versions of CasADi, Pinocchio and numpy, the compiler and its flags, the arm model
+    (Pinocchio's own serialisation of it), its spheres and the slot count."""
     import lgpforce
 
-    digest = hashlib.sha256()
-    for source in sorted(Path(lgpforce.__file__).parent.glob("*.py")):
-        digest.update(source.name.encode() + b"\0" + source.read_bytes())
+    digest = hashlib.sha256(lgpforce.SOURCE_DIGEST.encode())
     for frame, centres, radii in link_spheres:
         digest.update(frame.encode() + np.asarray(centres, float).tobytes()
                       + np.asarray(radii, float).tobytes())
@@ -474,16 +472,19 @@ def _stamp_key(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.nd
 def _stamp(key: str, functions: tuple[Any, ...], s: int, radii: np.ndarray, nq: int,
            block: Any) -> None:
     """Record the compiled libraries of the four per-waypoint functions under ``key`` (only
-    when all four are: each was verified bit for bit against its SX function on loading),
-    with what a program needs besides them, so that later processes skip the SX."""
-    from lgpforce.cache import cache_file, write_atomically
+    when all four are: each was verified bit for bit against its SX function on loading, and
+    is named as it was then), with what a program needs besides them, so that later
+    processes skip the SX. Nothing is recorded when a source file has changed since this
+    process imported lgpforce: its functions may not be what the files now say."""
+    import lgpforce
+    from lgpforce.cache import cache_file, source_digest, write_atomically
 
     libraries = [jit.loaded_from(f) for f in functions]
     path = cache_file("path-functions", key, ".json")
-    if path is None or None in libraries or jit.mode() == "off":
+    if (path is None or None in libraries or jit.mode() == "off"
+            or source_digest() != lgpforce.SOURCE_DIGEST):
         return
-    stamp = {"libraries": [[str(so), so.stat().st_size, so.stat().st_mtime_ns]
-                           for so in libraries],
+    stamp = {"libraries": [[str(so), size, mtime] for so, size, mtime in libraries],
              "s": s, "radii": radii.tolist(), "nq": nq, "block": block.serialize()}
     write_atomically(path, json.dumps(stamp).encode())
 
@@ -501,7 +502,8 @@ def _stamped(key: str) -> _WaypointFunctions | None:
         libraries = []
         for (so, size, mtime), name in zip(stamp["libraries"], _FUNCTION_NAMES, strict=True):
             info = Path(so).stat()
-            if (info.st_size, info.st_mtime_ns) != (size, mtime):
+            if ((info.st_size, info.st_mtime_ns) != (size, mtime)
+                    or Path(so).with_suffix(".failed").exists()):
                 return None
             libraries.append(ca.external(name, so))
         block = ca.Sparsity.deserialize(stamp["block"])

@@ -163,16 +163,16 @@ def test_the_path_programs_jacobian_is_the_same_compiled(cache, monkeypatch):
     assert (stamped.s, stamped.radii.tobytes()) == (slow.s, slow.radii.tobytes())
 
 
-def test_a_stamp_is_not_taken_after_its_library_or_the_source_changed(cache, monkeypatch,
-                                                                    tmp_path_factory):
-    """The stamp of the path functions names their libraries as they were (size and
-    modification time) and is keyed by every lgpforce source file: a touched library, or
-    another source, is a miss (the functions are built from SX again)."""
+def test_a_stamp_is_not_taken_after_its_library_or_the_source_changed(cache, monkeypatch):
+    """The stamp of the path functions names their libraries as they were when verified
+    (size and modification time) and is keyed by lgpforce's source as this process imported
+    it: a touched or failed library is a miss, another source is another key, and a process
+    whose source files changed on disk since it imported lgpforce records nothing (its
+    functions may not be what the files now say)."""
     import json
-    import shutil
-    from pathlib import Path
 
     import lgpforce
+    from lgpforce import cache as cache_module
     from lgpforce import path
     from lgpforce.cache import cache_file
     from lgpforce.robots import load_arm
@@ -182,25 +182,35 @@ def test_a_stamp_is_not_taken_after_its_library_or_the_source_changed(cache, mon
     fn = _branchy()  # a small compiled function stands in for the four
     monkeypatch.setenv("LGPFORCE_JIT", "wait")
     ext = jit.compiled(fn, wait=True)
-    so = jit.loaded_from(ext)
-    assert so is not None and jit.loaded_from(fn) is None  # the VM function has no library
+    loaded = jit.loaded_from(ext)
+    assert loaded is not None and jit.loaded_from(fn) is None  # the VM function has none
+    so = loaded[0]
+    assert loaded[1:] == (so.stat().st_size, so.stat().st_mtime_ns)
     block = ca.Sparsity.dense(2, 3)
     monkeypatch.setattr(path, "_FUNCTION_NAMES", (fn.name(),) * 4)
+    stamp = cache_file("path-functions", key, ".json")
+    monkeypatch.setattr(cache_module, "source_digest", lambda: "edited since the import")
     path._stamp(key, (ext,) * 4, 9, np.arange(3.0), 7, block)
-    loaded = path._stamped(key)
-    assert loaded is not None and (loaded.s, loaded.nq, loaded.radii.tolist()) == (9, 7, [0, 1, 2])
-    assert loaded.jacobians()[2] == block
-    assert json.loads(cache_file("path-functions", key, ".json").read_bytes())["s"] == 9
+    assert not stamp.exists()  # the files changed since this process imported lgpforce
+    monkeypatch.undo()
+    monkeypatch.setenv("LGPFORCE_CACHE", str(cache))
+    monkeypatch.setenv("LGPFORCE_JIT", "wait")
+    monkeypatch.setattr(path, "_FUNCTION_NAMES", (fn.name(),) * 4)
+    path._stamp(key, (ext,) * 4, 9, np.arange(3.0), 7, block)
+    found = path._stamped(key)
+    assert found is not None and (found.s, found.nq, found.radii.tolist()) == (9, 7, [0, 1, 2])
+    assert found.jacobians()[2] == block
+    assert json.loads(stamp.read_bytes())["s"] == 9
+    so.with_suffix(".failed").write_text("")
+    assert path._stamped(key) is None  # a library marked failed since
+    so.with_suffix(".failed").unlink()
     info = so.stat()
     os.utime(so, ns=(info.st_atime_ns, info.st_mtime_ns + 1000))
     assert path._stamped(key) is None  # the library changed after the stamp
-    copy = tmp_path_factory.mktemp("src") / "lgpforce"
-    shutil.copytree(Path(lgpforce.__file__).parent, copy,
-                    ignore=shutil.ignore_patterns("__pycache__"))
-    (copy / "relax.py").write_text((copy / "relax.py").read_text() + "\n# changed\n")
-    monkeypatch.setattr(lgpforce, "__file__", str(copy / "__init__.py"))
+    monkeypatch.setattr(lgpforce, "SOURCE_DIGEST", "another source")
     assert path._stamp_key(model, spheres, 2) != key
-    assert path._stamp_key(model, spheres, 3) != path._stamp_key(model, spheres, 2)
+    monkeypatch.undo()
+    assert path._stamp_key(model, spheres, 3) != key
 
 
 def test_without_the_sparsity_declaration_casadi_sees_a_dense_library(cache):

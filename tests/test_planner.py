@@ -331,3 +331,39 @@ def test_time_by_phase_lists_the_phases_in_pipeline_order_with_their_shares() ->
     assert line == ("time by phase: compile 0.50 s (10%), solve 2.50 s (50%), "
                     "paths 1.00 s (20%), custom 1.00 s (20%)")
     assert time_by_phase({}) == ""
+
+
+def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypatch) -> None:
+    """``cli.console`` after a quick-exit command: a live viewer that a closed pipe kept from
+    being stopped is stopped, the path worker too, and a final flush that fails gives 120
+    (as Python's own exit) instead of the command's code; other commands exit normally."""
+    import types
+
+    from lgpforce import cli, path_worker
+
+    calls: list[str] = []
+    viewer = types.SimpleNamespace(stop_live_viewers=lambda: calls.append("viewer"))
+    monkeypatch.setitem(sys.modules, "lgpforce.viewer", viewer)
+    monkeypatch.setattr(path_worker, "shutdown", lambda: calls.append("worker"))
+    monkeypatch.setattr(cli, "main", lambda argv: 0)
+
+    def exit_(code: int) -> None:
+        raise SystemExit(("os._exit", code))
+
+    monkeypatch.setattr("os._exit", exit_)
+
+    class Broken:
+        def flush(self) -> None:
+            raise OSError(28, "No space left on device")
+
+    def run(argv: list[str]) -> object:
+        monkeypatch.setattr(sys, "argv", ["lgpforce", *argv])
+        with pytest.raises(SystemExit) as info:
+            cli.console()
+        return info.value.code
+
+    assert run(["solve", "p.yaml"]) == ("os._exit", 0) and calls == ["worker", "viewer"]
+    monkeypatch.setattr(sys, "stdout", Broken())
+    assert run(["verify", "plan.json"]) == ("os._exit", 120)
+    calls.clear()
+    assert run(["view", "plan.json"]) == 0 and calls == []  # a normal exit
