@@ -141,17 +141,23 @@ def _present(plan: dict, problem: Problem, args: argparse.Namespace) -> None:
         return
     from lgpforce import viewer
 
+    # ``solve --quiet`` prints nothing and ``--json`` one line on stdout
+    quiet = getattr(args, "quiet", False) or getattr(args, "json", False) is True
     if args.html:
         path = viewer.write_html(plan, problem, args.html)
-        print(f"animation written to {path} (self-contained, opens without a network)")
+        if not quiet:
+            print(f"animation written to {path} (self-contained, opens without a network)")
     if args.view:
-        url = viewer.show(plan, problem)
-        print(f"live viewer at {url} — press Enter to stop", flush=True)
         try:
+            url = viewer.show(plan, problem)
+            # the URL is what --view is for: on stderr when stdout is kept quiet
+            print(f"live viewer at {url} — press Enter to stop", flush=True,
+                  file=sys.stderr if quiet else sys.stdout)
             input()
         except EOFError:
             pass
-        viewer.stop_live_viewers()
+        finally:
+            viewer.stop_live_viewers()
 
 
 def _search_and_report(problem: Problem, args: argparse.Namespace) -> int:

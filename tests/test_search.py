@@ -128,9 +128,11 @@ def _cli(*args: str):
 def test_cli_solve_searches_and_reports_json(tmp_path: Path) -> None:
     import json
 
-    out = tmp_path / "plan.json"
-    run = _cli("solve", str(ROOT / "problems" / "nut_fingers.yaml"), "--json", "--out", str(out))
+    out, html = tmp_path / "plan.json", tmp_path / "plan.html"
+    run = _cli("solve", str(ROOT / "problems" / "nut_fingers.yaml"), "--json", "--out", str(out),
+               "--html", str(html))
     assert run.returncode == 0, run.stderr
+    assert len(run.stdout.splitlines()) == 1 and html.stat().st_size > 0  # one line, still
     line = json.loads(run.stdout)
     assert line["status"] == "solved" and line["skeleton"] == "hand_twist left nut bolt top"
     plan = json.loads(out.read_text())
