@@ -211,6 +211,22 @@ class SolveOptions:
     margin_weight: float = MARGIN_WEIGHT
     hessian: str = "exact"  # or "limited-memory": cheaper to build, more iterations
 
+    def __post_init__(self) -> None:
+        def count(name: str, least: int) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"SolveOptions.{name}: expected an integer >= {least}, got "
+                                 f"{value!r}")
+
+        count("seeds", 1)
+        count("seed", 0)
+        count("max_iter", 1)
+        if isinstance(self.tol, bool) or not (isinstance(self.tol, int | float) and self.tol > 0):
+            raise ValueError(f"SolveOptions.tol: expected a number > 0, got {self.tol!r}")
+        if self.hessian not in ("exact", "limited-memory"):
+            raise ValueError(f"SolveOptions.hessian: expected 'exact' or 'limited-memory', got "
+                             f"{self.hessian!r}")
+
 
 class Compiler:
     """Builds the NLP of one skeleton; operator builders call its methods."""

@@ -50,15 +50,38 @@ _REGISTRY: dict[str, dict[str, Operator]] = {d: {} for d in ALL_DOMAINS}
 def register_operator(name: str, params: Iterable[str], builder: Builder,
                       domains: Iterable[str] = ALL_DOMAINS, optional: Iterable[str] = (),
                       doc: str = "", replace: bool = False) -> Operator:
-    """Register an operator ``name(params...)`` built by ``builder`` in ``domains``."""
-    op = Operator(name, Signature(tuple(params), tuple(optional)), builder,
-                  frozenset(domains), doc or (builder.__doc__ or "").strip().split("\n")[0])
-    for d in op.domains:
-        if d not in _REGISTRY:
-            _REGISTRY[d] = {}
-        if name in _REGISTRY[d] and not replace:
-            raise ValueError(f"operator {name!r} already registered for domain {d}")
-        _REGISTRY[d][name] = op
+    """Register an operator ``name(params...)`` built by ``builder`` in ``domains``; raises
+    ``ValueError`` (nothing registered) for a bad name, kind, domain or builder, or a name a
+    domain has already (unless ``replace``)."""
+    from lgpforce.skeleton import ARG_KINDS
+
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"operator name: expected an identifier such as 'lift', got {name!r}")
+    lists = {"params": params, "optional": optional, "domains": domains}
+    for what, value in lists.items():
+        if isinstance(value, str):
+            raise ValueError(f"operator {name!r}: {what}: expected a list of names, got the "
+                             f"text {value!r} (write [{value!r}])")
+    params, optional, domains = tuple(params), tuple(optional), tuple(domains)
+    for kind in params + optional:
+        if kind not in ARG_KINDS:
+            raise ValueError(f"operator {name!r}: unknown argument kind {kind!r}: expected one "
+                             f"of {', '.join(ARG_KINDS)}")
+    for d in domains:
+        if d not in ALL_DOMAINS:
+            raise ValueError(f"operator {name!r}: unknown domain {d!r}: expected one of "
+                             f"{', '.join(ALL_DOMAINS)}")
+    if not callable(builder):
+        raise ValueError(f"operator {name!r}: the builder must be callable (compiler, action "
+                         f"arguments...), got {type(builder).__name__}")
+    taken = [d for d in domains if name in _REGISTRY.get(d, {})]
+    if taken and not replace:
+        raise ValueError(f"operator {name!r} already registered for domain {taken[0]} (give "
+                         "replace=True to override it)")
+    op = Operator(name, Signature(params, optional), builder, frozenset(domains),
+                  doc or (builder.__doc__ or "").strip().split("\n")[0])
+    for d in domains:
+        _REGISTRY.setdefault(d, {})[name] = op
     return op
 
 

@@ -233,7 +233,12 @@ def save(doc: dict[str, Any], path: str | Path) -> None:
 
 def load(path: str | Path) -> dict[str, Any]:
     """Read a certificate, checking its format version."""
-    doc = json.loads(Path(path).read_text())
+    try:
+        doc = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON ({exc}); expected a plan certificate") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; expected a plan certificate") from None
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected a JSON object (a plan certificate), got "
                          f"{type(doc).__name__}")

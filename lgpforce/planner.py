@@ -332,6 +332,16 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     infeasible gives an unsolved result with the reasons.
     """
     start = time.perf_counter()
+    if not isinstance(problem, Problem):
+        raise TypeError(f"solve_skeleton: expected a Problem (lgpforce.load_problem), got "
+                        f"{type(problem).__name__}")
+    if options is not None and not isinstance(options, SolveOptions):
+        raise TypeError(f"solve_skeleton: options: expected SolveOptions, got "
+                        f"{type(options).__name__}")
+    if (isinstance(margin, bool) or not isinstance(margin, int | float)
+            or not 0.0 <= margin <= 1.0):
+        raise ValueError(f"solve_skeleton: margin: expected a chance-constraint level in [0, 1] "
+                         f"(0: nominal), got {margin!r}")
     sk = check(problem, skeleton)
     options = options or SolveOptions()
     if require_goal if paths is None else paths:

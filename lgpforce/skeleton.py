@@ -11,6 +11,7 @@ Arguments are checked against the operator's signature and the problem's scene b
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,8 +72,14 @@ def parse_skeleton(text: str) -> Skeleton:
     return Skeleton(tuple(actions))
 
 
-def load_skeleton(source: str) -> Skeleton:
-    """A skeleton from a file path (``skeletons/*.txt``) or from the text itself."""
+def load_skeleton(source: str | os.PathLike) -> Skeleton:
+    """A skeleton from a file path (``skeletons/*.txt``, a ``str`` or a ``Path``) or from the
+    text itself."""
+    if isinstance(source, os.PathLike):
+        source = os.fspath(source)
+    if not isinstance(source, str):
+        raise SkeletonError(f"expected a skeleton: its text, a skeletons/*.txt path or a "
+                            f"Skeleton, got {type(source).__name__}")
     path = Path(source)
     if len(source) < 300 and "\n" not in source and path.suffix == ".txt":
         if not path.is_file():

@@ -51,6 +51,13 @@ class VerifyReport:
             self.failures[:20])
 
 
+#: The actions that exert a task wrench: each must come with its forceful operation in the
+#: certificate (the checker's own list; ``tests/test_planner.py`` holds it equal to the
+#: planner's ``lgpforce.planner.FORCEFUL``).
+FORCEFUL_ACTIONS = frozenset({"grasp_twist", "contact_twist", "tool_twist", "hand_twist",
+                              "slice_cut"})
+
+
 def _close_pose(A: np.ndarray, B: np.ndarray) -> bool:
     return (np.linalg.norm(A[:3, 3] - B[:3, 3]) <= POSITION_TOL
             and rotation_angle(A[:3, :3], B[:3, :3]) <= ANGLE_TOL)
@@ -88,11 +95,36 @@ class PlanRobots:
 def verify(plan: dict[str, Any], problem: Problem | None = None,
            collisions: bool = True) -> VerifyReport:
     """Re-check every keyframe and forceful operation of a solved plan certificate."""
+    from lgpforce.plan import mismatch
+
     report = VerifyReport()
+    if not isinstance(plan, dict):
+        raise TypeError(f"verify: expected a plan certificate (a dict, lgpforce.load_plan), got "
+                        f"{type(plan).__name__}")
     if plan.get("status") != "solved":
         report.expect(False, f"plan status is {plan.get('status')!r}, not 'solved'")
         return report
-    problem = problem or load_problem(plan["problem"]["file"])
+    if problem is None:
+        file = (plan.get("problem") or {}).get("file")
+        if not file:
+            report.expect(False, "the certificate names no problem file (give the problem)")
+            return report
+        problem = load_problem(file)
+    wrong = mismatch(plan, problem)
+    report.expect(wrong is None, f"not a plan of problem {problem.name!r}: {wrong}")
+    if wrong is not None:
+        return report
+    try:
+        _verify(report, plan, problem, collisions)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        report.expect(False, f"the certificate is malformed ({type(exc).__name__}: {exc}); "
+                      "expected the layout of docs/plan-format.md")
+    return report
+
+
+def _verify(report: VerifyReport, plan: dict[str, Any], problem: Problem,
+            collisions: bool) -> None:
+    """The checks of :func:`verify` on a certificate of ``problem``."""
     robots = PlanRobots(plan, problem)
     keyframes = plan["keyframes"]
     poses = [{o: list_to_pose(e["pose"]) for o, e in kf["objects"].items()} for kf in keyframes]
@@ -102,14 +134,20 @@ def verify(plan: dict[str, Any], problem: Problem | None = None,
                         keyframes[i - 1] if i else None, poses[i - 1] if i else None)
     if collisions:
         _check_collisions(report, problem, plan, qs, poses)
-    for op in plan["forceful_operations"]:
+    operations = plan["forceful_operations"]
+    for k, kf in enumerate(keyframes):  # every forceful action has its operation and chain
+        if k and str(kf["action"]).split()[:1] and str(kf["action"]).split()[0] in FORCEFUL_ACTIONS:
+            ops = [op for op in operations if op["keyframe"] == k]
+            report.expect(bool(ops) and all(op["chain"] for op in ops),
+                          f"keyframe {k} {kf['action']}: the forceful action has no operation "
+                          "with its chain in the certificate")
+    for op in operations:
         k = op["keyframe"]
         _check_operation(report, problem, robots, op, qs[k], poses[k], keyframes[k])
     for chain in plan.get("holding_chains", []):
         k = chain["keyframe"]
         _check_joint(report, problem, robots, chain, None, qs[k], poses[k], keyframes[k],
                      f"keyframe {k} holding chain")
-    return report
 
 
 # --- keyframes -------------------------------------------------------------------------------
