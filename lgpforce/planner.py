@@ -141,6 +141,8 @@ def as_skeleton(skeleton: Skeleton | str) -> Skeleton:
 def check(problem: Problem, skeleton: Skeleton | str) -> Skeleton:
     """Parse and check a skeleton against the problem's operators and scene."""
     sk = as_skeleton(skeleton)
+    if not sk.actions:
+        raise SkeletonError("empty skeleton: expected actions like 'pick left bottle'")
     known = ops.operators(problem.domain)
 
     def signature(name: str):

@@ -33,6 +33,18 @@ class Action:
     name: str
     args: tuple[str, ...]
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise SkeletonError(f"action name: expected an operator name such as 'pick', got "
+                                f"{self.name!r}")
+        if isinstance(self.args, str):
+            raise SkeletonError(f"action {self.name}: args: expected a list of names, got the "
+                                f"text {self.args!r} (write {tuple(self.args.split())!r})")
+        if not all(isinstance(a, str) and a for a in self.args):
+            raise SkeletonError(f"action {self.name}: args: expected names (text), got "
+                                f"{tuple(self.args)!r}")
+        object.__setattr__(self, "args", tuple(self.args))
+
     def __str__(self) -> str:
         return " ".join((self.name, *self.args))
 
@@ -42,6 +54,16 @@ class Skeleton:
     """An ordered list of actions."""
 
     actions: tuple[Action, ...]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.actions, str):
+            raise SkeletonError("Skeleton: expected Action objects; for text use "
+                                f"Skeleton.of({self.actions!r}) or parse_skeleton")
+        wrong = next((a for a in self.actions if not isinstance(a, Action)), None)
+        if wrong is not None:
+            raise SkeletonError(f"Skeleton: expected Action objects, got {wrong!r}; for text "
+                                "use Skeleton.of or parse_skeleton")
+        object.__setattr__(self, "actions", tuple(self.actions))
 
     def __str__(self) -> str:
         return "; ".join(str(a) for a in self.actions)

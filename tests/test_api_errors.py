@@ -112,3 +112,24 @@ def test_register_operator_refuses_bad_input_and_registers_nothing(kw, message) 
     with pytest.raises(ValueError, match=message):
         register_operator(args.pop("name"), args.pop("params"), args.pop("builder"), **args)
     assert {d: dict(operators(d)) for d in ("bottle", "nut", "cutting")} == before
+
+
+def test_skeletons_built_by_hand_name_a_wrong_part(nut) -> None:
+    """Actions and skeletons written as Python objects: text where a list goes, text where an
+    Action goes, or nothing at all is refused with what to write instead."""
+    from lgpforce import Action, Skeleton, SkeletonError
+
+    with pytest.raises(SkeletonError, match=r"args: expected a list of names, got the text "
+                                            r"'left nut bolt' \(write \('left', 'nut', 'bolt'\)\)"):
+        Action("hand_twist", "left nut bolt")
+    with pytest.raises(SkeletonError, match="expected Action objects, got 'hand_twist left"):
+        Skeleton(("hand_twist left nut bolt top",))
+    with pytest.raises(SkeletonError, match="got 5"):
+        Skeleton.of("pick left weight side", 5)
+    with pytest.raises(SkeletonError, match="action name: expected an operator name"):
+        Action(None, ())
+    with pytest.raises(SkeletonError, match="empty skeleton"):
+        solve_skeleton(nut[0], Skeleton(()), require_goal=False)
+    # a list of arguments is taken as the tuple it stands for
+    assert Action("hand_twist", ["left", "nut", "bolt", "top"]) == \
+        Skeleton.of("hand_twist left nut bolt top").actions[0]
