@@ -135,6 +135,9 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     ``workers`` > 1 evaluates a look-ahead window of candidates in that many worker processes
     (:mod:`lgpforce.parallel`, docs/parallel.md) and returns the same plan and attempts as the
     serial search; ``workers=1`` is the serial loop below."""
+    if not isinstance(problem, Problem):
+        raise TypeError(f"search: expected a Problem (lgpforce.load_problem), got "
+                        f"{type(problem).__name__}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: expected a positive integer, got {workers!r}")
     if isinstance(max_length, bool) or not isinstance(max_length, int) or max_length < 1:

@@ -81,7 +81,10 @@ class Skeleton:
 
 
 def parse_skeleton(text: str) -> Skeleton:
-    """Parse the text form (``;`` or newline separated actions)."""
+    """Parse the text form (``;`` or newline separated actions; ``#`` starts a comment to the
+    end of its line)."""
+    if not isinstance(text, str):
+        raise SkeletonError(f"expected the skeleton's text, got {type(text).__name__}")
     actions = []
     for line in text.splitlines():
         line = line.split("#", 1)[0]

@@ -8,6 +8,7 @@ the planner reports as solved must pass; :func:`verify` says which check failed 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -101,6 +102,11 @@ def verify(plan: dict[str, Any], problem: Problem | None = None,
     if not isinstance(plan, dict):
         raise TypeError(f"verify: expected a plan certificate (a dict, lgpforce.load_plan), got "
                         f"{type(plan).__name__}")
+    if isinstance(problem, str | os.PathLike):
+        problem = load_problem(problem)  # its file
+    if problem is not None and not isinstance(problem, Problem):
+        raise TypeError(f"verify: problem: expected a Problem or its file, got "
+                        f"{type(problem).__name__}")
     if plan.get("status") != "solved":
         report.expect(False, f"plan status is {plan.get('status')!r}, not 'solved'")
         return report

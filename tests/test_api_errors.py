@@ -45,6 +45,10 @@ def test_wrong_argument_types_name_what_was_expected(nut) -> None:
         solve_skeleton(problem, 3)
     with pytest.raises(TypeError, match="expected a plan certificate"):
         verify_plan(None)
+    with pytest.raises(TypeError, match="search: expected a Problem"):
+        search(str(NUT))
+    with pytest.raises(lgpforce.SkeletonError, match="expected the skeleton's text, got NoneType"):
+        lgpforce.parse_skeleton(None)
 
 
 @pytest.mark.parametrize("field, value", [("hessian", "bogus"), ("tol", -1.0), ("seeds", 0),
@@ -70,6 +74,7 @@ def test_verify_reports_another_problems_plan_and_a_gutted_or_broken_certificate
     verification with a reason instead of passing or raising."""
     problem, plan = nut
     assert verify_plan(plan, problem).ok
+    assert verify_plan(plan, NUT).ok  # the problem's file will do
     other = verify_plan(plan, load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml"))
     assert not other.ok and "not a plan of problem 'bottle-fixturing-two-arms'" in str(other)
     gutted = copy.deepcopy(plan)
