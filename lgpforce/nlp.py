@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from lgpforce import mechanics as mech
+from lgpforce.arguments import is_count, is_number
 from lgpforce.grasps import GraspFamily, grasp_family
 from lgpforce.kinematics import reach_sphere
 from lgpforce.robust import Perturbation, edge_distance
@@ -212,16 +213,11 @@ class SolveOptions:
     hessian: str = "exact"  # or "limited-memory": cheaper to build, more iterations
 
     def __post_init__(self) -> None:
-        def count(name: str, least: int) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        for name, least in (("seeds", 1), ("seed", 0), ("max_iter", 1)):
+            if not is_count(getattr(self, name), least):
                 raise ValueError(f"SolveOptions.{name}: expected an integer >= {least}, got "
-                                 f"{value!r}")
-
-        count("seeds", 1)
-        count("seed", 0)
-        count("max_iter", 1)
-        if isinstance(self.tol, bool) or not (isinstance(self.tol, int | float) and self.tol > 0):
+                                 f"{getattr(self, name)!r}")
+        if not (is_number(self.tol) and self.tol > 0):
             raise ValueError(f"SolveOptions.tol: expected a number > 0, got {self.tol!r}")
         if self.hessian not in ("exact", "limited-memory"):
             raise ValueError(f"SolveOptions.hessian: expected 'exact' or 'limited-memory', got "

@@ -22,6 +22,7 @@ import numpy as np
 
 from lgpforce import operators as ops
 from lgpforce import path_worker
+from lgpforce.arguments import is_number
 from lgpforce.nlp import (
     CompileError,
     Compiler,
@@ -340,8 +341,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     if options is not None and not isinstance(options, SolveOptions):
         raise TypeError(f"solve_skeleton: options: expected SolveOptions, got "
                         f"{type(options).__name__}")
-    if (isinstance(margin, bool) or not isinstance(margin, int | float)
-            or not 0.0 <= margin <= 1.0):
+    if not (is_number(margin) and 0.0 <= margin <= 1.0):
         raise ValueError(f"solve_skeleton: margin: expected a chance-constraint level in [0, 1] "
                          f"(0: nominal), got {margin!r}")
     sk = check(problem, skeleton)

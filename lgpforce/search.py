@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
+from lgpforce.arguments import is_count, is_number
 from lgpforce.logic import SymbolicTask, deepening_skeletons, shortest_length
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import (
@@ -138,18 +139,16 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     if not isinstance(problem, Problem):
         raise TypeError(f"search: expected a Problem (lgpforce.load_problem), got "
                         f"{type(problem).__name__}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if not is_count(workers, 1):
         raise ValueError(f"workers: expected a positive integer, got {workers!r}")
-    if isinstance(max_length, bool) or not isinstance(max_length, int) or max_length < 1:
+    if not is_count(max_length, 1):
         raise ValueError(f"max_length: expected a positive number of actions, got "
                          f"{max_length!r}")
-    if isinstance(time_limit, bool) or not isinstance(time_limit, int | float) or not (
-            time_limit > 0):
+    if not (is_number(time_limit) and time_limit > 0):
         raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+    if not is_count(seed, 0):
         raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
-    if (isinstance(cost_threshold, bool) or not isinstance(cost_threshold, int | float)
-            or not cost_threshold >= 0):  # NaN fails this too
+    if not (is_number(cost_threshold) and cost_threshold >= 0):  # NaN fails this too
         raise ValueError(f"cost_threshold: expected a cost >= 0 (or inf: none), got "
                          f"{cost_threshold!r}")
     start = time.perf_counter()
