@@ -1238,6 +1238,15 @@ class Compiler:
     def x(self) -> Any:
         return ca.vertcat(*self._x)
 
+    def row_keyframes(self) -> np.ndarray:
+        """The keyframe of every constraint row, in the program's order (``g``)."""
+        return np.repeat([grp.keyframe for grp in self.groups],
+                         [grp.expr.shape[0] for grp in self.groups]).astype(int)
+
+    def variable_keyframes(self) -> np.ndarray:
+        """The keyframe of every variable, in the program's order (``x``)."""
+        return np.repeat(self._xk, [b.shape[0] for b in self._x]).astype(int)
+
 
 def op_object(op: ForcefulOperation, c: Compiler) -> str:
     """The object a forceful operation acts on (from the task spec)."""
@@ -1613,10 +1622,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     lbx, ubx, lbg, ubg = bounds["lbx"], bounds["ubx"], bounds["lbg"], bounds["ubg"]
     x = np.clip(bounds["x0"], lbx, ubx)
     stats_log: list[str] = []
-    block_k = np.concatenate([np.full(b.shape[0], k) for b, k in zip(c._x, c._xk, strict=True)]
-                             ) if c._x else np.zeros(0)
-    group_k = (np.concatenate([np.full(g.expr.shape[0], g.keyframe) for g in c.groups])
-               if c.groups else np.zeros(0))
+    block_k, group_k = c.variable_keyframes(), c.row_keyframes()
     exact_iterations = 0
 
     def exact(x0: np.ndarray, limit: int | None, **bounds_: np.ndarray
@@ -1883,7 +1889,7 @@ class _Elastic:
         g = nlp["g"]
         sizes = [grp.expr.shape[0] for grp in c.groups]
         kind = np.repeat([grp.kind for grp in c.groups], sizes) if sizes else np.zeros(0, str)
-        keyframe = np.repeat([grp.keyframe for grp in c.groups], sizes).astype(int)
+        keyframe = c.row_keyframes()
         lb = np.asarray(bounds["lbg"], float).reshape(-1)
         ub = np.asarray(bounds["ubg"], float).reshape(-1)
         soft = kind != "kinematics"
@@ -1918,9 +1924,7 @@ class _Elastic:
         self.lbg = np.concatenate([lb[hard], np.full(len(above), -np.inf), lb[below]])
         self.ubg = np.concatenate([ub[hard], ub[above], np.full(len(below), np.inf)])
         self.row_k = keyframe[rows]
-        self.block_k = np.concatenate([np.full(b.shape[0], k)
-                                       for b, k in zip(c._x, c._xk, strict=True)]
-                                      ) if c._x else np.zeros(0)
+        self.block_k = c.variable_keyframes()
         # how far each soft row exceeds its bounds (an infinite bound never binds)
         g_soft = pick(g, np.flatnonzero(soft))
         excess = _bound_excess(g_soft, lb[soft], ub[soft])

@@ -257,9 +257,7 @@ def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
     same in every skeleton starting with them; else None."""
     if not 1 <= last <= c.k:
         return None
-    row_keyframe = np.concatenate([np.full(grp.expr.shape[0], grp.keyframe)
-                                   for grp in c.groups])
-    rows = cl.rows[row_keyframe[cl.rows] <= last]
+    rows = cl.rows[c.row_keyframes()[cl.rows] <= last]
     if len(rows) == len(cl.rows):
         return last  # the closure itself lies in those keyframes
     groups = [gi for gi in cl.groups if c.groups[gi].keyframe <= last]
