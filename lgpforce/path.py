@@ -71,7 +71,7 @@ import json
 import math
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -284,7 +284,7 @@ def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray
 class _WaypointFunctions:
     """The per-waypoint functions a path program is assembled from (compiled where the cache
     holds them, ``lgpforce.jit``): the sphere centres of a configuration and one waypoint's
-    rows; their Jacobians on first need (:meth:`jacobians`)."""
+    rows; their Jacobians on first need (:attr:`jacobians`)."""
 
     rows: Any
     centres: Any
@@ -292,14 +292,8 @@ class _WaypointFunctions:
     s: int  # spheres per configuration, the held ones included
     nq: int
     #: builds (or loads) the rows' and centres' Jacobian functions and the sparsity of the
-    #: rows' Jacobian block by (qa, q, qc): called once, by the first solver that needs them
-    make_jacobians: Any
-    _jacobians: tuple[Any, Any, Any] | None = None
-
-    def jacobians(self) -> tuple[Any, Any, Any]:
-        if self._jacobians is None:
-            self._jacobians = self.make_jacobians()
-        return self._jacobians
+    #: rows' Jacobian block by (qa, q, qc): called by the solver's build, once
+    jacobians: Callable[[], tuple[Any, Any, Any]]
 
 
 #: The inputs of a waypoint's rows (after its centres, and their Jacobians) that every waypoint
@@ -440,8 +434,9 @@ def _built(model: pin.Model, link_spheres: list[tuple[str, np.ndarray, np.ndarra
                                 sparsity=False)  # (only the custom Jacobian calls it)
         centres_jac = jit.compiled(ca.Function("path_centres_jac", [q, Rb, pb, Hc],
                                                [C, ca.jacobian(C, q)]), wait)
-        _stamp(key, (rows, centres, rows_jac, centres_jac), s, radii_arr, nq, jac_r.sparsity())
-        return rows_jac, centres_jac, jac_r.sparsity()
+        block = jac_r.sparsity()
+        _stamp(key, (rows, centres, rows_jac, centres_jac), s, radii_arr, nq, block)
+        return rows_jac, centres_jac, block
 
     return _WaypointFunctions(rows, centres, radii_arr, s, nq, make_jacobians)
 
