@@ -16,14 +16,9 @@ import sys
 import types
 from typing import Any
 
+from lgpforce.cache import source_digest as _source_digest
+
 __version__ = "0.1.0"
-
-
-def _source_digest() -> str:
-    from lgpforce.cache import source_digest
-
-    return source_digest()
-
 
 #: The digest of lgpforce's source files when the package was imported, before any of its
 #: modules: the code this process runs, unless a file has changed since (which the stamped

@@ -141,12 +141,12 @@ def _verify(report: VerifyReport, plan: dict[str, Any], problem: Problem,
     if collisions:
         _check_collisions(report, problem, plan, qs, poses)
     operations = plan["forceful_operations"]
-    for k, kf in enumerate(keyframes):  # every forceful action has its operation and chain
-        if k and str(kf["action"]).split()[:1] and str(kf["action"]).split()[0] in FORCEFUL_ACTIONS:
+    for k, step in enumerate(plan["skeleton"], start=1):  # action k makes keyframe k
+        if step["action"] in FORCEFUL_ACTIONS:  # its operation and chain are in the certificate
             ops = [op for op in operations if op["keyframe"] == k]
             report.expect(bool(ops) and all(op["chain"] for op in ops),
-                          f"keyframe {k} {kf['action']}: the forceful action has no operation "
-                          "with its chain in the certificate")
+                          f"keyframe {k} {keyframes[k]['action']}: the forceful action has no "
+                          "operation with its chain in the certificate")
     for op in operations:
         k = op["keyframe"]
         _check_operation(report, problem, robots, op, qs[k], poses[k], keyframes[k])
