@@ -15,7 +15,7 @@ from pathlib import Path
 
 from lgpforce.nlp import SolveOptions
 from lgpforce.path import compile_program
-from lgpforce.planner import _PREFIXES, _PROGRAMS, PHASES, solve_skeleton
+from lgpforce.planner import PHASES, clear_programs, solve_skeleton
 from lgpforce.problem import load_problem
 
 #: (problem file, skeleton file, expected verdict) of every paper strategy with a skeleton.
@@ -45,8 +45,7 @@ def _cold() -> None:
     in any long-running process)."""
     from lgpforce import ik, path
 
-    _PROGRAMS.clear()
-    _PREFIXES.clear()
+    clear_programs()
     ik._SOLVED.clear()
     path._PLANNED.clear()
 
@@ -440,6 +439,8 @@ for problem, skeleton in cases:
         planner._PROGRAMS.clear()
         if hasattr(planner, "_PREFIXES"):  # compiled prefixes (since 2026-12-13)
             planner._PREFIXES.clear()
+        if hasattr(planner, "_LEAN_PROGRAMS"):  # the bounds' lean compiles (2026-12-14)
+            planner._LEAN_PROGRAMS.clear()
         start = time.perf_counter()
         result = solve_skeleton(p, sk)
         times.append(time.perf_counter() - start)

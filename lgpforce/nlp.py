@@ -93,10 +93,41 @@ class Attached:
     rel: np.ndarray  # 4x4 in the parent's frame
 
 
+class DeferredGuess:
+    """A configuration guess from numeric IK (:func:`lgpforce.ik.solve_ik`) computed when a
+    guess first needs it: an expression's value at the guess, the program's initial point.
+    Its inputs are those the IK would have had when asked (the target's value at the guess,
+    the start, the seed), so it is the same configuration as solving at once; a program
+    that never needs it (the stability bound's, :attr:`Compiler.lean`) never solves it.
+    Shared by the compilers forked from the one that asked, which have the same guesses."""
+
+    __slots__ = ("robot", "target", "frame", "offset", "axis_only", "seed", "start", "value")
+
+    def __init__(self, robot: str, target: Pose, frame: str, offset: Any, axis_only: bool,
+                 seed: int, start: np.ndarray | DeferredGuess):
+        self.robot, self.target, self.frame, self.offset = robot, target, frame, offset
+        self.axis_only, self.seed, self.start = axis_only, seed, start
+        self.value: np.ndarray | None = None
+
+    def resolve(self, c: Compiler) -> np.ndarray:
+        """The configuration (solved on first use; ``c``: a compiler holding the blocks the
+        target depends on, with their guesses)."""
+        if self.value is None:
+            from lgpforce.ik import solve_ik
+
+            T = homogeneous(np.array(c.guess(self.target[0])),
+                            np.array(c.guess(self.target[1])))
+            start = self.start if isinstance(self.start, np.ndarray) else self.start.resolve(c)
+            info = c.scene.robots[self.robot]
+            self.value, _err = solve_ik(info.kin.model, info.base, self.frame, T, start,
+                                        self.offset, axis_only=self.axis_only, seed=self.seed)
+        return self.value
+
+
 @dataclass
 class RobotState:
     q: Any  # SX or numpy
-    q_guess: np.ndarray
+    q_guess: np.ndarray | DeferredGuess
     holding: str | None = None
     pressing: list[tuple[str, str, Any]] = field(default_factory=list)  # (object, contact, force)
     press_points: dict[tuple[str, str], Any] = field(default_factory=dict)
@@ -227,8 +258,14 @@ class SolveOptions:
 class Compiler:
     """Builds the NLP of one skeleton; operator builders call its methods."""
 
-    def __init__(self, scene: Scene, skeleton: Skeleton, robust: bool = False):
+    def __init__(self, scene: Scene, skeleton: Skeleton, robust: bool = False,
+                 lean: bool = False):
         self.scene = scene
+        #: lean: only what the stability and reach bounds read (:mod:`lgpforce.relax`): no
+        #: rows keeping the hand and arm clear of obstacles, whose every row depends on the
+        #: arm's joints, and no configuration guesses nothing else needs (the program's
+        #: initial configurations are then the robots' home)
+        self.lean = bool(lean)
         #: robust mode: tightened stability constraints at the margin level ``kappa``, a
         #: parameter of the program (set per solve) so one build serves every level
         self.robust = bool(robust)
@@ -240,7 +277,7 @@ class Compiler:
         self._x: list[Any] = []
         self._lbx: list[np.ndarray] = []
         self._ubx: list[np.ndarray] = []
-        self._x0: list[np.ndarray] = []
+        self._x0: list[np.ndarray | DeferredGuess] = []
         self._xnames: list[str] = []
         self._xkeys: list[str] = []  # the blocks' symbol names ("k<keyframe>_<name>")
         self._xk: list[int] = []
@@ -301,7 +338,8 @@ class Compiler:
         self._x.append(x)
         self._lbx.append(np.broadcast_to(np.asarray(lb, float), (n,)).copy())
         self._ubx.append(np.broadcast_to(np.asarray(ub, float), (n,)).copy())
-        self._x0.append(np.broadcast_to(np.asarray(init, float), (n,)).copy())
+        self._x0.append(init if isinstance(init, DeferredGuess)
+                        else np.broadcast_to(np.asarray(init, float), (n,)).copy())
         self._xnames.append(name)
         self._xkeys.append(f"k{self.k}_{name}")
         self._xk.append(self.k if keyframe is None else keyframe)
@@ -327,17 +365,55 @@ class Compiler:
         if self._x_joined[0] != len(self._x):  # blocks are only ever appended
             self._x_joined = (len(self._x), ca.vertcat(*self._x))
         x = self._x_joined[1]
-        x0 = np.concatenate(self._x0) if self._x0 else np.zeros(0)
-        f = ca.Function("guess", [x], [ca.SX(expr)], {"allow_free": True})
-        return np.array(f(x0))
+        expr = ca.SX(expr)
+        f = ca.Function("guess", [x], [expr], {"allow_free": True})
+        return np.array(f(self._initial(expr)))
+
+    def _initial(self, needed: Any = None) -> np.ndarray:
+        """The initial guess of every variable: deferred configuration guesses solved where
+        ``needed`` (an expression) depends on them, else all of them, except in a lean
+        compiler (those not solved: the robot's home)."""
+        pending = [i for i, v in enumerate(self._x0)
+                   if isinstance(v, DeferredGuess) and v.value is None]
+        if needed is None and self.lean:
+            pending = []
+        if pending and needed is not None:
+            blocks = [self._x[i] for i in pending]
+            if not ca.depends_on(needed, ca.vertcat(*blocks)):
+                pending = []
+            else:
+                pending = [i for i, b in zip(pending, blocks, strict=True)
+                           if ca.depends_on(needed, b)]
+        for i in pending:
+            self._x0[i].resolve(self)
+        out = []
+        for v in self._x0:
+            if isinstance(v, DeferredGuess):
+                v = v.value if v.value is not None else self.scene.robots[v.robot].home
+            out.append(np.asarray(v, float))
+        return np.concatenate(out) if out else np.zeros(0)
 
     def set_guess(self, x: Any, value: Any) -> None:
-        """Replace the initial guess of variable block ``x``."""
+        """Replace the initial guess of variable block ``x`` (solving first the deferred
+        configuration guesses whose target depends on it, with its guess as it was)."""
+        for d in self._x0:
+            if (isinstance(d, DeferredGuess) and d.value is None
+                    and ca.depends_on(ca.vertcat(ca.vec(d.target[0]), d.target[1]), x)):
+                d.resolve(self)
+        self._put_guess(x, np.broadcast_to(np.asarray(value, float), x.shape[0]).copy())
+
+    def _put_guess(self, x: Any, value: np.ndarray | DeferredGuess) -> None:
         for i, block in enumerate(self._x):
             if block is x:
-                self._x0[i] = np.broadcast_to(np.asarray(value, float), block.shape[0]).copy()
+                self._x0[i] = value
                 return
         raise KeyError("unknown variable block")
+
+    def guess_of(self, q: Any) -> np.ndarray | DeferredGuess:
+        """The initial guess of the variable block ``q`` (a numeric ``q``: itself)."""
+        if isinstance(q, np.ndarray):
+            return q.copy()
+        return next(v for b, v in zip(self._x, self._x0, strict=True) if b is q)
 
     def hand_turn(self, robot: str, R_target: np.ndarray, at: np.ndarray) -> float:
         """How unnatural a hand orientation is for ``robot`` reaching point ``at``: the
@@ -491,18 +567,13 @@ class Compiler:
         """Start this keyframe's configuration from numeric IK towards ``target`` (evaluated
         at the current guess), so Ipopt begins kinematically consistent. Not once a grasp
         is known to be out of reach: that skeleton's NLP never runs."""
-        from lgpforce.ik import solve_ik
-        from lgpforce.spatial import homogeneous
-
         if self.unreachable:
             return
-        info = self.scene.robots[robot]
         rs = self.robots[robot]
-        T = homogeneous(np.array(self.guess(target[0])), np.array(self.guess(target[1])))
-        q, err = solve_ik(info.kin.model, info.base, frame, T, rs.q_guess, offset,
-                          axis_only=axis_only, seed=self.k)
+        q = DeferredGuess(robot, (ca.SX(target[0]), ca.SX(target[1])), frame, offset,
+                          axis_only, self.k, rs.q_guess)
         if not isinstance(rs.q, np.ndarray):
-            self.set_guess(rs.q, q)
+            self._put_guess(rs.q, q)
         rs.q_guess = q
 
     def reach(self, robot: str, target: Pose, label: str) -> None:
@@ -554,9 +625,8 @@ class Compiler:
 
         Rz = about_axis(sense * TWIST_ANGLE)
         target = (Rz @ R_t, Rz @ (p_t - F_p) + F_p)
-        guess = np.asarray(self.guess(self._q_sx(robot)), float).reshape(-1)
         q_end = self.var(f"q_{robot}_turned", info.kin.nq, info.kin.lower + 1e-3,
-                         info.kin.upper - 1e-3, guess)
+                         info.kin.upper - 1e-3, self.guess_of(rs.q))
         self.minimize(ca.sumsqr(q_end - self._q_sx(robot)))
         rs.q = q_end
         try:
@@ -734,7 +804,10 @@ class Compiler:
         """The hand and distal arm (spheres) stay off every object not in ``ignore``, the
         vises, the table and the other robots. Pairs farther apart than ``PAIR_CUTOFF``
         (robots) or ``OBJECT_CUTOFF`` (objects, vise jaws) at the initial guess are left out;
-        the coal check of every plan catches a miss. One vectorised group per obstacle."""
+        the coal check of every plan catches a miss. One vectorised group per obstacle.
+        None in a lean compiler: every row depends on the arm's joints."""
+        if self.lean:
+            return
         table_top = min(s.centre[2] for s in self.problem.surfaces)
         vise_parts = self.vise_segments(ignore)
         C, radii = self.robot_spheres(robot)  # 3 x n sphere centres, n radii
@@ -1228,7 +1301,7 @@ class Compiler:
         bounds = {
             "lbx": np.concatenate(self._lbx) if self._lbx else np.zeros(0),
             "ubx": np.concatenate(self._ubx) if self._ubx else np.zeros(0),
-            "x0": np.concatenate(self._x0) if self._x0 else np.zeros(0),
+            "x0": self._initial(),
             "lbg": np.concatenate([grp.lb for grp in self.groups]) if self.groups else [],
             "ubg": np.concatenate([grp.ub for grp in self.groups]) if self.groups else [],
         }
@@ -1352,18 +1425,19 @@ class Prefixes:
         #: its own while the entry lives)
         self._states: OrderedDict[tuple, Compiler] = OrderedDict()
 
-    def longest(self, scene: Scene, robust: bool, keys: list[tuple]) -> tuple[int, Compiler | None]:
+    def longest(self, scene: Scene, mode: tuple, keys: list[tuple]
+                ) -> tuple[int, Compiler | None]:
         """The longest kept prefix of ``keys``: its length and its state (not to be changed:
         fork it)."""
         for n in range(len(keys), 0, -1):
-            key = (id(scene), robust, tuple(keys[:n]))
+            key = (id(scene), mode, tuple(keys[:n]))
             if key in self._states and self._states[key].scene is scene:
                 self._states.move_to_end(key)
                 return n, self._states[key]
         return 0, None
 
-    def keep(self, scene: Scene, robust: bool, keys: list[tuple], c: Compiler) -> None:
-        key = (id(scene), robust, tuple(keys))
+    def keep(self, scene: Scene, mode: tuple, keys: list[tuple], c: Compiler) -> None:
+        key = (id(scene), mode, tuple(keys))
         self._states[key] = c
         self._states.move_to_end(key)
         while len(self._states) > self.size:
@@ -1375,22 +1449,24 @@ class Prefixes:
 
 def compile_skeleton(scene: Scene, skeleton: Skeleton,
                      builder_of: Callable[[str], Builder], robust: bool = False,
-                     prefixes: Prefixes | None = None) -> Compiler:
+                     prefixes: Prefixes | None = None, lean: bool = False) -> Compiler:
     """Run every action's builder in order; raises :class:`CompileError` on a broken
     symbolic precondition. ``robust``: add the tightened constraints of robust mode, at a
     margin level given per solve. ``prefixes``: start from the longest prefix compiled
-    before, and keep the state after each action built here."""
+    before, and keep the state after each action built here. ``lean``: only what the
+    bounds read (:attr:`Compiler.lean`)."""
     builders = [builder_of(a.name) for a in skeleton.actions]
     keys = [(str(a), b) for a, b in zip(skeleton.actions, builders, strict=True)]
-    done, kept = prefixes.longest(scene, robust, keys) if prefixes else (0, None)
-    c = Compiler(scene, skeleton, robust) if kept is None else kept.fork(skeleton)
+    mode = (robust, lean)
+    done, kept = prefixes.longest(scene, mode, keys) if prefixes else (0, None)
+    c = Compiler(scene, skeleton, robust, lean) if kept is None else kept.fork(skeleton)
     for i in range(done, len(keys)):
         action = skeleton.actions[i]
         c.begin(action)
         builders[i](c, action)
         c.end()
         if prefixes is not None:
-            prefixes.keep(scene, robust, keys[:i + 1], c.fork(Skeleton(skeleton.actions[:i + 1])))
+            prefixes.keep(scene, mode, keys[:i + 1], c.fork(Skeleton(skeleton.actions[:i + 1])))
     return c
 
 
@@ -1755,7 +1831,10 @@ def start_from(source: Compiler, x: np.ndarray, target: Compiler) -> np.ndarray:
         values.setdefault(key, []).append(np.asarray(x[offset:offset + n], float))
         offset += n
     out, used = [], {}
-    for key, block, init in zip(target._xkeys, target._x, target._x0, strict=True):
+    initial = target._initial()
+    starts = np.concatenate([[0], np.cumsum([b.shape[0] for b in target._x])]).astype(int)
+    for key, block, a, b in zip(target._xkeys, target._x, starts[:-1], starts[1:], strict=True):
+        init = initial[a:b]
         i = used.get(key, 0)
         used[key] = i + 1
         known = values.get(key, [])

@@ -161,7 +161,10 @@ def compile_skeleton(problem: Problem, skeleton: Skeleton | str) -> Compiler:
 
 
 _PROGRAMS: OrderedDict[tuple, tuple[Compiler, Program]] = OrderedDict()
-#: Compiled skeletons kept for reuse (least recently used dropped first).
+#: The lean compiles the bounds judge (:attr:`lgpforce.nlp.Compiler.lean`), kept apart: a
+#: search's many rejected candidates do not push out the programs it solves.
+_LEAN_PROGRAMS: OrderedDict[tuple, tuple[Compiler, Program]] = OrderedDict()
+#: Compiled skeletons kept for reuse, per cache (least recently used dropped first).
 PROGRAM_CACHE = 16
 #: Compiler states after each action compiled so far: a candidate sharing a prefix with an
 #: earlier one builds only its remaining actions.
@@ -179,25 +182,34 @@ def _phase(phases: dict[str, float], name: str):
 
 
 def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptions,
-              phases: dict[str, float] | None = None) -> tuple[Compiler, Program]:
+              phases: dict[str, float] | None = None, lean: bool = False
+              ) -> tuple[Compiler, Program]:
     """The compiled skeleton and its built solvers, from the cache when this problem,
     skeleton, mode (nominal or robust: the margin level is a parameter) and build options
-    were seen before (raises CompileError)."""
+    were seen before (raises CompileError). ``lean``: the compile the bounds judge."""
     robust = margin > 0
+    cache = _LEAN_PROGRAMS if lean else _PROGRAMS
     key = (problem.model_dump_json(), str(sk), robust, program_key(options))
-    if key in _PROGRAMS:
-        _PROGRAMS.move_to_end(key)
-        return _PROGRAMS[key]
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
     phases = {} if phases is None else phases
     with _phase(phases, "compile"):
         c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
-                     robust, _PREFIXES)
+                     robust, _PREFIXES, lean=lean)
     with _phase(phases, "build"):
         entry = (c, build_program(c, options))
-    _PROGRAMS[key] = entry
-    while len(_PROGRAMS) > PROGRAM_CACHE:
-        _PROGRAMS.popitem(last=False)
+    cache[key] = entry
+    while len(cache) > PROGRAM_CACHE:
+        cache.popitem(last=False)
     return entry
+
+
+def clear_programs() -> None:
+    """Forget every compiled skeleton and prefix (the next solve compiles from scratch)."""
+    _PROGRAMS.clear()
+    _LEAN_PROGRAMS.clear()
+    _PREFIXES.clear()
 
 
 #: The forceful operators: the search solves a skeleton's prefix up to the first of them on
@@ -248,13 +260,13 @@ def _solution(problem: Problem, sk: Skeleton, options: SolveOptions, margin: flo
     """The compiled ``sk`` and its optimum at this margin level and seed (solved on first
     use, then kept on its program: the same point whoever asks first); None if it has no
     feasible point."""
+    lean_c, lean = _compiled(problem, sk, margin, options, lean=True)
+    if bounded(lean_c, lean, options, margin) is not None:
+        return None
     c, program = _compiled(problem, sk, margin, options)
     key = (margin, options.seed, options.seeds)
     if key not in program.solutions:
-        if bounded(c, program, options, margin) is not None:
-            program.solutions[key] = None
-        else:
-            _solve_program(problem, sk, c, program, options, margin)
+        _solve_program(problem, sk, c, program, options, margin)
     x = program.solutions[key]
     return None if x is None else (c, x)
 
@@ -300,6 +312,23 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
                        seconds=time.perf_counter() - start, iterations=0, attempts=0,
                        n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
                        status=status, infeasible_prefix=prefix)
+
+
+def _whole(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,
+           result: SolveResult) -> SolveResult:
+    """``result``, or for a skeleton the bounds pruned on its lean compile, the same bounds'
+    result on the whole program: a certificate shows every configuration's guess and the
+    whole program's groups (should the whole program's bounds not prune, which the lean
+    compile's rows being a subset of its rows rules out but for a start of a different
+    guess, the lean violations at the whole program's initial point)."""
+    if not result.compiler.lean:
+        return result
+    c, program = _compiled(problem, sk, margin, options)
+    whole = bounded(c, program, options, margin)
+    if whole is not None:
+        return whole
+    bounds = program.bounds
+    return replace(result, compiler=c, x=np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"]))
 
 
 def goal_reached(c: Compiler) -> list[str]:
@@ -350,7 +379,8 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
-        c, program = _compiled(problem, sk, margin, options, phases)
+        # the bounds judge the lean compile; the whole program is compiled if they pass
+        c, program = _compiled(problem, sk, margin, options, phases, lean=True)
     except CompileError as exc:
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
@@ -370,13 +400,14 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     if pruned is not None:
         result = pruned
     else:
+        c, program = _compiled(problem, sk, margin, options, phases)
         with _phase(phases, "build"):
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):
             result = _solve_program(problem, sk, c, program, options, margin)
     def certified(seconds: float | None = None) -> dict[str, Any]:
         with _phase(phases, "certificate"):
-            plan = certificate(result)
+            plan = certificate(_whole(problem, sk, options, margin, result))
         plan["timing"]["phases"] = phases
         if seconds is not None:  # the whole call's, not the bound's or the NLP's alone
             plan["timing"]["total_seconds"] = seconds

@@ -32,9 +32,10 @@ def _values(c: Compiler, x: np.ndarray, kappa: float) -> np.ndarray:
 
 def _assert_same(a: Compiler, b: Compiler) -> None:
     assert a._xkeys == b._xkeys and a._xk == b._xk
-    for field in ("_x0", "_lbx", "_ubx"):
+    for field in ("_lbx", "_ubx"):
         np.testing.assert_array_equal(np.concatenate(getattr(a, field)),
                                       np.concatenate(getattr(b, field)))
+    np.testing.assert_array_equal(a._initial(), b._initial())
     assert [(g.label, g.keyframe, g.kind, g.limit) for g in a.groups] == \
         [(g.label, g.keyframe, g.kind, g.limit) for g in b.groups]
     for ga, gb in zip(a.groups, b.groups, strict=True):
@@ -48,10 +49,15 @@ def _assert_same(a: Compiler, b: Compiler) -> None:
     assert [(o.name, o.keyframe, sorted(o.decision)) for o in a.operations] == \
         [(o.name, o.keyframe, sorted(o.decision)) for o in b.operations]
     rng = np.random.default_rng(0)
-    x0 = np.concatenate(a._x0)
+    x0 = a._initial()
     for _ in range(3):
         x = x0 + rng.normal(0.0, 0.05, x0.shape)
         np.testing.assert_array_equal(_values(a, x, 0.3), _values(b, x, 0.3))
+
+
+def _guess(c: Compiler, q) -> np.ndarray:
+    """A configuration guess, solved if it was deferred (``nlp.DeferredGuess``)."""
+    return q if isinstance(q, np.ndarray) else q.resolve(c)
 
 
 def _summary(c: Compiler) -> tuple:
@@ -60,7 +66,7 @@ def _summary(c: Compiler) -> tuple:
                                                ("robot", "on", "support", "parent")))
                    for name, st in c.state.items())
     robots = sorted((name, rs.holding, len(rs.pressing), sorted(map(str, rs.press_points)),
-                     tuple(np.round(rs.q_guess, 12))) for name, rs in c.robots.items())
+                     tuple(np.round(_guess(c, rs.q_guess), 12))) for name, rs in c.robots.items())
     lists = {name: len(v) for name, v in vars(c).items() if isinstance(v, list | dict | set)}
     return (state, robots, sorted(c.vise_closed.items()), sorted(c.twisted), sorted(c.removed),
             sorted(c.pinned), lists, c.k)
@@ -93,7 +99,7 @@ def test_a_skeleton_compiled_from_a_kept_prefix_is_the_one_compiled_from_scratch
         head = Skeleton(sk.actions[:n])
         store = Prefixes()
         compile_skeleton(scene, head, builder, robust, store)
-        done, kept = store.longest(scene, robust, [(str(a), builder(a.name))
+        done, kept = store.longest(scene, (robust, False), [(str(a), builder(a.name))
                                                    for a in sk.actions])
         assert done == n
         before = _summary(kept)

@@ -109,10 +109,11 @@ def test_a_tightened_level_starts_from_the_nominal_optimum() -> None:
         nominal_at[key] = solved.x[offset:offset + block.shape[0]]
         offset += block.shape[0]
     offset = 0
-    for key, block, init in zip(robust_c._xkeys, robust_c._x, robust_c._x0, strict=True):
+    initial = robust_c._initial()
+    for key, block in zip(robust_c._xkeys, robust_c._x, strict=True):
         n = block.shape[0]
-        np.testing.assert_array_equal(x[offset:offset + n],
-                                      nominal_at[key] if key in shared else init)
+        np.testing.assert_array_equal(x[offset:offset + n], nominal_at[key] if key in shared
+                                      else initial[offset:offset + n])
         offset += n
     options = SolveOptions(seeds=1)
     warm = solve_compiled(robust_c, options, robust, margin=0.2, x_start=x)

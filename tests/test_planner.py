@@ -79,14 +79,19 @@ def test_surface_fixturing_on_the_low_friction_table_is_infeasible() -> None:
 
 def test_the_certificate_of_a_failed_solve_is_written_when_first_read() -> None:
     """A failed solve's certificate (the point where it failed, its violations) is written
-    on first access of ``plan``, and is then what writing it at once gives."""
+    on first access of ``plan``, and is then what writing it at once gives: for a skeleton
+    the stability bound prunes (on its lean compile), the certificate of the bound's verdict
+    on the whole program."""
+    from lgpforce.nlp import SolveOptions, build_program
     from lgpforce.plan import certificate
+    from lgpforce.planner import bounded, compile_skeleton
 
-    _problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_table.txt")
+    problem, result = solve("bottle_fixturing_two_arms.yaml", "bottle_table.txt")
     assert not result.solved and callable(result._plan)
     plan = result.plan
     assert result.plan is plan and not callable(result._plan)
-    eager = certificate(result.solve)
+    c = compile_skeleton(problem, str(SKELETONS / "bottle_table.txt"))
+    eager = certificate(bounded(c, build_program(c, SolveOptions()), SolveOptions(), 0.0))
     assert plan["violations"] == eager["violations"] and plan["status"] == "infeasible"
     assert plan["keyframes"] == eager["keyframes"] and len(plan["keyframes"]) == 3  # + start
     assert "certificate" in plan["timing"]["phases"]
@@ -139,9 +144,10 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
     the arm's reach, whatever its joints do. The reach bound says so with the distance
     computed here by hand (the problem's base and spanner poses, the Panda's link offsets
     from Pinocchio's model, the grasp offsets at the corners of the family's box), and no
-    Ipopt iteration runs, nor any numeric IK for the guesses after it (an unreachable target
-    costs a failed IK of every restart); the same pick by the left arm, 0.5 m away, is not
-    rejected by it."""
+    Ipopt iteration runs, no guess after it asks for numeric IK (an unreachable target
+    costs a failed IK of every restart), and none is solved (the bound judges the lean
+    compile, which needs no configuration's guess here); the same pick by the left arm,
+    0.5 m away, is not rejected by it."""
     import itertools
 
     from lgpforce import ik
@@ -152,10 +158,10 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
     asked = []
     ik_guess = Compiler.ik_guess
 
-    def counted(self, *args, **kwargs):
-        before = len(ik._SOLVED)
-        ik_guess(self, *args, **kwargs)
-        asked.append((self.k, bool(self.unreachable), len(ik._SOLVED) - before))
+    def counted(self, robot, *args, **kwargs):
+        before = self.robots[robot].q_guess
+        ik_guess(self, robot, *args, **kwargs)
+        asked.append((self.k, bool(self.unreachable), self.robots[robot].q_guess is not before))
 
     ik._SOLVED.clear()
     Compiler.ik_guess = counted
@@ -164,7 +170,8 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
                                 "spanner top; tool_twist right spanner nut bolt")
     finally:
         Compiler.ik_guess = ik_guess
-    assert [k for k, _, solved in asked if solved] == [1]  # the left pick's only
+    assert [k for k, _, deferred in asked if deferred] == [1]  # the left pick's only
+    assert len(ik._SOLVED) == 0
     # the right pick and its twist (keyframe and turned configuration) asked, and skipped
     assert {k for k, out, _ in asked if out} == {2, 3}
     assert all(out for k, out, _ in asked if k >= 2)

@@ -258,3 +258,158 @@ def test_the_bounds_name_the_prefix_that_is_infeasible_on_its_own() -> None:
                   "bolt") == 2
     assert prefix("nut_second_arm.yaml",
                   "pick left spanner side; tool_twist left spanner nut bolt") == 2
+
+
+# --- the lean compile the bounds judge (Compiler.lean) ------------------------------------
+
+LEAN_CASES = [
+    ("nut_second_arm.yaml", "pick left spanner top; pick right beam top; tool_twist left "
+                            "spanner nut bolt"),
+    ("nut_second_arm.yaml", "pick right beam top; hand_twist left nut bolt top"),
+    ("nut_three_weights.yaml", "pick left weight_heavy side; place left weight_heavy beam; "
+                               "pick left spanner side; tool_twist left spanner nut bolt"),
+    ("bottle_fixturing_two_arms.yaml", "pick left bottle side; grasp_twist right cap bottle "
+                                       "top; remove_cap right cap bottle top"),
+    ("cutting_vise_block.yaml", "pick left cucumber top; place left cucumber vise; close_vise "
+                                "vise cucumber; pick left knife side; slice_cut left knife "
+                                "cucumber"),
+    ("bottle_pushtwist_mat_tool.yaml", "pick left pusher side; tool_twist left pusher cap "
+                                       "bottle; place left pusher red_mat; remove_cap left cap "
+                                       "bottle top"),
+]
+
+
+def _compile_mode(problem, skeleton: str, lean: bool, robust: bool = False):
+    from lgpforce import operators as ops
+    from lgpforce.nlp import compile_skeleton as compile_in_mode
+    from lgpforce.planner import check, scene_of
+
+    return compile_in_mode(scene_of(problem), check(problem, skeleton),
+                           lambda n: ops.operator(problem.domain, n).builder, robust,
+                           lean=lean)
+
+
+def _element_names(c) -> list[str]:
+    return [f"{key}[{i}]" for key, block in zip(c._xkeys, c._x, strict=True)
+            for i in range(block.shape[0])]
+
+
+@pytest.mark.parametrize("robust", [False, True], ids=["nominal", "robust"])
+@pytest.mark.parametrize("case", LEAN_CASES, ids=lambda c: c[0].removesuffix(".yaml"))
+def test_the_lean_compile_has_the_whole_programs_closures(case, robust: bool) -> None:
+    """Without the rows keeping the arms clear (every one on a configuration) and without
+    the configuration guesses nothing else needs, the lean compile has the same closures as
+    the whole program: the same rows (values at random points of their variables), bounds,
+    variables and starting values, so the same verdict. Its rows are a subset of the whole
+    program's, which has the clearance rows besides."""
+    import casadi as ca
+
+    from lgpforce import relax
+
+    problem = load_problem(ROOT / "problems" / case[0])
+    level = 0.3 if robust else None
+    sides = []
+    for lean in (False, True):
+        c = _compile_mode(problem, case[1], lean, robust)
+        program = build_program(c, SolveOptions())
+        sides.append((c, program, relax.closures(c, program)))
+    (cw, pw, whole), (cl_, pl, lean_closures) = sides
+    assert cl_.lean and not cw.lean
+    assert pl.nlp["g"].shape[0] < pw.nlp["g"].shape[0]
+    assert not any("clear of" in g.label and "hand" in g.label for g in cl_.groups)
+    assert len(whole) == len(lean_closures) >= 1
+    rng = np.random.default_rng(0)
+    for a, b in zip(whole, lean_closures, strict=True):
+        assert a.keyframe == b.keyframe and len(a.rows) == len(b.rows)
+        assert ([cw.groups[g].label for g in a.groups] == [cl_.groups[g].label for g in b.groups])
+        names_w, names_l = _element_names(cw), _element_names(cl_)
+        assert [names_w[j] for j in a.columns] == [names_l[j] for j in b.columns]
+        for key in ("x0", "lbx", "ubx"):
+            assert np.array_equal(pw.bounds[key][a.columns], pl.bounds[key][b.columns])
+        for key in ("lbg", "ubg"):
+            assert np.array_equal(np.asarray(pw.bounds[key])[a.rows],
+                                  np.asarray(pl.bounds[key])[b.rows])
+        values = []
+        for program, cl in ((pw, a), (pl, b)):
+            y = program.nlp["x"][cl.columns.tolist()]
+            inputs = [y] + ([program.nlp["p"]] if robust else [])
+            values.append(ca.Function("rows", inputs, [program.nlp["g"][cl.rows.tolist()]]))
+        lo, hi = pw.bounds["lbx"][a.columns], pw.bounds["ubx"][a.columns]
+        for _ in range(3):
+            y = np.clip(pw.bounds["x0"][a.columns] + rng.normal(0, 0.1, len(a.columns)), lo, hi)
+            args = [y] + ([level] if robust else [])
+            np.testing.assert_allclose(np.array(values[0](*args)), np.array(values[1](*args)),
+                                       rtol=1e-12, atol=1e-12)
+    verdicts = [relax.bound_verdict(c, program, level) for c, program, _ in sides]
+    assert ([(v.label, v.keyframe, v.kind) for v in verdicts[0][0]]
+            == [(v.label, v.keyframe, v.kind) for v in verdicts[1][0]])
+    np.testing.assert_allclose([v.value for v in verdicts[0][0]],
+                               [v.value for v in verdicts[1][0]], rtol=1e-9, atol=1e-12)
+    assert verdicts[0][2] == verdicts[1][2]
+
+
+def test_a_lean_compile_solves_no_configuration_it_does_not_need(monkeypatch) -> None:
+    """The right arm holding the beam while the left twists the nut by hand: the lean compile
+    runs no inverse kinematics (its configurations start at home), the whole program one per
+    configuration of the arms that move."""
+    from lgpforce import ik
+
+    problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
+    skeleton = "pick right beam top; hand_twist left nut bolt top"
+    calls = []
+    solve = ik._solve_ik
+    monkeypatch.setattr(ik, "_solve_ik", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    ik._SOLVED.clear()
+    lean = _compile_mode(problem, skeleton, lean=True)
+    x0 = build_program(lean, SolveOptions()).bounds["x0"]
+    assert calls == []
+    names = _element_names(lean)
+    q_left = np.array([x0[i] for i, n in enumerate(names) if n.startswith("k2_q_left[")])
+    assert len(q_left) == 7
+    np.testing.assert_array_equal(q_left, lean.scene.robots["left"].home)
+    _compile_mode(problem, skeleton, lean=False).transcribe(0.0)
+    assert len(calls) == 3  # the right arm at the beam, the left at the nut and turned
+
+
+@pytest.mark.parametrize("case", LEAN_CASES, ids=lambda c: c[0].removesuffix(".yaml"))
+def test_deferred_configuration_guesses_are_the_ones_solved_at_once(case, monkeypatch) -> None:
+    """A configuration guess is solved when first needed, from the inputs it had when asked:
+    the whole program's initial point is the one solving each at once gives, bit for bit."""
+    from lgpforce import ik
+    from lgpforce.nlp import Compiler
+
+    problem = load_problem(ROOT / "problems" / case[0])
+    ik._SOLVED.clear()
+    deferred = build_program(_compile_mode(problem, case[1], lean=False),
+                             SolveOptions()).bounds["x0"]
+    ik_guess = Compiler.ik_guess
+
+    def at_once(self, robot, *args, **kw):
+        ik_guess(self, robot, *args, **kw)
+        guess = self.robots[robot].q_guess
+        if not isinstance(guess, np.ndarray):
+            guess.resolve(self)
+
+    monkeypatch.setattr(Compiler, "ik_guess", at_once)
+    ik._SOLVED.clear()
+    eager = build_program(_compile_mode(problem, case[1], lean=False),
+                          SolveOptions()).bounds["x0"]
+    np.testing.assert_array_equal(deferred, eager)
+
+
+def test_a_pruned_skeletons_certificate_is_the_whole_programs() -> None:
+    """The bounds judge the lean compile; the certificate of a skeleton they prune shows the
+    whole program (its size, every configuration's guess)."""
+    problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
+    skeleton = "pick right beam top; hand_twist left nut bolt top"
+    result = solve_skeleton(problem, skeleton)
+    assert not result.solved and result.solve.compiler.lean
+    assert "wrist torque about the grasp axis" in result.reasons[0]
+    whole = build_program(_compile_mode(problem, skeleton, lean=False), SolveOptions())
+    plan = result.plan
+    assert plan["timing"]["nlp"]["variables"] == whole.nlp["x"].shape[0]
+    assert plan["timing"]["nlp"]["constraints"] == whole.nlp["g"].shape[0]
+    assert plan["violations"][0] == result.reasons[0]
+    home = result.solve.compiler.scene.robots["left"].home
+    twist = plan["keyframes"][2]
+    assert not np.allclose(twist["q"]["left"], home)  # its IK guess, not the lean home
