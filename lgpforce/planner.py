@@ -260,13 +260,13 @@ def _solution(problem: Problem, sk: Skeleton, options: SolveOptions, margin: flo
     """The compiled ``sk`` and its optimum at this margin level and seed (solved on first
     use, then kept on its program: the same point whoever asks first); None if it has no
     feasible point."""
-    lean_c, lean = _compiled(problem, sk, margin, options, lean=True)
-    if bounded(lean_c, lean, options, margin) is not None:
-        return None
     c, program = _compiled(problem, sk, margin, options)
     key = (margin, options.seed, options.seeds)
     if key not in program.solutions:
-        _solve_program(problem, sk, c, program, options, margin)
+        if bounded(c, program, options, margin) is not None:
+            program.solutions[key] = None
+        else:
+            _solve_program(problem, sk, c, program, options, margin)
     x = program.solutions[key]
     return None if x is None else (c, x)
 
@@ -288,6 +288,10 @@ def _start(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,
     return None, None
 
 
+#: The statuses of a solve the reach or stability bound ended (:func:`bounded`).
+BOUND_STATUSES = ("infeasible (reach bound)", "infeasible (stability bound)")
+
+
 def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
             ) -> SolveResult | None:
     """The bounds before the NLP: an infeasible result when a grasp lies out of its robot's
@@ -298,13 +302,13 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
     if c.unreachable:
         bounds = program.bounds
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
-        status = "infeasible (reach bound)"
+        status = BOUND_STATUSES[0]
         # a grasp out of reach after the actions before it, whatever comes next
         prefix = min(v.keyframe for v in violations)
     else:
         violations, x, prefix = bound_verdict(c, program, margin if c.robust else None,
                                               options.seed)
-        status = "infeasible (stability bound)"
+        status = BOUND_STATUSES[1]
     if not violations:
         return None
     nlp = program.nlp
@@ -349,7 +353,7 @@ def goal_reached(c: Compiler) -> list[str]:
 def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                    options: SolveOptions | None = None, require_goal: bool = True,
                    check_collisions: bool = True, margin: float = 0.0,
-                   paths: bool | None = None) -> PlanResult:
+                   paths: bool | None = None, bound_first: bool = False) -> PlanResult:
     """Solve exactly this skeleton; the plan is 'solved' only if it also passes verify, and
     a solved plan carries its Monte Carlo cost (:func:`lgpforce.robust.certify`, seeded with
     ``options.seed``). ``margin`` in [0, 1] tightens every stability constraint to that
@@ -357,7 +361,11 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     the goal is required, i.e. not for the search's prefixes) the plan must also pass the
     path bound (:func:`add_paths`). The NLP starts from the optimum of the skeleton's prefix
     up to its first forceful action (when that is not the last action), a tightened level
-    from the nominal optimum (:func:`_start`).
+    from the nominal optimum (:func:`_start`). With ``bound_first`` the reach and stability
+    bounds judge the skeleton's lean compile (:attr:`lgpforce.nlp.Compiler.lean`, the same
+    verdict) and the whole program is compiled only if they pass: faster when they prune,
+    a partial compile more when they do not (the search sets it once a bound has pruned one
+    of its candidates).
 
     Raises :class:`SkeletonError` for a skeleton that does not fit the problem (unknown
     action, wrong arguments); a skeleton whose symbolic preconditions break or whose NLP is
@@ -379,8 +387,9 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
         path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
-        # the bounds judge the lean compile; the whole program is compiled if they pass
-        c, program = _compiled(problem, sk, margin, options, phases, lean=True)
+        # with bound_first the bounds judge the lean compile, and the whole program is
+        # compiled only if they pass
+        c, program = _compiled(problem, sk, margin, options, phases, lean=bound_first)
     except CompileError as exc:
         plan = {"format": 1, "status": "infeasible", "skeleton_text": str(sk),
                 "problem": {"name": problem.name, "file": problem.source},
@@ -400,7 +409,8 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     if pruned is not None:
         result = pruned
     else:
-        c, program = _compiled(problem, sk, margin, options, phases)
+        if c.lean:
+            c, program = _compiled(problem, sk, margin, options, phases)
         with _phase(phases, "build"):
             _ = program.solver  # built on first use
         with _phase(phases, "solve"):

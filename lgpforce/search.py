@@ -40,6 +40,7 @@ from lgpforce.arguments import is_count, is_number
 from lgpforce.logic import SymbolicTask, deepening_skeletons, shortest_length
 from lgpforce.nlp import SolveOptions
 from lgpforce.planner import (
+    BOUND_STATUSES,
     FORCEFUL,
     PlanResult,
     as_skeleton,
@@ -293,6 +294,9 @@ class _Evaluator:
         #: (leading actions, margin) proven infeasible on their own -> the reason
         self.infeasible_prefixes: dict[tuple[str, float], str] = {}
         self.phases: dict[str, float] = {}  # summed over the solves (SearchResult.phases)
+        #: a bound has pruned a candidate: later ones are likely pruned too, so their bounds
+        #: judge their lean compile first (``solve_skeleton(bound_first=True)``)
+        self.pruned = False
 
     def __call__(self, sk: Skeleton, forceful: list[int], margin: float
                  ) -> tuple[PlanResult | None, Attempt]:
@@ -368,8 +372,11 @@ class _Evaluator:
 
     def _solve(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """One NLP solve (the parallel search replays recorded ones through this hook)."""
-        return solve_skeleton(self.problem, sk, level_options(self.options, margin),
-                              require_goal=require_goal, margin=margin)
+        result = solve_skeleton(self.problem, sk, level_options(self.options, margin),
+                                require_goal=require_goal, margin=margin,
+                                bound_first=self.pruned)
+        self.pruned |= result.solve is not None and result.solve.status in BOUND_STATUSES
+        return result
 
 
 #: Starts of a solve at a tightened margin level: an infeasible level only sends the margin

@@ -150,7 +150,7 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
     0.5 m away, is not rejected by it."""
     import itertools
 
-    from lgpforce import ik
+    from lgpforce import ik, planner
     from lgpforce.grasps import grasp_family
     from lgpforce.nlp import Compiler
     from lgpforce.robots import load_arm
@@ -163,15 +163,21 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
         ik_guess(self, robot, *args, **kwargs)
         asked.append((self.k, bool(self.unreachable), self.robots[robot].q_guess is not before))
 
+    skeleton = "pick left beam top; pick right spanner top; tool_twist right spanner nut bolt"
     ik._SOLVED.clear()
     Compiler.ik_guess = counted
     try:
-        problem, result = solve("nut_second_arm.yaml", "pick left beam top; pick right "
-                                "spanner top; tool_twist right spanner nut bolt")
+        problem, result = solve("nut_second_arm.yaml", skeleton)
+        assert len(ik._SOLVED) == 1  # the whole program's initial point: the left pick's
+        planner.clear_programs()
+        ik._SOLVED.clear()
+        asked.clear()
+        lean = solve_skeleton(problem, skeleton, bound_first=True)
+        assert len(ik._SOLVED) == 0  # the lean compile needs no configuration's guess
+        assert lean.reasons == result.reasons
     finally:
         Compiler.ik_guess = ik_guess
     assert [k for k, _, deferred in asked if deferred] == [1]  # the left pick's only
-    assert len(ik._SOLVED) == 0
     # the right pick and its twist (keyframe and turned configuration) asked, and skipped
     assert {k for k, out, _ in asked if out} == {2, 3}
     assert all(out for k, out, _ in asked if k >= 2)

@@ -402,7 +402,7 @@ def test_a_pruned_skeletons_certificate_is_the_whole_programs() -> None:
     whole program (its size, every configuration's guess)."""
     problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
     skeleton = "pick right beam top; hand_twist left nut bolt top"
-    result = solve_skeleton(problem, skeleton)
+    result = solve_skeleton(problem, skeleton, bound_first=True)
     assert not result.solved and result.solve.compiler.lean
     assert "wrist torque about the grasp axis" in result.reasons[0]
     whole = build_program(_compile_mode(problem, skeleton, lean=False), SolveOptions())

@@ -77,6 +77,33 @@ def test_tight_nut_needs_the_spanner_and_a_weight_carried_onto_the_beam() -> Non
     assert any("hand_twist" in a.skeleton and not a.solved for a in result.attempts)
 
 
+def test_judging_every_candidates_bounds_on_its_lean_compile_changes_no_attempt(
+        monkeypatch) -> None:
+    """The search judges a candidate's bounds on its lean compile once a bound has pruned
+    one (``solve_skeleton(bound_first=True)``); doing so for every candidate, or for none,
+    gives the same attempts, reasons and plan: the lean compile's verdict is the whole
+    program's."""
+    from lgpforce import planner, search as search_module
+
+    problem = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
+    runs = []
+    for always in (True, False):
+        planner.clear_programs()
+
+        def fixed(self, sk, require_goal, margin, _always=always):
+            return solve_skeleton(self.problem, sk,
+                                  search_module.level_options(self.options, margin),
+                                  require_goal=require_goal, margin=margin,
+                                  bound_first=_always)
+
+        monkeypatch.setattr(search_module._Evaluator, "_solve", fixed)
+        result = search(problem, max_length=4)
+        runs.append(([(a.skeleton, a.bound, a.solved, a.reason) for a in result.attempts],
+                     result.plan["skeleton_text"]))
+    assert runs[0] == runs[1]
+    assert sum(1 for a in runs[0][0] if "stability bound" in a[3]) >= 5
+
+
 @pytest.mark.slow
 def test_second_arm_or_weight_fixtures_the_beam() -> None:
     _result, skeleton, fixing = found("nut_second_arm.yaml", 4)
