@@ -31,7 +31,7 @@ from lgpforce.kinematics import reach_sphere
 from lgpforce.robust import Perturbation, edge_distance
 from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
-from lgpforce.spatial import homogeneous, orientation_residual, rot_z, rotation_angle
+from lgpforce.spatial import homogeneous, orientation_residual, rot_z
 
 Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 
@@ -415,22 +415,31 @@ class Compiler:
             return q.copy()
         return next(v for b, v in zip(self._x, self._x0, strict=True) if b is q)
 
-    def hand_turn(self, robot: str, R_target: np.ndarray, at: np.ndarray) -> float:
-        """How unnatural a hand orientation is for ``robot`` reaching point ``at``: the
-        angle from its home hand orientation turned to face the point, plus a penalty for
-        approaching towards the robot instead of away from it."""
+    def hand_turn(self, robot: str, R_targets: np.ndarray, at: np.ndarray) -> np.ndarray:
+        """How unnatural hand orientations are for ``robot`` (``R_targets``: n x 3 x 3 grasp
+        frames, reaching the points ``at``, n x 3): the angle from its home hand orientation
+        turned to face the point, plus a penalty for approaching towards the robot instead of
+        away from it; one value per orientation."""
         info = self.scene.robots[robot]
         base = info.base[:3, 3]
-        radial = np.asarray(at, float).reshape(3)[:2] - base[:2]
-        az = float(np.arctan2(radial[1], radial[0]))
+        R_targets = np.asarray(R_targets, float).reshape(-1, 3, 3)
+        at = np.asarray(at, float).reshape(-1, 3)
+        az = np.arctan2(at[:, 1] - base[1], at[:, 0] - base[0])
         if robot not in self._home_grasp:
             R, p = info.kin.frame_pose(ca.DM(info.home), GRASP_FRAME)
             self._home_grasp[robot] = (np.array(R), np.array(p).reshape(3))
         R_home, p_home = self._home_grasp[robot]
         az_home = float(np.arctan2(*(p_home[:2] - base[:2])[::-1]))
-        R_ref = rot_z(az - az_home) @ R_home
-        out = np.array([np.cos(az), np.sin(az), 0.0])
-        return rotation_angle(R_target, R_ref) + 0.5 * (1.0 - float(R_target[:, 2] @ out))
+        c, s = np.cos(az - az_home), np.sin(az - az_home)
+        turn = np.zeros((len(az), 3, 3))
+        turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c, -s, s, c
+        turn[:, 2, 2] = 1.0
+        R_ref = turn @ R_home
+        # the angle of R_ref^T R_target: its trace is the sum of the elementwise product
+        cos_angle = (np.einsum("nij,nij->n", R_ref, R_targets) - 1.0) / 2.0
+        angle = np.arccos(np.clip(cos_angle, -1.0, 1.0))
+        away = R_targets[:, 0, 2] * np.cos(az) + R_targets[:, 1, 2] * np.sin(az)
+        return angle + 0.5 * (1.0 - away)
 
     def equal(self, label: str, expr: Any, kind: str = "kinematics") -> None:
         """Equality constraint ``expr == 0``."""
@@ -694,16 +703,15 @@ class Compiler:
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
         ignore = set(self.assembly(self.scene.root(obj))) | set(self.assembly(obj))
         obstacles = self._obstacles_numeric(ignore)
-        best, best_score = fam.initial(), -np.inf
         poses = [fam.pose(params) for params in grid]
         R_ts = np.array([R_obj @ R_g for R_g, _p in poses])
         p_ts = np.array([R_obj @ p_g + p_obj for _R, p_g in poses])
         gaps = self._hand_gaps_numeric(robot, R_ts, p_ts, obstacles)
-        for params, R_t, p_t, gap in zip(grid, R_ts, p_ts, gaps, strict=True):
-            score = 5.0 * min(float(gap), 0.02) - self.hand_turn(robot, R_t, p_t)
-            if score > best_score:
-                best, best_score = params, score
-        return np.asarray(best, float)
+        scores = 5.0 * np.minimum(gaps, 0.02) - self.hand_turn(robot, R_ts, p_ts)
+        scores = np.where(np.isnan(scores), -np.inf, scores)
+        if not np.isfinite(scores).any():
+            return fam.initial()
+        return np.asarray(grid[int(np.argmax(scores))], float)  # the first best
 
     def _guess_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """An object's pose (R, p) at the initial guess."""

@@ -258,16 +258,15 @@ def _free_spot(c: Compiler, obj: str, R_s: ca.DM, p_s: ca.DM, lo: tuple, hi: tup
     base = c.scene.robots[robot].base[:3, 3]
     others = [np.array(c.guess(c.pose(o)[1])).reshape(3) for o in c.state if o != obj]
     rng = np.random.default_rng(c.k * 7919 + len(obj))
-    best, best_score = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])], -np.inf
-    for _ in range(200):
-        xy = rng.uniform(lo[:2], hi[:2])
-        world = R @ np.array([xy[0], xy[1], 0.0]) + p
-        reach = np.linalg.norm(world[:2] - base[:2])
-        clearance = min((np.linalg.norm(world[:2] - o[:2]) for o in others), default=1.0)
-        score = min(clearance, 0.25) - 2.0 * max(0.0, reach - 0.7) - 2.0 * max(0.0, 0.35 - reach)
-        if score > best_score:
-            best, best_score = [float(xy[0]), float(xy[1])], score
-    return best
+    xy = rng.uniform(lo[:2], hi[:2], size=(200, 2))  # the candidates
+    world = xy @ R[:, :2].T + p
+    reach = np.linalg.norm(world[:, :2] - base[:2], axis=1)
+    clearance = (np.min(np.linalg.norm(world[:, None, :2] - np.array(others)[None, :, :2],
+                                       axis=2), axis=1) if others else np.ones(len(xy)))
+    score = (np.minimum(clearance, 0.25) - 2.0 * np.maximum(0.0, reach - 0.7)
+             - 2.0 * np.maximum(0.0, 0.35 - reach))
+    best = int(np.argmax(score))  # the first best
+    return [float(xy[best, 0]), float(xy[best, 1])]
 
 
 def place(c: Compiler, a: Action) -> None:
@@ -280,7 +279,9 @@ def place(c: Compiler, a: Action) -> None:
     R_grasp = c.guess(st.grasp.pose(st.params)[0])
     R_sup, at = np.array(R_s), np.array(p_s).reshape(3)
     yaws = np.linspace(lo[2], hi[2], 16) if hi[2] > lo[2] else np.array([lo[2]])
-    init.append(min(yaws, key=lambda y: c.hand_turn(robot, R_sup @ rot_z(y) @ R_grasp, at)))
+    turns = c.hand_turn(robot, np.array([R_sup @ rot_z(y) @ R_grasp for y in yaws]),
+                        np.tile(at, (len(yaws), 1)))
+    init.append(float(yaws[int(np.argmin(turns))]))
     xyyaw = c.var(f"place_{obj}", 3, lo, hi, init)
     R_o = R_s @ rot_z(xyyaw[2])
     p_o = R_s @ ca.vertcat(xyyaw[0], xyyaw[1], 0) + p_s

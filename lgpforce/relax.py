@@ -130,15 +130,31 @@ def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.nda
     problem = {"x": ca.vertcat(y, s), "f": ca.sum1(s), "g": parts}
     if "p" in nlp:
         problem["p"] = nlp["p"]
-    solver = ca.nlpsol("stability_bound", "ipopt", problem, {
-        "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
-                  "mu_strategy": "adaptive"},
-        "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
-    solver.lo, solver.hi = lo, hi
     # how far each row is outside its bounds (0 inside): the least slack it needs
-    solver.excess = ca.Function("closure_excess", [y, nlp["p"]] if "p" in nlp else [y],
-                                [ca.fmax(_bound_excess(sub, lbg, ubg), 0)])
-    return solver
+    excess = ca.Function("closure_excess", [y, nlp["p"]] if "p" in nlp else [y],
+                         [ca.fmax(_bound_excess(sub, lbg, ubg), 0)])
+    return _ElasticSolver(problem, lo, hi, excess)
+
+
+class _ElasticSolver:
+    """An elastic closure's Ipopt solver, built on its first call (a closure its guess
+    satisfies is never solved: a third of them), with the rows' bounds ``lo``/``hi`` and their
+    ``excess`` function."""
+
+    def __init__(self, problem: dict, lo: np.ndarray, hi: np.ndarray, excess: Any):
+        self.problem, self.lo, self.hi, self.excess = problem, lo, hi, excess
+        self._solver: Any = None
+
+    def __call__(self, **kw: Any) -> dict:
+        if self._solver is None:
+            self._solver = ca.nlpsol("stability_bound", "ipopt", self.problem, {
+                "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
+                          "mu_strategy": "adaptive"},
+                "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
+        return self._solver(**kw)
+
+    def stats(self) -> dict:
+        return self._solver.stats() if self._solver is not None else {}
 
 
 def stability_bound(c: Compiler, program: Program, level: float | None = None,

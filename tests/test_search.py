@@ -83,7 +83,8 @@ def test_judging_every_candidates_bounds_on_its_lean_compile_changes_no_attempt(
     one (``solve_skeleton(bound_first=True)``); doing so for every candidate, or for none,
     gives the same attempts, reasons and plan: the lean compile's verdict is the whole
     program's."""
-    from lgpforce import planner, search as search_module
+    from lgpforce import planner
+    from lgpforce import search as search_module
 
     problem = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
     runs = []
