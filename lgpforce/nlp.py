@@ -310,6 +310,10 @@ class Compiler:
         self._home_grasp: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         #: a patch joint was compiled (its plan's numeric checks need NNLS)
         self.patched = False
+        #: per keyframe, the groups of the support that keeps an operation's acted-on object
+        #: still (:meth:`fixture`: its limit surface or corner patch on what it rests on, or
+        #: its vise grasp), as indices into :attr:`groups`
+        self.support_groups: dict[int, tuple[int, ...]] = {}
         self._init_state()
 
     def fork(self, skeleton: Skeleton) -> Compiler:
@@ -1226,6 +1230,7 @@ class Compiler:
             self.robot_joints(op, st.robot, shared, f"{st.robot} holding {root}:")
             load = load + shared
             st = Resting(st.on, self.pose(root))
+        first = len(self.groups)
         if closed_in:
             vise = next(v for v in self.problem.vises if v.name == closed_in[0])
             R_v = rot_z(vise.yaw)
@@ -1233,6 +1238,7 @@ class Compiler:
             self.circular_joint(op, f"{root}-{vise.name} vise grasp", mech.JointKind.VISE, frame,
                                 -load, vise.jaw.mu, vise.jaw.pad_radius, vise.jaw.normal_force,
                                 root)
+            self._support_since(first)
             return f"vise {vise.name}"
         if not isinstance(st, Resting):
             raise CompileError(f"action {self.k} ({self.action}): {root} is not fixtured")
@@ -1244,6 +1250,7 @@ class Compiler:
             load = load + self._press_wrench(robot, root)
         mu = self._support_mu(st.support)
         shape = self.scene.object(root).shape
+        first = len(self.groups)
         if shape.type == "cylinder":
             R, p = self.pose(root)
             frame = (R @ ca.DM([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), p)
@@ -1252,10 +1259,16 @@ class Compiler:
                                 frame, -load, mu, shape.radius, body=root)
         else:
             self.patch_joint(op, f"{root}-{st.support}", root, -load, mu)
+        self._support_since(first)
         method = "weight" if on_top else ("pressed" if pushes else "surface")
         if shared.terms:
             return f"held by {shared.terms[0][3]['robot']} on {st.support}"
         return f"{method} on {st.support}"
+
+    def _support_since(self, first: int) -> None:
+        """The groups from ``first`` on are this keyframe's support conditions."""
+        self.support_groups[self.k] = (self.support_groups.get(self.k, ())
+                                       + tuple(range(first, len(self.groups))))
 
     def _press_wrench(self, robot: str, obj: str) -> Load:
         terms = []
@@ -1409,6 +1422,10 @@ class SolveResult:
     #: how many leading actions (all of them, or fewer) the reach or stability bound proved
     #: infeasible on their own: every skeleton starting with them is infeasible too
     infeasible_prefix: int | None = None
+    #: the keyframe whose support conditions (:attr:`Compiler.support_groups`) the stability
+    #: bound proved infeasible by themselves: the acted-on object's support cannot hold the
+    #: operation, whoever exerts it
+    infeasible_support: int | None = None
 
     def evaluate(self, expr: Any) -> Any:
         """Numeric value of a compiled expression at the solution."""

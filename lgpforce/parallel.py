@@ -80,16 +80,20 @@ class SolveRecord:
     estimate: PlanEstimate | None
     seconds: float
     infeasible_prefix: int | None = None  # SolveResult.infeasible_prefix
+    infeasible_support: int | None = None  # SolveResult.infeasible_support
 
     @classmethod
     def of(cls, r: PlanResult) -> SolveRecord:
         violations = None if r.solve is None else list(r.solve.violations)
         prefix = None if r.solve is None else r.solve.infeasible_prefix
-        return cls(r.solved, r.plan, list(r.reasons), violations, r.estimate, r.seconds, prefix)
+        support = None if r.solve is None else r.solve.infeasible_support
+        return cls(r.solved, r.plan, list(r.reasons), violations, r.estimate, r.seconds, prefix,
+                   support)
 
     def result(self) -> PlanResult:
         solve = None if self.violations is None else SimpleNamespace(
-            violations=self.violations, infeasible_prefix=self.infeasible_prefix)
+            violations=self.violations, infeasible_prefix=self.infeasible_prefix,
+            infeasible_support=self.infeasible_support)
         return PlanResult(self.solved, self.plan, list(self.reasons), solve,  # type: ignore[arg-type]
                           None, self.seconds, self.estimate)
 

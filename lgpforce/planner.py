@@ -304,10 +304,11 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
         status = BOUND_STATUSES[0]
         # a grasp out of reach after the actions before it, whatever comes next
-        prefix = min(v.keyframe for v in violations)
+        prefix, support = min(v.keyframe for v in violations), None
     else:
-        violations, x, prefix = bound_verdict(c, program, margin if c.robust else None,
-                                              options.seed)
+        violations, x, prefix, support = bound_verdict(c, program,
+                                                       margin if c.robust else None,
+                                                       options.seed)
         status = BOUND_STATUSES[1]
     if not violations:
         return None
@@ -315,7 +316,7 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
     return SolveResult(success=False, compiler=c, x=x, violations=violations,
                        seconds=time.perf_counter() - start, iterations=0, attempts=0,
                        n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
-                       status=status, infeasible_prefix=prefix)
+                       status=status, infeasible_prefix=prefix, infeasible_support=support)
 
 
 def _whole(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,

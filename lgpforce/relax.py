@@ -163,31 +163,34 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
     point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
     closure is feasible. The verdict is kept on the program per level, and per seed only
     when a seeded restart decided it (else it holds for every seed)."""
-    violations, x, _prefix = bound_verdict(c, program, level, seed)
+    violations, x, _prefix, _support = bound_verdict(c, program, level, seed)
     return violations, x
 
 
 def bound_verdict(c: Compiler, program: Program, level: float | None = None, seed: int = 0
-                  ) -> tuple[list[Violation], np.ndarray | None, int | None]:
-    """:func:`stability_bound`'s violations and point, and how many leading actions of the
+                  ) -> tuple[list[Violation], np.ndarray | None, int | None, int | None]:
+    """:func:`stability_bound`'s violations and point; how many leading actions of the
     skeleton (all of them, or fewer; None if none are proven) are infeasible on their own:
     the rows of the violating closure that those actions' keyframes hold need slack by
-    themselves, so every skeleton starting with these actions is infeasible."""
+    themselves, so every skeleton starting with these actions is infeasible; and the keyframe
+    whose support conditions (``Compiler.support_groups``) are infeasible by themselves
+    (:func:`_infeasible_support`; None if not proven)."""
     for key in ((level, None), (level, seed)):
         if key in program.bound_verdicts:
             break
     else:
-        violations, x, prefix, seeded = _stability_bound(c, program, level, seed)
+        violations, x, prefix, support, seeded = _stability_bound(c, program, level, seed)
         key = (level, seed if seeded else None)
-        program.bound_verdicts[key] = (violations, x, prefix)
-    violations, x, prefix = program.bound_verdicts[key]
-    return list(violations), None if x is None else x.copy(), prefix
+        program.bound_verdicts[key] = (violations, x, prefix, support)
+    violations, x, prefix, support = program.bound_verdicts[key]
+    return list(violations), None if x is None else x.copy(), prefix, support
 
 
 def _stability_bound(c: Compiler, program: Program, level: float | None, seed: int
-                     ) -> tuple[list[Violation], np.ndarray | None, int | None, bool]:
-    """The verdict, its point, its infeasible prefix (:func:`bound_verdict`), and whether a
-    restart drawn from ``seed`` ran."""
+                     ) -> tuple[list[Violation], np.ndarray | None, int | None, int | None,
+                                bool]:
+    """The verdict, its point, its infeasible prefix and support (:func:`bound_verdict`), and
+    whether a restart drawn from ``seed`` ran."""
     bounds = program.bounds
     x0 = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
     rng = np.random.default_rng(seed)
@@ -204,6 +207,7 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
             out.sort(key=lambda vi: -(vi.value - vi.limit))
             prefix = _infeasible_prefix(c, program, cl, max(v.keyframe for v in out), x0,
                                         level, rng)
+            support = _infeasible_support(c, program, cl, values, x0, level, rng)
             # the other side of the conflict: stability groups of the closure at their limits
             for gi in cl.groups:
                 grp, v = c.groups[gi], float(values[gi])
@@ -211,21 +215,29 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                         and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
                     out.append(Violation(grp.label, grp.keyframe, grp.action, v, grp.limit,
                                          "binding"))
-            return out, x, prefix, seeded
-    return [], None, None, seeded
+            return out, x, prefix, support, seeded
+    return [], None, None, None, seeded
 
 
 def _violated(c: Compiler, groups: list[int], values: np.ndarray) -> list[Violation]:
     """The groups among ``groups`` (indices into ``c.groups``) that ``values`` (the report
     at a closure's optimum) violate beyond their tolerance, as bound violations."""
+    return [Violation(f"{c.groups[gi].label} (stability bound: whatever the arms do)",
+                      c.groups[gi].keyframe, c.groups[gi].action, float(values[gi]),
+                      c.groups[gi].limit, c.groups[gi].kind)
+            for gi in _violated_groups(c, groups, values)]
+
+
+def _violated_groups(c: Compiler, groups: list[int] | tuple[int, ...], values: np.ndarray
+                     ) -> list[int]:
+    """The groups among ``groups`` that ``values`` violate beyond their tolerance."""
     out = []
     for gi in groups:
         grp = c.groups[gi]
         tol = TOLERANCE[grp.kind] * max(1.0, abs(grp.limit))
         v = float(values[gi])
         if not np.isfinite(v) or v > grp.limit + tol:
-            out.append(Violation(f"{grp.label} (stability bound: whatever the arms do)",
-                                 grp.keyframe, grp.action, v, grp.limit, grp.kind))
+            out.append(gi)
     return out
 
 
@@ -289,3 +301,32 @@ def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
         return None
     values = np.array(_AtLevel(program.report, level)(x)).reshape(-1)
     return last if _violated(c, groups, values) else None
+
+
+def _infeasible_support(c: Compiler, program: Program, cl: Closure, values: np.ndarray,
+                        x0: np.ndarray, level: float | None, rng: np.random.Generator
+                        ) -> int | None:
+    """The keyframe ``k`` of a support condition (``Compiler.support_groups``: the acted-on
+    object's limit surface or patch on its support, or its vise grasp) that ``values`` (the
+    report at the optimum of ``cl``) violates, when the rows of ``k``'s support conditions
+    alone are infeasible: solved as the closure was (from the guess and a perturbed start,
+    both converged, a support group violated at the optimum). They depend on the operation's
+    wrench and the forces its action may add, the object's support, what rests on it or
+    presses it, not on which robot or tool exerts it or how it was grasped; else None."""
+    violated = set(_violated_groups(c, cl.groups, values))
+    k = next((k for k, groups in c.support_groups.items() if violated & set(groups)), None)
+    if k is None:
+        return None
+    support = c.support_groups[k]
+    starts = np.concatenate([[0], np.cumsum([g.expr.shape[0] for g in c.groups])]).astype(int)
+    rows = np.concatenate([np.arange(starts[gi], starts[gi + 1]) for gi in support])
+    nlp = program.nlp
+    _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
+    columns = np.array(sorted(set(cols)), dtype=int)
+    solver = _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, program.bounds)
+    x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng,
+                                 converged=True)
+    if x is None:
+        return None
+    at = np.array(_AtLevel(program.report, level)(x)).reshape(-1)
+    return k if _violated_groups(c, support, at) else None

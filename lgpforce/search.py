@@ -102,6 +102,26 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
     action = skeleton.actions[index]
     objects = {o.name for o in problem.objects}
     acted = [a for a in action.args if a in objects]
+    where, grasp, clamped = _replay(skeleton, index)
+    tools = tuple(sorted((t, grasp.get(t, "")) for t in acted if where.get(t, ("",))[0] == "held"))
+    return (str(action), _situation(problem, acted, where, clamped), tools)
+
+
+def support_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
+    """The support situation of forceful action ``index``: its operator, the objects it acts on
+    (not the tools it holds) and how their roots are held still. Unlike
+    :func:`subproblem_key` it leaves out the robot, the tools and the grasps: what a support
+    proven infeasible by itself (``SolveResult.infeasible_support``) depends on."""
+    action = skeleton.actions[index]
+    objects = {o.name for o in problem.objects}
+    where, _grasp, clamped = _replay(skeleton, index)
+    acted = [a for a in action.args if a in objects and where.get(a, ("",))[0] != "held"]
+    return ("support", action.name, tuple(acted), _situation(problem, acted, where, clamped))
+
+
+def _replay(skeleton: Skeleton, index: int) -> tuple[dict[str, tuple], dict[str, str], set[str]]:
+    """Where each object is after the actions before ``index`` (held by, on, pressed by), the
+    grasp families of the picks, and the clamped objects."""
     where: dict[str, tuple] = {}
     grasp: dict[str, str] = {}
     clamped: set[str] = set()
@@ -117,15 +137,20 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
             clamped.discard(a.args[1])
         elif a.name.startswith("pushin"):
             where.setdefault(f"press:{a.args[2]}", ("pressed", a.args[0], a.args[1]))
-    roots = sorted({root_object(problem, o) for o in acted})
+    return where, grasp, clamped
+
+
+def _situation(problem: Problem, acted: list[str], where: dict[str, tuple], clamped: set[str]
+               ) -> tuple:
+    """How the roots of ``acted`` are held still: held or resting where, clamped, the objects
+    placed on them, pressed by whom."""
     situation = []
-    for r in roots:
+    for r in sorted({root_object(problem, o) for o in acted}):
         o = problem.object(r)
         state = where.get(r, ("on", o.on or ""))
         weights = sorted(w for w, s in where.items() if s == ("on", r))
         situation.append((r, state, r in clamped, tuple(weights), where.get(f"press:{r}")))
-    tools = tuple(sorted((t, grasp.get(t, "")) for t in acted if where.get(t, ("",))[0] == "held"))
-    return (str(action), tuple(situation), tools)
+    return tuple(situation)
 
 
 def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, seed: int = 0,
@@ -302,7 +327,8 @@ class _Evaluator:
                  ) -> tuple[PlanResult | None, Attempt]:
         text = str(sk)
         keys = {i: (margin, subproblem_key(self.problem, sk, i)) for i in forceful}
-        cached = next((self.infeasible_keys[k] for k in keys.values()
+        supports = [(margin, support_key(self.problem, sk, i)) for i in forceful]
+        cached = next((self.infeasible_keys[k] for k in [*keys.values(), *supports]
                        if k in self.infeasible_keys), None)
         if cached is None:
             cached = next((self.infeasible_prefixes[k] for k in _prefix_keys(sk, margin)
@@ -358,10 +384,17 @@ class _Evaluator:
 
     def _note_prefix(self, sk: Skeleton, result: PlanResult, margin: float) -> None:
         """Keep the leading actions of ``sk`` that ``result``'s bounds proved infeasible on
-        their own (``SolveResult.infeasible_prefix``), with its reason."""
+        their own (``SolveResult.infeasible_prefix``), and the support situation they proved
+        infeasible by itself (``SolveResult.infeasible_support``), with its reason."""
+        if result.solved or not result.reasons:
+            return
         n = getattr(result.solve, "infeasible_prefix", None)
-        if not result.solved and n is not None and result.reasons:
+        if n is not None:
             self.infeasible_prefixes[(str(Skeleton(sk.actions[:n])), margin)] = result.reasons[0]
+        k = getattr(result.solve, "infeasible_support", None)
+        if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
+            self.infeasible_keys[(margin, support_key(self.problem, sk, k - 1))] = \
+                result.reasons[0]
 
     def _timed(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """:meth:`_solve`, its phases added to :attr:`phases`."""

@@ -413,3 +413,32 @@ def test_a_pruned_skeletons_certificate_is_the_whole_programs() -> None:
     home = result.solve.compiler.scene.robots["left"].home
     twist = plan["keyframes"][2]
     assert not np.allclose(twist["q"]["left"], home)  # its IK guess, not the lean home
+
+
+def test_a_support_proven_infeasible_by_itself_holds_whoever_twists() -> None:
+    """The bare beam's patch on the table cannot take the tight nut's twist: its rows alone
+    (the corner forces, the bolt's lateral force) need slack, whether a hand or the spanner
+    twists (``infeasible_support`` is the twist's keyframe). With the weight on the beam the
+    side-grasped spanner's twist fails at the patch too, but only with the spanner's sweep
+    pinning where the weight may stand: the support alone holds, and the top grasp solves
+    (test_search). On the loose-nut problem the proof switches at the beam's capacity from
+    cvxpy/clarabel."""
+    from lgpforce import relax
+
+    def support(problem, skeleton: str):
+        c = compile_skeleton(problem, skeleton)
+        violations, _x, _prefix, k = relax.bound_verdict(c, build_program(c, SolveOptions()))
+        return [v.label.split(" (")[0] for v in violations], k
+
+    tight = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
+    labels, k = support(tight, "hand_twist left nut bolt top")
+    assert "beam-table patch equilibrium" in labels and k == 1
+    labels, k = support(tight, "pick left spanner side; tool_twist left spanner nut bolt")
+    assert "beam-table patch equilibrium" in labels and k == 2
+    labels, k = support(tight, "pick left weight side; place left weight beam; pick left "
+                               "spanner side; tool_twist left spanner nut bolt")
+    assert "beam-table patch equilibrium" in labels and k is None
+    loose = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    capacity = beam_torque_capacity(loose)
+    assert support(with_twist(loose, 1.1 * capacity), "hand_twist left nut bolt top")[1] == 1
+    assert support(with_twist(loose, 0.9 * capacity), "hand_twist left nut bolt top") == ([], None)

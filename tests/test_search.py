@@ -75,6 +75,19 @@ def test_tight_nut_needs_the_spanner_and_a_weight_carried_onto_the_beam() -> Non
     assert "place left weight beam" in skeleton
     assert fixing == ["weight on table"]
     assert any("hand_twist" in a.skeleton and not a.solved for a in result.attempts)
+    # the bare beam's support cannot hold the twist by itself (proven with the side grasp on
+    # the spanner), so the twist with the top grasp is pruned without a compile; with the
+    # weight on the beam the side grasp fails too, but not the support alone: the top grasp
+    # is the plan
+    tried = {a.skeleton: a for a in result.attempts}
+    side, top = (f"pick left spanner {g}; tool_twist left spanner nut bolt"
+                 for g in ("side", "top"))
+    assert tried[side].bound == "sequence" and tried[top].bound == "cache"
+    assert tried[top].reason == tried[side].reason
+    assert tried[top].reason.startswith("beam-table patch equilibrium")
+    weighted = "pick left weight side; place left weight beam; "
+    assert tried[weighted + side].reason.startswith("beam-table patch equilibrium")
+    assert tried[weighted + top].solved
 
 
 def test_judging_every_candidates_bounds_on_its_lean_compile_changes_no_attempt(
