@@ -590,8 +590,11 @@ class Compiler:
         rs.q_guess = q
 
     def reach(self, robot: str, target: Pose, label: str) -> None:
-        """The robot's grasp frame must coincide with ``target`` (position + orientation)."""
+        """The robot's grasp frame must coincide with ``target`` (position + orientation);
+        in a lean compiler only the configuration's guess (the rows depend on the joints)."""
         self.ik_guess(robot, target)
+        if self.lean:
+            return
         R, p = self.tcp(robot)
         R_t, p_t = target
         self.equal(f"{label} position", p - p_t)

@@ -75,6 +75,9 @@ def _action_args(c: Compiler, action: Action) -> dict[str, str]:
 def certificate(result: SolveResult, timing: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON-ready plan certificate of a solve (format 1)."""
     c = result.compiler
+    if c.lean:
+        raise ValueError("a lean compile (Compiler.lean, for the bounds) has no certificate: "
+                         "certify the whole program's result")
     problem = c.problem
     doc: dict[str, Any] = {
         "format": FORMAT,
