@@ -53,6 +53,7 @@ from lgpforce.search import (
     _time_stop,
     evaluate_candidate,
     subproblem_key,
+    support_key,
 )
 from lgpforce.skeleton import Skeleton
 
@@ -198,13 +199,14 @@ class _Replayer(_Evaluator):
         return outcome, verdict, best
 
     def first_keys(self, sk: Skeleton) -> set[tuple]:
-        """The cache keys the candidate looks up first (prefix verdict, sub-problem keys at
-        its first margin level): candidates sharing one are usually pruned by each other."""
+        """The cache keys the candidate looks up first (prefix verdict, sub-problem and support
+        keys at its first margin level): candidates sharing one are usually pruned by each
+        other."""
         forceful = [i for i, a in enumerate(sk.actions) if a.name in FORCEFUL]
         margin = (MarginLadder(self.threshold, len(forceful)).level
                   if math.isfinite(self.threshold) else 0.0)
-        keys: set[tuple] = {("key", margin, subproblem_key(self.problem, sk, i))
-                            for i in forceful}
+        keys: set[tuple] = {("key", margin, key(self.problem, sk, i))
+                            for i in forceful for key in (subproblem_key, support_key)}
         n_prefix = prefix_length(sk)
         if n_prefix is not None:
             keys.add(("prefix", str(Skeleton(sk.actions[:n_prefix])), margin))
