@@ -291,6 +291,14 @@ def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
     groups = [gi for gi in cl.groups if c.groups[gi].keyframe <= last]
     if not len(rows) or not groups:
         return None
+    return last if _infeasible_alone(c, program, rows, groups, x0, level, rng) else None
+
+
+def _infeasible_alone(c: Compiler, program: Program, rows: np.ndarray, groups: Any,
+                      x0: np.ndarray, level: float | None, rng: np.random.Generator) -> bool:
+    """Whether ``rows`` of the program, solved alone as a closure is (from the guess and a
+    perturbed start, both converged), need slack with one of ``groups`` violated at the
+    optimum."""
     nlp = program.nlp
     _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
     columns = np.array(sorted(set(cols)), dtype=int)
@@ -298,9 +306,9 @@ def _infeasible_prefix(c: Compiler, program: Program, cl: Closure, last: int,
     x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng,
                                  converged=True)
     if x is None:
-        return None
+        return False
     values = np.array(_AtLevel(program.report, level)(x)).reshape(-1)
-    return last if _violated(c, groups, values) else None
+    return bool(_violated_groups(c, groups, values))
 
 
 def _infeasible_support(c: Compiler, program: Program, cl: Closure, values: np.ndarray,
@@ -320,13 +328,4 @@ def _infeasible_support(c: Compiler, program: Program, cl: Closure, values: np.n
     support = c.support_groups[k]
     starts = np.concatenate([[0], np.cumsum([g.expr.shape[0] for g in c.groups])]).astype(int)
     rows = np.concatenate([np.arange(starts[gi], starts[gi + 1]) for gi in support])
-    nlp = program.nlp
-    _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
-    columns = np.array(sorted(set(cols)), dtype=int)
-    solver = _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, program.bounds)
-    x, _restarted = _needs_slack(solver, columns, x0, program.bounds, level, rng,
-                                 converged=True)
-    if x is None:
-        return None
-    at = np.array(_AtLevel(program.report, level)(x)).reshape(-1)
-    return k if _violated_groups(c, support, at) else None
+    return k if _infeasible_alone(c, program, rows, support, x0, level, rng) else None
