@@ -101,13 +101,22 @@ class DeferredGuess:
     that never needs it (the stability bound's, :attr:`Compiler.lean`) never solves it.
     Shared by the compilers forked from the one that asked, which have the same guesses."""
 
-    __slots__ = ("robot", "target", "frame", "offset", "axis_only", "seed", "start", "value")
+    __slots__ = ("robot", "target", "frame", "offset", "axis_only", "seed", "start", "value",
+                 "at")
 
     def __init__(self, robot: str, target: Pose, frame: str, offset: Any, axis_only: bool,
-                 seed: int, start: np.ndarray | DeferredGuess):
+                 seed: int, start: np.ndarray | DeferredGuess, at: np.ndarray | None = None):
         self.robot, self.target, self.frame, self.offset = robot, target, frame, offset
         self.axis_only, self.seed, self.start = axis_only, seed, start
+        #: the target's value, where it was taken when asked (a target on the configuration
+        #: being guessed); else taken when solved
+        self.at = at
         self.value: np.ndarray | None = None
+
+    def depends_on(self, x: Any) -> bool:
+        """Whether the target's value still to be taken depends on variable block ``x``."""
+        return self.at is None and bool(
+            ca.depends_on(ca.vertcat(ca.vec(self.target[0]), self.target[1]), x))
 
     def resolve(self, c: Compiler) -> np.ndarray:
         """The configuration (solved on first use; ``c``: a compiler holding the blocks the
@@ -115,8 +124,7 @@ class DeferredGuess:
         if self.value is None:
             from lgpforce.ik import solve_ik
 
-            T = homogeneous(np.array(c.guess(self.target[0])),
-                            np.array(c.guess(self.target[1])))
+            T = self.at if self.at is not None else c.target_value(self.target)
             start = self.start if isinstance(self.start, np.ndarray) else self.start.resolve(c)
             info = c.scene.robots[self.robot]
             self.value, _err = solve_ik(info.kin.model, info.base, self.frame, T, start,
@@ -219,6 +227,10 @@ class ForcefulOperation:
     exerted_local: Any  # the same in the task frame
     decision: dict[str, Any]
     joints: list[ChainJoint] = field(default_factory=list)
+    #: the task frame :meth:`Compiler.operation` gave it (on the acted-on object); an operator
+    #: that sets another (the cut, across the blade's heading) makes its support conditions
+    #: depend on how it acts (:attr:`Compiler.support_groups` then leaves them out)
+    given_frame: Pose | None = None
 
 
 @dataclass
@@ -262,9 +274,9 @@ class Compiler:
                  lean: bool = False):
         self.scene = scene
         #: lean: only what the stability and reach bounds read (:mod:`lgpforce.relax`): no
-        #: rows keeping the hand and arm clear of obstacles, whose every row depends on the
-        #: arm's joints, and no configuration guesses nothing else needs (the program's
-        #: initial configurations are then the robots' home)
+        #: rows keeping the hand and arm clear of obstacles and no reach rows (each depends on
+        #: the arm's joints), and no configuration guesses nothing else needs (those of the
+        #: program's initial point are then the robots' home)
         self.lean = bool(lean)
         #: robust mode: tightened stability constraints at the margin level ``kappa``, a
         #: parameter of the program (set per solve) so one build serves every level
@@ -398,20 +410,24 @@ class Compiler:
         return np.concatenate(out) if out else np.zeros(0)
 
     def set_guess(self, x: Any, value: Any) -> None:
-        """Replace the initial guess of variable block ``x`` (solving first the deferred
-        configuration guesses whose target depends on it, with its guess as it was)."""
-        for d in self._x0:
-            if (isinstance(d, DeferredGuess) and d.value is None
-                    and ca.depends_on(ca.vertcat(ca.vec(d.target[0]), d.target[1]), x)):
-                d.resolve(self)
+        """Replace the initial guess of variable block ``x``."""
         self._put_guess(x, np.broadcast_to(np.asarray(value, float), x.shape[0]).copy())
 
     def _put_guess(self, x: Any, value: np.ndarray | DeferredGuess) -> None:
+        """Replace the guess of block ``x``, solving first the deferred configuration guesses
+        whose target depends on it (with its guess as it was)."""
+        for d in self._x0:
+            if isinstance(d, DeferredGuess) and d.value is None and d.depends_on(x):
+                d.resolve(self)
         for i, block in enumerate(self._x):
             if block is x:
                 self._x0[i] = value
                 return
         raise KeyError("unknown variable block")
+
+    def target_value(self, target: Pose) -> np.ndarray:
+        """A pose's value at the guess, as a 4x4 transform."""
+        return homogeneous(np.array(self.guess(target[0])), np.array(self.guess(target[1])))
 
     def guess_of(self, q: Any) -> np.ndarray | DeferredGuess:
         """The initial guess of the variable block ``q`` (a numeric ``q``: itself)."""
@@ -583,8 +599,12 @@ class Compiler:
         if self.unreachable:
             return
         rs = self.robots[robot]
-        q = DeferredGuess(robot, (ca.SX(target[0]), ca.SX(target[1])), frame, offset,
-                          axis_only, self.k, rs.q_guess)
+        target = (ca.SX(target[0]), ca.SX(target[1]))
+        # a target on the configuration being guessed is taken at its guess now, as solving at
+        # once would (its guess is about to be this one)
+        at = (self.target_value(target) if isinstance(rs.q, ca.SX)
+              and ca.depends_on(ca.vertcat(ca.vec(target[0]), target[1]), rs.q) else None)
+        q = DeferredGuess(robot, target, frame, offset, axis_only, self.k, rs.q_guess, at)
         if not isinstance(rs.q, np.ndarray):
             self._put_guess(rs.q, q)
         rs.q_guess = q
@@ -1241,7 +1261,7 @@ class Compiler:
             self.circular_joint(op, f"{root}-{vise.name} vise grasp", mech.JointKind.VISE, frame,
                                 -load, vise.jaw.mu, vise.jaw.pad_radius, vise.jaw.normal_force,
                                 root)
-            self._support_since(first)
+            self._support_since(op, first)
             return f"vise {vise.name}"
         if not isinstance(st, Resting):
             raise CompileError(f"action {self.k} ({self.action}): {root} is not fixtured")
@@ -1262,16 +1282,18 @@ class Compiler:
                                 frame, -load, mu, shape.radius, body=root)
         else:
             self.patch_joint(op, f"{root}-{st.support}", root, -load, mu)
-        self._support_since(first)
+        self._support_since(op, first)
         method = "weight" if on_top else ("pressed" if pushes else "surface")
         if shared.terms:
             return f"held by {shared.terms[0][3]['robot']} on {st.support}"
         return f"{method} on {st.support}"
 
-    def _support_since(self, first: int) -> None:
-        """The groups from ``first`` on are this keyframe's support conditions."""
-        self.support_groups[self.k] = (self.support_groups.get(self.k, ())
-                                       + tuple(range(first, len(self.groups))))
+    def _support_since(self, op: ForcefulOperation, first: int) -> None:
+        """The groups from ``first`` on are this keyframe's support conditions, if ``op``
+        acts in the task frame it was given (they then depend on no robot, tool or grasp)."""
+        if op.task_frame is op.given_frame:
+            self.support_groups[self.k] = (self.support_groups.get(self.k, ())
+                                           + tuple(range(first, len(self.groups))))
 
     def _press_wrench(self, robot: str, obj: str) -> Load:
         terms = []
@@ -1307,7 +1329,7 @@ class Compiler:
         R_o, p_o = self.pose(acted)
         frame = (R_o, R_o @ ca.DM(spec.point) + p_o)
         op = ForcefulOperation(self.k, str(self.action), name, list(spec.wrench), frame,
-                               None, None, dict(extra or {}))
+                               None, None, dict(extra or {}), given_frame=frame)
         self.operations.append(op)
         return op, frame, np.array(spec.wrench, dtype=float)
 

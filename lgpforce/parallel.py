@@ -75,7 +75,7 @@ class SolveRecord:
     compiled program)."""
 
     solved: bool
-    plan: dict[str, Any]
+    plan: dict[str, Any] | None  # None: a failed solve's certificate, never read (not written)
     reasons: list[str]
     violations: list[Violation] | None
     estimate: PlanEstimate | None
@@ -88,7 +88,10 @@ class SolveRecord:
         violations = None if r.solve is None else list(r.solve.violations)
         prefix = None if r.solve is None else r.solve.infeasible_prefix
         support = None if r.solve is None else r.solve.infeasible_support
-        return cls(r.solved, r.plan, list(r.reasons), violations, r.estimate, r.seconds, prefix,
+        # a failed solve's certificate is written when read, and the search reads only a
+        # solved one's: writing it here would compile a pruned lean candidate whole
+        plan = r.plan if r.solved else r.written
+        return cls(r.solved, plan, list(r.reasons), violations, r.estimate, r.seconds, prefix,
                    support)
 
     def result(self) -> PlanResult:

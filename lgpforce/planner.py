@@ -77,6 +77,12 @@ class PlanResult:
     def plan(self, value: dict[str, Any]) -> None:
         self._plan = value
 
+    @property
+    def written(self) -> dict[str, Any] | None:
+        """The certificate if it is written already (a failed solve's is written when first
+        read), else None."""
+        return None if callable(self._plan) else self._plan
+
     def summary(self) -> str:
         """A few lines for the terminal."""
         head = self.plan.get("skeleton_text", "")

@@ -102,9 +102,9 @@ def subproblem_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
     action = skeleton.actions[index]
     objects = {o.name for o in problem.objects}
     acted = [a for a in action.args if a in objects]
-    where, grasp, clamped = _replay(skeleton, index)
+    where, grasp, clamped, presses = _replay(problem, skeleton, index)
     tools = tuple(sorted((t, grasp.get(t, "")) for t in acted if where.get(t, ("",))[0] == "held"))
-    return (str(action), _situation(problem, acted, where, clamped), tools)
+    return (str(action), _situation(problem, acted, where, clamped, presses), tools)
 
 
 def support_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
@@ -114,17 +114,23 @@ def support_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
     proven infeasible by itself (``SolveResult.infeasible_support``) depends on."""
     action = skeleton.actions[index]
     objects = {o.name for o in problem.objects}
-    where, _grasp, clamped = _replay(skeleton, index)
+    where, _grasp, clamped, presses = _replay(problem, skeleton, index)
     acted = [a for a in action.args if a in objects and where.get(a, ("",))[0] != "held"]
-    return ("support", action.name, tuple(acted), _situation(problem, acted, where, clamped))
+    return ("support", action.name, tuple(acted),
+            _situation(problem, acted, where, clamped, presses))
 
 
-def _replay(skeleton: Skeleton, index: int) -> tuple[dict[str, tuple], dict[str, str], set[str]]:
-    """Where each object is after the actions before ``index`` (held by, on, pressed by), the
-    grasp families of the picks, and the clamped objects."""
-    where: dict[str, tuple] = {}
+def _replay(problem: Problem, skeleton: Skeleton, index: int
+            ) -> tuple[dict[str, tuple], dict[str, str], set[str], dict[str, set[tuple]]]:
+    """Where each object is after the actions before ``index`` (held by a robot, or on
+    something: from the problem's initial state on), the grasp families of the picks, the
+    clamped objects (those in a vise closed initially, too) and who presses each object
+    (robot, contact or tool)."""
+    where: dict[str, tuple] = {o.name: ("on", o.on) for o in problem.objects if o.on}
     grasp: dict[str, str] = {}
-    clamped: set[str] = set()
+    closed = {v.name for v in problem.vises if v.closed}
+    clamped = {o.name for o in problem.objects if o.on in closed}
+    presses: dict[str, set[tuple]] = {}
     for a in skeleton.actions[:index]:
         if a.name == "pick":
             where[a.args[1]] = ("held", a.args[0])
@@ -136,20 +142,23 @@ def _replay(skeleton: Skeleton, index: int) -> tuple[dict[str, tuple], dict[str,
         elif a.name == "open_vise":
             clamped.discard(a.args[1])
         elif a.name.startswith("pushin"):
-            where.setdefault(f"press:{a.args[2]}", ("pressed", a.args[0], a.args[1]))
-    return where, grasp, clamped
+            presses.setdefault(a.args[2], set()).add((a.args[0], a.args[1]))
+        elif a.name.startswith("pushout"):
+            presses.get(a.args[2], set()).discard((a.args[0], a.args[1]))
+    return where, grasp, clamped, presses
 
 
-def _situation(problem: Problem, acted: list[str], where: dict[str, tuple], clamped: set[str]
-               ) -> tuple:
+def _situation(problem: Problem, acted: list[str], where: dict[str, tuple], clamped: set[str],
+               presses: dict[str, set[tuple]]) -> tuple:
     """How the roots of ``acted`` are held still: held or resting where, clamped, the objects
-    placed on them, pressed by whom."""
+    resting on them, who presses them."""
     situation = []
     for r in sorted({root_object(problem, o) for o in acted}):
         o = problem.object(r)
         state = where.get(r, ("on", o.on or ""))
         weights = sorted(w for w, s in where.items() if s == ("on", r))
-        situation.append((r, state, r in clamped, tuple(weights), where.get(f"press:{r}")))
+        situation.append((r, state, r in clamped, tuple(weights),
+                          tuple(sorted(presses.get(r, ())))))
     return tuple(situation)
 
 

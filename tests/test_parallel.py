@@ -211,3 +211,20 @@ def test_a_replayed_solve_carries_its_infeasible_prefix() -> None:
     assert verdict is None and attempt.bound == "sequence"
     pruned, verdict, _best = main_process.replay(later, {}, commit=True)
     assert verdict is None and (pruned.bound, pruned.reason) == ("cache", attempt.reason)
+
+
+def test_a_workers_record_of_a_pruned_lean_candidate_compiles_nothing_whole() -> None:
+    """A worker records what the search reads of a solve; the certificate of a candidate the
+    bounds pruned on its lean compile is written only when read, from the whole compile, and
+    the search never reads it: recording it must not compile the candidate whole."""
+    from lgpforce import load_problem, planner, solve_skeleton
+    from lgpforce.parallel import SolveRecord
+
+    problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
+    planner.clear_programs()
+    result = solve_skeleton(problem, "hand_twist left nut bolt top", bound_first=True)
+    record = SolveRecord.of(result)
+    assert record.plan is None and not planner._PROGRAMS  # nothing compiled whole
+    replayed = record.result()
+    assert replayed.reasons == result.reasons and not replayed.solved
+    assert replayed.solve.infeasible_support == 1

@@ -442,3 +442,31 @@ def test_a_support_proven_infeasible_by_itself_holds_whoever_twists() -> None:
     capacity = beam_torque_capacity(loose)
     assert support(with_twist(loose, 1.1 * capacity), "hand_twist left nut bolt top")[1] == 1
     assert support(with_twist(loose, 0.9 * capacity), "hand_twist left nut bolt top") == ([], None)
+
+
+def test_a_guess_towards_a_target_on_its_own_configuration_takes_the_target_when_asked() -> None:
+    """A target that depends on the configuration being guessed (the hand 5 cm above where
+    the new configuration puts it) is taken at that configuration's guess when asked, as
+    solving at once does, not when the guess is solved (which would need itself)."""
+    import casadi as ca
+
+    from lgpforce.ik import solve_ik
+    from lgpforce.nlp import Compiler
+    from lgpforce.planner import scene_of
+    from lgpforce.scene import GRASP_FRAME
+    from lgpforce.skeleton import Skeleton
+    from lgpforce.spatial import homogeneous
+
+    problem = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    c = Compiler(scene_of(problem), Skeleton([]))
+    info = c.scene.robots["left"]
+    q = c.move("left")
+    R, p = c.tcp("left")
+    c.ik_guess("left", (R, p + ca.DM([0.0, 0.0, 0.05])))
+    x0 = c._initial()
+    start = len(x0) - q.shape[0]
+    R_home, p_home = info.kin.frame_pose(ca.DM(info.home), GRASP_FRAME)
+    T = homogeneous(np.array(R_home), np.array(p_home).reshape(3) + [0.0, 0.0, 0.05])
+    expected, _err = solve_ik(info.kin.model, info.base, GRASP_FRAME, T, info.home, None,
+                              seed=c.k)
+    np.testing.assert_array_equal(x0[start:], expected)

@@ -218,3 +218,41 @@ def test_the_search_profile_adds_up_its_solves_phases() -> None:
     own = plan["timing"]["phases"]
     assert {"compile", "build", "bound", "solve", "verify", "monte_carlo", "paths"} <= set(own)
     assert all(result.phases[k] == v for k, v in own.items()), (own, result.phases)
+
+
+def test_the_support_key_tells_apart_what_the_support_rows_depend_on() -> None:
+    """The support key leaves out robots, tools and grasps but keeps everything the support
+    rows depend on: who still presses the object (a press released by ``pushout`` no longer
+    counts), what rests on it (from the problem's initial state on, so a weight picked off is
+    gone), and whether it is clamped (a vise closed in the problem file, until opened)."""
+    from lgpforce.search import support_key
+    from lgpforce.skeleton import load_skeleton
+
+    def key(problem, skeleton: str) -> tuple:
+        sk = load_skeleton(skeleton)
+        return support_key(problem, sk, len(sk) - 1)
+
+    bottle = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
+    twist = "grasp_twist left cap bottle top"
+    press = "pushin_rcontact right fingertips bottle; "
+    released = press + "pushout_rcontact right fingertips bottle; "
+    assert key(bottle, press + twist) != key(bottle, twist)
+    assert key(bottle, released + twist) == key(bottle, twist)
+    assert key(bottle, "grasp_twist right cap bottle top") == key(bottle, twist)  # any robot
+
+    nut = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
+    weight = nut.object("weight").model_copy(update={"on": "beam"})
+    on_beam = nut.model_copy(update={"objects": [weight if o.name == "weight" else o
+                                                 for o in nut.objects]})
+    hand = "hand_twist left nut bolt top"
+    assert key(on_beam, hand) != key(nut, hand)
+    assert key(on_beam, "pick left weight side; " + hand) == key(nut, hand)
+    assert key(nut, "pick left weight side; place left weight beam; " + hand) == \
+        key(on_beam, hand)
+
+    cutting = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    closed = cutting.model_copy(update={"vises": [v.model_copy(update={"closed": True})
+                                                  for v in cutting.vises]})
+    probe = "pick left knife side; slice_cut left knife block"
+    assert key(closed, probe) != key(cutting, probe)
+    assert key(closed, "open_vise vise block; " + probe) == key(cutting, probe)
