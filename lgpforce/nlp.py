@@ -294,7 +294,8 @@ class Compiler:
         self._xkeys: list[str] = []  # the blocks' symbol names ("k<keyframe>_<name>")
         self._xk: list[int] = []
         self.groups: list[Group] = []
-        self.cost: Any = ca.SX(0)
+        #: the objective's terms (summed in order) and the stability-margin terms (weighted)
+        self.cost_terms: list[Any] = []
         self.margin_terms: list[Any] = []
         self.operations: list[ForcefulOperation] = []
         self.keyframes: list[Keyframe] = []
@@ -466,7 +467,7 @@ class Compiler:
         self.add(label, expr, 0.0, 0.0, kind)
 
     def minimize(self, expr: Any) -> None:
-        self.cost = self.cost + expr
+        self.cost_terms.append(expr)
 
     # --- state --------------------------------------------------------------------------
 
@@ -1018,7 +1019,7 @@ class Compiler:
             # shared by every keyframe: held at 0 through the staged warm start, so one
             # stage cannot spend the margin the later ones need
             self._robust_t = self.var("robust_slack", 1, 0.0, 0.9, 0.0, keyframe=0)
-            self.cost = self.cost - ROBUST_WEIGHT * self._robust_t
+            self.cost_terms.append(-ROBUST_WEIGHT * self._robust_t)
         return self._robust_t
 
     def _guess_pose_h(self, pose: Pose) -> np.ndarray:
@@ -1340,7 +1341,7 @@ class Compiler:
         its bounds and initial guess."""
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*[grp.expr for grp in self.groups]) if self.groups else ca.SX(0, 1)
-        f = self.cost + margin_weight * sum(self.margin_terms, ca.SX(0))
+        f = self.objective(margin_weight)
         nlp = {"x": x, "f": f, "g": g}
         if self.robust:
             nlp["p"] = self.kappa
@@ -1352,6 +1353,25 @@ class Compiler:
             "ubg": np.concatenate([grp.ub for grp in self.groups]) if self.groups else [],
         }
         return nlp, bounds
+
+    def objective(self, margin_weight: float, after: tuple[int, int] = (0, 0)) -> Any:
+        """The objective: the cost terms plus ``margin_weight`` times the margin terms (with
+        ``after``, only those after the first ``after[0]`` cost and ``after[1]`` margin terms:
+        what this program's objective adds to a prefix's)."""
+        return (sum(self.cost_terms[after[0]:], ca.SX(0))
+                + margin_weight * sum(self.margin_terms[after[1]:], ca.SX(0)))
+
+    def extends(self, prefix: Compiler) -> bool:
+        """Whether this compiler continues ``prefix``'s state (compiled from it: the same
+        variable blocks, groups and objective terms first, the very same expressions)."""
+        def leads(mine: list, theirs: list) -> bool:
+            return len(theirs) <= len(mine) and all(
+                a is b for a, b in zip(mine, theirs, strict=False))
+
+        return (self.robust == prefix.robust and leads(self._x, prefix._x)
+                and leads(self.groups, prefix.groups)
+                and leads(self.cost_terms, prefix.cost_terms)
+                and leads(self.margin_terms, prefix.margin_terms))
 
     @property
     def x(self) -> Any:
@@ -1561,16 +1581,23 @@ class _Hessian:
     """The Hessian of the exact program's Lagrangian (upper triangle), generated once and
     shared: the exact solver takes it as is, the elastic twin through a map of its rows
     onto the exact ones (its slacks enter linearly). Generating it is most of a solver's
-    build time."""
+    build time: a program compiled from a prefix whose Hessian is built (``base``) adds to
+    that one only the Hessian of what it adds."""
 
-    def __init__(self, nlp: dict, options: SolveOptions):
-        self.nlp, self.options = nlp, options
+    def __init__(self, nlp: dict, options: SolveOptions, base: _HessianBase | None = None):
+        self.nlp, self.options, self.base = nlp, options, base
         self._fn: Any = None
+
+    @property
+    def built(self) -> bool:
+        return self._fn is not None
 
     def exact(self) -> Any:
         """``hess_lag`` of the exact program, or None when Ipopt approximates it."""
         if self.options.hessian != "exact":
             return None
+        if self._fn is None and self.base is not None and self.base.hessian.built:
+            self._fn = self._extended(self.base)
         if self._fn is None:
             nlp = self.nlp
             x, g = nlp["x"], nlp["g"]
@@ -1581,6 +1608,27 @@ class _Hessian:
                                    [ca.triu(ca.hessian(lagrangian, x)[0])],
                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         return self._fn
+
+    def _extended(self, base: _HessianBase) -> Any:
+        """The prefix's Hessian (on the leading variables and rows) plus that of the rows and
+        objective terms this program adds: the same values, without differentiating the
+        prefix's expressions again."""
+        nlp = self.nlp
+        x, g = nlp["x"], nlp["g"]
+        nx, ng = x.shape[0], g.shape[0]
+        n_p = base.variables
+        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        lam_f, lam_rest = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng - base.rows)
+        added = lam_f * base.objective + (ca.dot(lam_rest, g[base.rows:]) if ng > base.rows
+                                          else 0)
+        rest = ca.Function("added_hessian", [x, p, lam_f, lam_rest],
+                           [ca.triu(ca.hessian(added, x)[0])])
+        X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
+        LF, LG = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+        H_prefix = base.hessian.exact()(X[:n_p], P, LF, LG[:base.rows])
+        H = rest(X, P, LF, LG[base.rows:]) + ca.diagcat(H_prefix, ca.MX(nx - n_p, nx - n_p))
+        return ca.Function("exact_hessian", [X, P, LF, LG], [H],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
     def elastic(self, rows: np.ndarray, n_slack: int, f_scale: float) -> Any:
         """``hess_lag`` of an elastic program whose constraint ``r`` is exact row
@@ -1599,6 +1647,17 @@ class _Hessian:
         return ca.Function("elastic_hessian", [x, p, lam_f, lam_g],
                            [ca.diagcat(H, ca.MX(n_slack, n_slack))],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+@dataclass
+class _HessianBase:
+    """A prefix's exact Hessian that a program extending it adds to: its variables and rows
+    lead the program's, ``objective`` is what the program's objective adds."""
+
+    hessian: _Hessian
+    variables: int
+    rows: int
+    objective: Any
 
 
 class _IterationCap(ca.Callback):
@@ -1655,12 +1714,22 @@ class _AtLevel:
         return self.fn.stats()
 
 
-def build_program(c: Compiler, options: SolveOptions) -> Program:
-    """Transcribe ``c`` and build its exact solver (the elastic one is built on first use)."""
+def build_program(c: Compiler, options: SolveOptions,
+                  prefix: tuple[Compiler, Program] | None = None) -> Program:
+    """Transcribe ``c`` and prepare its solvers (built on first use). ``prefix``: a compiled
+    prefix ``c`` extends (:meth:`Compiler.extends`) whose exact Hessian is built: this
+    program's is that one plus the Hessian of the rows and objective terms ``c`` adds."""
     nlp, bounds = c.transcribe(options.margin_weight)
     inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
+    base = None
+    if prefix is not None:
+        pc, pp = prefix
+        base = _HessianBase(pp.lazy.hessian, int(pp.nlp["x"].shape[0]),
+                            int(pp.nlp["g"].shape[0]),
+                            c.objective(options.margin_weight,
+                                        (len(pc.cost_terms), len(pc.margin_terms))))
     return Program(nlp, bounds, options, Report(c.groups, inputs),
-                   _LazyElastic(c, nlp, bounds, options))
+                   _LazyElastic(c, nlp, bounds, options, base))
 
 
 class Report:
@@ -1948,9 +2017,10 @@ POLISH_SLACK = 1e-2
 class _LazyElastic:
     """Builds the elastic program on first use (most solves never need it)."""
 
-    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions):
+    def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions,
+                 base: _HessianBase | None = None):
         self.nlp = nlp
-        self.hessian = _Hessian(nlp, options)
+        self.hessian = _Hessian(nlp, options, base)
         self.c, self.bounds, self.options = c, bounds, options
         self.program: _Elastic | None = None
         self.level: float | None = None  # the margin level of the current solve

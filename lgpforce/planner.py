@@ -204,11 +204,25 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
         c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
                      robust, _PREFIXES, lean=lean)
     with _phase(phases, "build"):
-        entry = (c, build_program(c, options))
+        entry = (c, build_program(c, options, None if lean else _built_prefix(c, key)))
     cache[key] = entry
     while len(cache) > PROGRAM_CACHE:
         cache.popitem(last=False)
     return entry
+
+
+def _built_prefix(c: Compiler, key: tuple) -> tuple[Compiler, Program] | None:
+    """The longest kept whole program of a proper prefix of ``c``'s skeleton that ``c`` was
+    compiled from (:meth:`Compiler.extends`) and whose exact Hessian is built: ``c``'s
+    Hessian adds to it (the search's pose bound solves a candidate's prefix first)."""
+    best = None
+    for (problem_key, _text, robust, built_with), (pc, program) in _PROGRAMS.items():
+        if ((problem_key, robust, built_with) == (key[0], key[2], key[3])
+                and len(pc.skeleton) < len(c.skeleton) and program.lazy.hessian.built
+                and (best is None or len(pc.skeleton) > len(best[0].skeleton))
+                and c.extends(pc)):
+            best = (pc, program)
+    return best
 
 
 def clear_programs() -> None:

@@ -24,7 +24,7 @@ def _values(c: Compiler, x: np.ndarray, kappa: float) -> np.ndarray:
     """Every group's rows, every report value and the cost at ``x`` (and margin ``kappa``)."""
     xs = ca.vertcat(*c._x)
     custom = [ca.SX(g.value) for g in c.groups if g.value is not None]
-    out = ca.vertcat(*[g.expr for g in c.groups], *custom, c.cost)
+    out = ca.vertcat(*[g.expr for g in c.groups], *custom, c.objective(0.0))
     args = [xs, c.kappa] if c.robust else [xs]
     f = ca.Function("values", args, [out])
     return np.array(f(x, kappa) if c.robust else f(x)).reshape(-1)

@@ -456,3 +456,36 @@ def test_the_joint_restage_holds_the_robust_margin(monkeypatch) -> None:
     assert not any(staged)
     assert nlp.RESTAGE_PREFIX
     bench._cold()
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.2], ids=["nominal", "robust"])
+def test_a_program_extending_a_built_prefix_adds_to_its_hessian(margin: float) -> None:
+    """The one-arm bottle's whole program is compiled from its prefix up to the twist (the
+    search's pose bound solves that first): its exact Hessian is the prefix's plus that of the
+    rows and objective terms it adds, equal to differentiating the whole Lagrangian again at
+    random points (multipliers and margin level random too)."""
+    from lgpforce import planner
+    from lgpforce.nlp import _Hessian
+    from lgpforce.planner import check
+
+    problem = load_problem(ROOT / "problems" / "bottle_fixturing_one_arm.yaml")
+    whole = check(problem, str(ROOT / "skeletons" / "bottle_red_mat.txt"))
+    planner.clear_programs()
+    prefix_c, prefix = _compiled(problem, load_skeleton("; ".join(
+        str(a) for a in whole.actions[:3])), margin, SolveOptions())
+    prefix.lazy.hessian.exact()
+    c, program = _compiled(problem, whole, margin, SolveOptions())
+    hessian = program.lazy.hessian
+    assert c.extends(prefix_c) and hessian.base is not None
+    assert hessian.base.variables < program.nlp["x"].shape[0]
+    extended = hessian.exact()
+    direct = _Hessian(program.nlp, SolveOptions()).exact()
+    rng = np.random.default_rng(1)
+    nx, ng = program.nlp["x"].shape[0], program.nlp["g"].shape[0]
+    npar = program.nlp["p"].shape[0] if "p" in program.nlp else 0
+    x0 = np.clip(program.bounds["x0"], program.bounds["lbx"], program.bounds["ubx"])
+    for _ in range(3):
+        args = [x0 + rng.normal(0, 0.05, nx), rng.uniform(0, 1, npar), rng.uniform(0.5, 2),
+                rng.normal(0, 1, ng)]
+        a, b = (np.array(ca.densify(f(*args))) for f in (extended, direct))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(b).max()))
