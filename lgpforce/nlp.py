@@ -1571,8 +1571,10 @@ class Program:
     def solver(self) -> Any:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
+            base = self.lazy.hessian.base
             self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
-                                  hessian=self.lazy.hessian.exact())
+                                  hessian=self.lazy.hessian.exact(),
+                                  jacobian=None if base is None else base.jacobian(self.nlp))
             self.lazy.exact_solver = self._solver
         return self._solver
 
@@ -1584,7 +1586,7 @@ class _Hessian:
     build time: a program compiled from a prefix whose Hessian is built (``base``) adds to
     that one only the Hessian of what it adds."""
 
-    def __init__(self, nlp: dict, options: SolveOptions, base: _HessianBase | None = None):
+    def __init__(self, nlp: dict, options: SolveOptions, base: _BuiltPrefix | None = None):
         self.nlp, self.options, self.base = nlp, options, base
         self._fn: Any = None
 
@@ -1609,7 +1611,7 @@ class _Hessian:
                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         return self._fn
 
-    def _extended(self, base: _HessianBase) -> Any:
+    def _extended(self, base: _BuiltPrefix) -> Any:
         """The prefix's Hessian (on the leading variables and rows) plus that of the rows and
         objective terms this program adds: the same values, without differentiating the
         prefix's expressions again."""
@@ -1650,14 +1652,38 @@ class _Hessian:
 
 
 @dataclass
-class _HessianBase:
-    """A prefix's exact Hessian that a program extending it adds to: its variables and rows
-    lead the program's, ``objective`` is what the program's objective adds."""
+class _BuiltPrefix:
+    """A prefix's built program whose exact Hessian and constraint Jacobian a program
+    extending it adds to: its variables and rows lead the program's, ``objective`` is what the
+    program's objective adds."""
 
-    hessian: _Hessian
+    program: Program
     variables: int
     rows: int
     objective: Any
+
+    @property
+    def hessian(self) -> _Hessian:
+        return self.program.lazy.hessian
+
+    def jacobian(self, nlp: dict) -> Any:
+        """``jac_g`` of ``nlp`` (the extending program): the prefix solver's own for the
+        leading rows (on the leading variables), the added rows' generated; None before the
+        prefix's solver is built."""
+        if self.program._solver is None:
+            return None
+        prefix = self.program._solver.get_function("nlp_jac_g")
+        x, g = nlp["x"], nlp["g"]
+        nx = x.shape[0]
+        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        rest = ca.Function("added_jac_g", [x, p], [g[self.rows:],
+                                                   ca.jacobian(g[self.rows:], x)])
+        X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
+        g_prefix, J_prefix = prefix(X[:self.variables], P)
+        g_rest, J_rest = rest(X, P)
+        J = ca.vertcat(ca.horzcat(J_prefix, ca.MX(self.rows, nx - self.variables)), J_rest)
+        return ca.Function("extended_jac_g", [X, P], [ca.vertcat(g_prefix, g_rest), J],
+                           ["x", "p"], ["g", "jac_g_x"])
 
 
 class _IterationCap(ca.Callback):
@@ -1724,7 +1750,7 @@ def build_program(c: Compiler, options: SolveOptions,
     base = None
     if prefix is not None:
         pc, pp = prefix
-        base = _HessianBase(pp.lazy.hessian, int(pp.nlp["x"].shape[0]),
+        base = _BuiltPrefix(pp, int(pp.nlp["x"].shape[0]),
                             int(pp.nlp["g"].shape[0]),
                             c.objective(options.margin_weight,
                                         (len(pc.cost_terms), len(pc.margin_terms))))
@@ -2018,7 +2044,7 @@ class _LazyElastic:
     """Builds the elastic program on first use (most solves never need it)."""
 
     def __init__(self, c: Compiler, nlp: dict, bounds: dict, options: SolveOptions,
-                 base: _HessianBase | None = None):
+                 base: _BuiltPrefix | None = None):
         self.nlp = nlp
         self.hessian = _Hessian(nlp, options, base)
         self.c, self.bounds, self.options = c, bounds, options

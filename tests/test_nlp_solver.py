@@ -459,11 +459,12 @@ def test_the_joint_restage_holds_the_robust_margin(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("margin", [0.0, 0.2], ids=["nominal", "robust"])
-def test_a_program_extending_a_built_prefix_adds_to_its_hessian(margin: float) -> None:
+def test_a_program_extending_a_built_prefix_adds_to_its_derivatives(margin: float) -> None:
     """The one-arm bottle's whole program is compiled from its prefix up to the twist (the
     search's pose bound solves that first): its exact Hessian is the prefix's plus that of the
-    rows and objective terms it adds, equal to differentiating the whole Lagrangian again at
-    random points (multipliers and margin level random too)."""
+    rows and objective terms it adds, and its constraint Jacobian the prefix solver's with the
+    added rows' below, equal to differentiating the whole program again at random points
+    (multipliers and margin level random too)."""
     from lgpforce import planner
     from lgpforce.nlp import _Hessian
     from lgpforce.planner import check
@@ -473,7 +474,7 @@ def test_a_program_extending_a_built_prefix_adds_to_its_hessian(margin: float) -
     planner.clear_programs()
     prefix_c, prefix = _compiled(problem, load_skeleton("; ".join(
         str(a) for a in whole.actions[:3])), margin, SolveOptions())
-    prefix.lazy.hessian.exact()
+    _ = prefix.solver  # built, as the pose bound's solve builds it
     c, program = _compiled(problem, whole, margin, SolveOptions())
     hessian = program.lazy.hessian
     assert c.extends(prefix_c) and hessian.base is not None
@@ -489,3 +490,11 @@ def test_a_program_extending_a_built_prefix_adds_to_its_hessian(margin: float) -
                 rng.normal(0, 1, ng)]
         a, b = (np.array(ca.densify(f(*args))) for f in (extended, direct))
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(b).max()))
+    jac_extended = program.solver.get_function("nlp_jac_g")
+    jac_direct = ca.Function("direct_jac_g", [program.nlp["x"], program.nlp.get(
+        "p", ca.SX(0, 1))], [program.nlp["g"], ca.jacobian(program.nlp["g"], program.nlp["x"])])
+    for _ in range(3):
+        args = [x0 + rng.normal(0, 0.05, nx), rng.uniform(0, 1, npar)]
+        for a, b in zip(jac_extended(*args), jac_direct(*args), strict=True):
+            np.testing.assert_allclose(np.array(ca.densify(a)), np.array(ca.densify(b)),
+                                       rtol=1e-12, atol=1e-12)
