@@ -1867,7 +1867,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         # from a neighbouring optimum: the exact program alone settles a tightened level
         # that is feasible nearby within a few dozen iterations; else the elastic program
         # from the start decides (step 3)
-        x_sol, stats = exact(x, STAGE_MAX_ITER)
+        x_sol, stats = exact(x, POLISH_MAX_ITER)
         x_sol = np.clip(x_sol, lbx, ubx)
         stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
                          f"{stats.get('return_status')}")
@@ -1938,7 +1938,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         # feasible point the polish only improves the objective, and one that has not
         # settled within a few dozen iterations keeps the point it started from
         start_feasible = not _violations(c, report(x0))
-        x_sol, stats = exact(x0, STAGE_MAX_ITER if total <= SLACK_TOL and start_feasible
+        x_sol, stats = exact(x0, POLISH_MAX_ITER if total <= SLACK_TOL and start_feasible
                              else None)
         status = str(stats.get("return_status", ""))
         viol = _violations(c, report(x_sol))
@@ -2026,9 +2026,15 @@ FIXED_MU_ORACLE = "probing"
 #: candidates, verdicts and reasons).
 RESTAGE_PREFIX = True
 
-#: Iterations after which a staged warm-start solve, or a polish from a feasible point, is
-#: stopped (the shipped strategies' successful ones take at most 32).
-STAGE_MAX_ITER = 40
+#: Iterations after which a staged warm-start solve (a keyframe, or keyframes 1..k) is
+#: stopped as infeasible with the other keyframes held: most that succeed take 7-20; one that
+#: has not converged in 30 is usually infeasible so, and the next step repairs it faster
+#: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s).
+STAGE_MAX_ITER = 30
+#: Iterations after which a polish from a feasible point, or the solve of a tightened margin
+#: level from the nominal optimum, is stopped (keeping its start): a polish that settles does
+#: so within a few dozen; one cut short keeps a worse optimum.
+POLISH_MAX_ITER = 40
 #: Weight of the exact program's objective in the elastic one (beside the slacks).
 ELASTIC_F_SCALE = 1e-4
 #: Slack weights of the elastic program: give way on physics before geometry.
