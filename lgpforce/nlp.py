@@ -1575,6 +1575,9 @@ class Program:
             self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
                                   hessian=self.lazy.hessian.exact(),
                                   jacobian=None if base is None else base.jacobian(self.nlp))
+            # the derivatives hold the prefix's functions they call, not its program: let the
+            # program go with its cache entry
+            self.lazy.hessian.base = None
             self.lazy.exact_solver = self._solver
         return self._solver
 
@@ -2027,13 +2030,14 @@ FIXED_MU_ORACLE = "probing"
 RESTAGE_PREFIX = True
 
 #: Iterations after which a staged warm-start solve (a keyframe, or keyframes 1..k) is
-#: stopped as infeasible with the other keyframes held: most that succeed take 7-20; one that
-#: has not converged in 30 is usually infeasible so, and the next step repairs it faster
-#: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s).
+#: stopped as infeasible with the other keyframes held: one that has not converged in 30 is
+#: usually infeasible so, and the next step (the joint restage, then the elastic repair)
+#: repairs it faster; one that would have converged a little later is repaired too
+#: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s, every verdict the same).
 STAGE_MAX_ITER = 30
 #: Iterations after which a polish from a feasible point, or the solve of a tightened margin
-#: level from the nominal optimum, is stopped (keeping its start): a polish that settles does
-#: so within a few dozen; one cut short keeps a worse optimum.
+#: level from the nominal optimum, is stopped: its last point is kept if it violates nothing,
+#: else the point it started from.
 POLISH_MAX_ITER = 40
 #: Weight of the exact program's objective in the elastic one (beside the slacks).
 ELASTIC_F_SCALE = 1e-4

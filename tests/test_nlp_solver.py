@@ -481,6 +481,8 @@ def test_a_program_extending_a_built_prefix_adds_to_its_derivatives(margin: floa
     assert hessian.base.variables < program.nlp["x"].shape[0]
     extended = hessian.exact()
     direct = _Hessian(program.nlp, SolveOptions()).exact()
+    # the prefix's functions called, not the whole differentiated again
+    assert extended.class_name() == "MXFunction" and direct.class_name() == "SXFunction"
     rng = np.random.default_rng(1)
     nx, ng = program.nlp["x"].shape[0], program.nlp["g"].shape[0]
     npar = program.nlp["p"].shape[0] if "p" in program.nlp else 0
@@ -491,6 +493,8 @@ def test_a_program_extending_a_built_prefix_adds_to_its_derivatives(margin: floa
         a, b = (np.array(ca.densify(f(*args))) for f in (extended, direct))
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(b).max()))
     jac_extended = program.solver.get_function("nlp_jac_g")
+    assert jac_extended.name() == "extended_jac_g"
+    assert hessian.base is None  # the prefix's program is no longer referenced
     jac_direct = ca.Function("direct_jac_g", [program.nlp["x"], program.nlp.get(
         "p", ca.SX(0, 1))], [program.nlp["g"], ca.jacobian(program.nlp["g"], program.nlp["x"])])
     for _ in range(3):
