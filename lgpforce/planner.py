@@ -214,7 +214,8 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
 def _built_prefix(c: Compiler, key: tuple) -> tuple[Compiler, Program] | None:
     """The longest kept whole program of a proper prefix of ``c``'s skeleton that ``c`` was
     compiled from (:meth:`Compiler.extends`) and whose exact Hessian is built: ``c``'s
-    Hessian adds to it (the search's pose bound solves a candidate's prefix first)."""
+    Hessian and constraint Jacobian add to its (the search's pose bound solves a candidate's
+    prefix first)."""
     best = None
     for (problem_key, _text, robust, built_with), (pc, program) in _PROGRAMS.items():
         if ((problem_key, robust, built_with) == (key[0], key[2], key[3])
