@@ -601,11 +601,11 @@ class Compiler:
             return
         rs = self.robots[robot]
         target = (ca.SX(target[0]), ca.SX(target[1]))
-        # a target on the configuration being guessed is taken at its guess now, as solving at
-        # once would (its guess is about to be this one)
-        at = (self.target_value(target) if isinstance(rs.q, ca.SX)
-              and ca.depends_on(ca.vertcat(ca.vec(target[0]), target[1]), rs.q) else None)
-        q = DeferredGuess(robot, target, frame, offset, axis_only, self.k, rs.q_guess, at)
+        q = DeferredGuess(robot, target, frame, offset, axis_only, self.k, rs.q_guess)
+        if isinstance(rs.q, ca.SX) and q.depends_on(rs.q):
+            # a target on the configuration being guessed is taken at its guess now, as
+            # solving at once would (its guess is about to be this one)
+            q.at = self.target_value(target)
         if not isinstance(rs.q, np.ndarray):
             self._put_guess(rs.q, q)
         rs.q_guess = q
@@ -1377,6 +1377,12 @@ class Compiler:
     def x(self) -> Any:
         return ca.vertcat(*self._x)
 
+    def group_rows(self) -> list[range]:
+        """The rows of every group, in the program's order (``g``)."""
+        ends = np.cumsum([grp.expr.shape[0] for grp in self.groups]).astype(int)
+        return [range(end - grp.expr.shape[0], end)
+                for grp, end in zip(self.groups, ends, strict=True)]
+
     def row_keyframes(self) -> np.ndarray:
         """The keyframe of every constraint row, in the program's order (``g``)."""
         return np.repeat([grp.keyframe for grp in self.groups],
@@ -1747,7 +1753,8 @@ def build_program(c: Compiler, options: SolveOptions,
                   prefix: tuple[Compiler, Program] | None = None) -> Program:
     """Transcribe ``c`` and prepare its solvers (built on first use). ``prefix``: a compiled
     prefix ``c`` extends (:meth:`Compiler.extends`) whose exact Hessian is built: this
-    program's is that one plus the Hessian of the rows and objective terms ``c`` adds."""
+    program's Hessian and constraint Jacobian are the prefix's plus those of the rows and
+    objective terms ``c`` adds (:class:`_BuiltPrefix`)."""
     nlp, bounds = c.transcribe(options.margin_weight)
     inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
     base = None

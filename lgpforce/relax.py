@@ -20,7 +20,10 @@ The closures are built once per program and reused (other seeds, margin levels, 
 A pruning closure also tells how many leading actions are infeasible whatever follows: those
 up to the latest keyframe its violations lie in, when the closure's rows in those keyframes
 need slack by themselves (the whole closure, or those rows solved alone). The search then
-prunes every candidate that starts with them (:func:`bound_verdict`).
+prunes every candidate that starts with them (:func:`bound_verdict`). Likewise, when it
+violates the support that holds an operation's acted-on object still and that support's rows
+alone need slack, the search prunes every candidate with the same support situation, whoever
+exerts the operation (:func:`_infeasible_support`).
 """
 
 from __future__ import annotations
@@ -83,11 +86,7 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
     configuration = frozenset(
         j for i, name in enumerate(c._xnames) if name.startswith(CONFIGURATION_PREFIX)
         for j in range(starts[i], starts[i + 1]))
-    group_rows: list[range] = []
-    r0 = 0
-    for grp in c.groups:
-        group_rows.append(range(r0, r0 + grp.expr.shape[0]))
-        r0 += grp.expr.shape[0]
+    group_rows = c.group_rows()
     for k in sorted({grp.keyframe for grp in c.groups if grp.kind == "stability"}):
         seeds = [r for gi, grp in enumerate(c.groups)
                  if grp.kind == "stability" and grp.keyframe == k
@@ -326,6 +325,6 @@ def _infeasible_support(c: Compiler, program: Program, cl: Closure, values: np.n
     if k is None:
         return None
     support = c.support_groups[k]
-    starts = np.concatenate([[0], np.cumsum([g.expr.shape[0] for g in c.groups])]).astype(int)
-    rows = np.concatenate([np.arange(starts[gi], starts[gi + 1]) for gi in support])
+    group_rows = c.group_rows()
+    rows = np.concatenate([np.array(group_rows[gi]) for gi in support])
     return k if _infeasible_alone(c, program, rows, support, x0, level, rng) else None

@@ -350,7 +350,7 @@ class _Evaluator:
             key = (str(prefix), margin)
             if key not in self.prefix_verdict:
                 pre = self._timed(prefix, False, margin)
-                self._note_prefix(prefix, pre, margin)
+                self._note_proofs(prefix, pre, margin)
                 cost = plan_cost(pre.plan) if pre.solved else None
                 why = pre.reasons[0] if pre.reasons else ""
                 if pre.solved and cost is not None and cost > self.threshold:
@@ -365,7 +365,7 @@ class _Evaluator:
             if not ok:
                 return None, Attempt(text, "pose", False, 0.0, why, cost, margin)
         verdict = self._timed(sk, True, margin)
-        self._note_prefix(sk, verdict, margin)
+        self._note_proofs(sk, verdict, margin)
         if verdict.solved:
             cost = plan_cost(verdict.plan)
             if cost <= self.threshold:
@@ -391,7 +391,7 @@ class _Evaluator:
         self.infeasible_keys, self.prefix_verdict, self.infeasible_prefixes = (
             dict(cache) for cache in caches)
 
-    def _note_prefix(self, sk: Skeleton, result: PlanResult, margin: float) -> None:
+    def _note_proofs(self, sk: Skeleton, result: PlanResult, margin: float) -> None:
         """Keep the leading actions of ``sk`` that ``result``'s bounds proved infeasible on
         their own (``SolveResult.infeasible_prefix``), and the support situation they proved
         infeasible by itself (``SolveResult.infeasible_support``), with its reason."""
