@@ -82,6 +82,8 @@ CATEGORIES = ("object", "surface", "vise")
 
 #: A robot stands on a surface whose top is within this height of its base [m].
 STANDING_TOLERANCE = 0.01
+#: Robot configurations whose geometry placements a checker keeps (then it starts again).
+PLACEMENT_MEMO = 4096
 
 #: Vise jaw thickness along the closing (y) axis [m] and minimum jaw length along x [m].
 VISE_JAW_THICKNESS = 0.02
@@ -304,9 +306,11 @@ class SceneCollisionChecker:
         self._request.num_max_contacts = 1
         self._request.security_margin = -self.tolerance
         # what a query recomputed each time from the (fixed) problem: objects at their
-        # initial poses, vise jaws per opening, the allowed-pair masks
+        # initial poses, vise jaws per opening, the allowed-pair masks, robot placements
+        # per configuration
         self._initial: dict[str, np.ndarray] = {}
         self._jaws: dict[tuple[str, float], list[np.ndarray]] = {}
+        self._placed: dict[tuple[str, bytes], np.ndarray] = {}
         self._allowed: dict[tuple, np.ndarray] = {}
 
     # --- construction -------------------------------------------------------------------
@@ -435,9 +439,8 @@ class SceneCollisionChecker:
             if q.shape != (rg.model.nq,):
                 raise ValueError(f"robot {rg.name!r}: expected a configuration of shape "
                                  f"({rg.model.nq},), got {q.shape}")
-            pin.updateGeometryPlacements(rg.model, rg.data, rg.gmodel, rg.gdata, q)
-            for k, oMg in enumerate(rg.gdata.oMg):
-                T[rg.first_geom + k] = rg.base @ oMg.homogeneous
+            block = self._robot_placements(rg, q)
+            T[rg.first_geom:rg.first_geom + len(block)] = block
         for name, g in self._object_geom.items():
             pose = object_poses.get(name)
             if pose is None:
@@ -463,6 +466,19 @@ class SceneCollisionChecker:
             for g, pose in zip(self._vise_geoms[vise.name], self._jaws[key], strict=True):
                 T[g] = pose
         return T
+
+    def _robot_placements(self, rg: _RobotGeometry, q: np.ndarray) -> np.ndarray:
+        """World placements (k, 4, 4) of a robot's geometries at ``q``, computed once per
+        configuration (a dense path check places every still robot at every sample)."""
+        key = (rg.name, q.tobytes())
+        block = self._placed.get(key)
+        if block is None:
+            if len(self._placed) > PLACEMENT_MEMO:
+                self._placed.clear()
+            pin.updateGeometryPlacements(rg.model, rg.data, rg.gmodel, rg.gdata, q)
+            block = np.array([rg.base @ oMg.homogeneous for oMg in rg.gdata.oMg])
+            self._placed[key] = block
+        return block
 
     def _default_opening(self, vise: Vise) -> float:
         """Initial jaw gap: open, or closed on the object resting in it (0 if none)."""

@@ -126,6 +126,8 @@ APPROACH_DISTANCE = 0.08
 #: A guess that meets every constraint of the path program to this tolerance is taken as
 #: is, without Ipopt; its status then reads :data:`GUESS_FEASIBLE`.
 GUESS_TOL = 1e-9
+#: Configurations whose grasp frame and sphere centres an arm keeps (then it starts again).
+FK_MEMO = 4096
 GUESS_FEASIBLE = "initial guess feasible"
 #: Weight of the swept margin (half of a sphere's chord to its neighbouring waypoints) added
 #: to the clearance of free waypoints; 0 turns it off.
@@ -715,6 +717,7 @@ class _Arm:
         self.opening = float(entry["finger_opening"])
         self.model = load_arm(self.model_name, self.opening)
         self.data = self.model.createData()
+        self._memo: dict[tuple[str, bytes], np.ndarray] = {}
         self.base = list_to_pose(entry["base"])
         self.base_se3 = pin.SE3(self.base[:3, :3].copy(), self.base[:3, 3].copy())
         self.frame = entry.get("grasp_frame", GRASP_FRAME)
@@ -743,18 +746,35 @@ class _Arm:
     def _fk(self, q: np.ndarray) -> None:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
 
+    def _at(self, q: np.ndarray, what: str) -> np.ndarray:
+        """``what`` ("tcp", "nlp" or "all" centres) at ``q``, computed once per configuration
+        (read-only): a segment asks for the same configurations many times (every waypoint
+        of a still robot, a guess's gaps and its plane gaps, the coal check)."""
+        key = (what, np.asarray(q, float).tobytes())
+        out = self._memo.get(key)
+        if out is None:
+            if len(self._memo) > FK_MEMO:
+                self._memo.clear()
+            self._fk(q)
+            if what == "tcp":
+                out = self.base @ self.data.oMf[self.tcp_id].homogeneous
+            else:
+                rows = []
+                for fid, c, _r in (self.nlp_spheres if what == "nlp" else self.all_spheres):
+                    M = self.data.oMf[fid]
+                    rows.append(c @ M.rotation.T + M.translation)
+                out = np.vstack(rows) @ self.base[:3, :3].T + self.base[:3, 3]
+            out.flags.writeable = False
+            self._memo[key] = out
+        return out
+
     def tcp(self, q: np.ndarray) -> np.ndarray:
-        self._fk(q)
-        return self.base @ self.data.oMf[self.tcp_id].homogeneous
+        """The grasp frame's world pose (4x4, read-only) at ``q``."""
+        return self._at(q, "tcp")
 
     def centres(self, q: np.ndarray, which: str = "nlp") -> np.ndarray:
-        self._fk(q)
-        out = []
-        for fid, c, _r in (self.nlp_spheres if which == "nlp" else self.all_spheres):
-            M = self.data.oMf[fid]
-            out.append(c @ M.rotation.T + M.translation)
-        C = np.vstack(out)
-        return C @ self.base[:3, :3].T + self.base[:3, 3]
+        """World centres (s, 3; read-only) of the NLP's spheres or of ``"all"`` at ``q``."""
+        return self._at(q, which)
 
     def torques(self, q: np.ndarray, load: _Load) -> np.ndarray:
         """``J^T w + g`` with plain Pinocchio (LOCAL_WORLD_ALIGNED, the arm's own gravity)."""

@@ -21,7 +21,12 @@ from lgpforce.collision import (
     vise_boxes,
 )
 from lgpforce.problem import Problem, load_problem, parse_problem, world_pose
-from lgpforce.robots import example_robot_data_share, load_arm, load_arm_with_geometry
+from lgpforce.robots import (
+    example_robot_data_share,
+    load_arm,
+    load_arm_with_collision,
+    load_arm_with_geometry,
+)
 
 PROBLEMS = sorted((pathlib.Path(__file__).parent.parent / "problems").glob("*.yaml"))
 
@@ -424,3 +429,24 @@ def test_check_is_fast_for_two_robots() -> None:
         checker.check(configurations, allowed=allowed)
     per_check = (time.perf_counter() - start) / len(qs)
     assert per_check < 0.05, f"{1000 * per_check:.1f} ms per check"
+
+
+def test_robot_placements_are_pinocchios_at_every_query() -> None:
+    """A checker keeps each robot's geometry placements per configuration: queries that
+    repeat configurations, in any order and for either robot, give Pinocchio's placements."""
+    right = dict(ROBOT, name="right", base={"xyz": [1.0, 0.0, 0.0], "rpy": [0, 0, math.pi]})
+    problem = make_problem(robots=[ROBOT, right])
+    checker = SceneCollisionChecker(problem)
+    model, gmodel = load_arm_with_collision("panda", problem.robot("left").finger_opening)
+    data, gdata = model.createData(), gmodel.createData()
+    rng = np.random.default_rng(3)
+    qs = [rng.uniform(model.lowerPositionLimit, model.upperPositionLimit) for _ in range(3)]
+    for a, b in [(0, 0), (1, 0), (0, 1), (2, 2), (0, 0), (1, 2)]:
+        T = checker._place({"left": qs[a], "right": qs[b]}, None, None)
+        for robot, q in (("left", qs[a]), ("right", qs[b])):
+            rg = next(r for r in checker._robots if r.name == robot)
+            pin.updateGeometryPlacements(model, data, gmodel, gdata, q)
+            base = problem.robot(robot).base.matrix()
+            expected = np.array([base @ m.homogeneous for m in gdata.oMg])
+            assert np.allclose(T[rg.first_geom:rg.first_geom + len(expected)], expected,
+                               atol=1e-12), (robot, a, b)

@@ -531,3 +531,31 @@ def test_the_path_programs_clearances_against_pinocchio() -> None:
                         + 1e-12)
         expected = c[:, 2] - r - 0.5 * chord
         np.testing.assert_allclose(g[(i - 1) * s:(i - 1) * s + n_link], expected, atol=1e-9)
+
+
+def test_an_arms_kinematics_are_pinocchios_at_every_query(second_arm) -> None:
+    """The path planner's arms keep the grasp frame and sphere centres per configuration:
+    repeated queries, in any order and for either robot, give Pinocchio's values, and the
+    kept arrays cannot be changed by a caller."""
+    from lgpforce.path import _Arm, _link_spheres
+
+    problem, plan, _paths = second_arm
+    arms = {r["name"]: _Arm(r, problem) for r in plan["robots"]}
+    ref = _Robots(plan)
+    rng = np.random.default_rng(5)
+    model = ref.models["left"]
+    qs = [rng.uniform(model.lowerPositionLimit, model.upperPositionLimit) for _ in range(3)]
+    for robot, i in [("left", 0), ("right", 0), ("left", 1), ("left", 0), ("right", 2),
+                     ("right", 0)]:
+        arm, m, base = arms[robot], ref.models[robot], ref.bases[robot].homogeneous
+        data = m.createData()
+        pin.framesForwardKinematics(m, data, qs[i])
+        np.testing.assert_allclose(arm.tcp(qs[i]), ref.tcp(robot, qs[i]), atol=1e-12)
+        expected = np.vstack([
+            np.asarray(c) @ data.oMf[m.getFrameId(f)].rotation.T
+            + data.oMf[m.getFrameId(f)].translation
+            for f, c, _r in _link_spheres("panda", ref.entries[robot]["finger_opening"])])
+        np.testing.assert_allclose(arm.centres(qs[i]),
+                                   expected @ base[:3, :3].T + base[:3, 3], atol=1e-12)
+        with pytest.raises(ValueError):
+            arm.tcp(qs[i])[0, 3] = 0.0
