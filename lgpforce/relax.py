@@ -14,7 +14,11 @@ A closure whose rows all hold at the skeleton's initial guess passes as it is. A
 solved as an elastic program (every row relaxed by a slack, the sum of the slacks minimised,
 each slack starting at its row's excess so the start is feasible) from the initial guess and
 from one perturbed start; only when both need slack, and a whole constraint group is violated
-at the optimum, is the skeleton pruned.
+at the optimum, is the skeleton pruned. A closure's *core* (the closure without its geometry
+rows, but the seeds, on the same variables) is solved first where it leaves rows out: it
+relaxes the closure, so a core that needs slack proves the skeleton infeasible too, without
+the footprint rows that make the elastic program nonconvex (the spanner's against the
+weights: 60-140 iterations); a core that does not leaves the verdict to the whole closure.
 The closures are built once per program and reused (other seeds, margin levels, sweeps).
 
 A pruning closure also tells how many leading actions are infeasible whatever follows: those
@@ -28,7 +32,7 @@ exerts the operation (:func:`_infeasible_support`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
@@ -67,6 +71,9 @@ class Closure:
     rows: np.ndarray  # indices into the program's g
     groups: list[int]  # indices of the compiler's groups whose rows all lie in ``rows``
     solver: Any
+    #: the same closure without its geometry rows (but the seeds), solved first: None when
+    #: it has none to leave out
+    core: Closure | None = None
 
 
 def closures(c: Compiler, program: Program) -> list[Closure]:
@@ -87,6 +94,9 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
         j for i, name in enumerate(c._xnames) if name.startswith(CONFIGURATION_PREFIX)
         for j in range(starts[i], starts[i + 1]))
     group_rows = c.group_rows()
+    row_kind = np.empty(g.shape[0], dtype=object)
+    for grp, rr in zip(c.groups, group_rows, strict=True):
+        row_kind[list(rr)] = grp.kind
     for k in sorted({grp.keyframe for grp in c.groups if grp.kind == "stability"}):
         seeds = [r for gi, grp in enumerate(c.groups)
                  if grp.kind == "stability" and grp.keyframe == k
@@ -98,14 +108,26 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
         # depends on their variables alone
         rows = np.array(sorted(set(seeds) | {r for r in range(len(support))
                                              if support[r] and support[r] <= columns}))
-        inside = set(rows.tolist())
-        groups = [gi for gi, rr in enumerate(group_rows)
-                  if len(rr) and all(r in inside for r in rr)]
         cols = np.array(sorted(columns), dtype=int)
-        out.append(Closure(k, cols, rows, groups,
-                           _elastic_solver(nlp, x, g, cols, rows, program.bounds)))
+        seed_rows = set(seeds)
+        core_rows = np.array([r for r in rows if r in seed_rows or row_kind[r] != "geometry"],
+                             dtype=int)
+        core = (_closure(k, cols, core_rows, group_rows, nlp, program.bounds)
+                if 0 < len(core_rows) < len(rows) else None)
+        out.append(replace(_closure(k, cols, rows, group_rows, nlp, program.bounds),
+                           core=core))
     program.closures = out
     return out
+
+
+def _closure(k: int, columns: np.ndarray, rows: np.ndarray, group_rows: list,
+             nlp: dict, bounds: dict) -> Closure:
+    """The closure of keyframe ``k`` over ``columns`` and ``rows``, with the groups whose
+    rows all lie in ``rows``."""
+    inside = set(rows.tolist())
+    groups = [gi for gi, rr in enumerate(group_rows) if len(rr) and all(r in inside for r in rr)]
+    return Closure(k, columns, rows, groups,
+                   _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, bounds))
 
 
 def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.ndarray,
@@ -195,13 +217,19 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
     rng = np.random.default_rng(seed)
     report = _AtLevel(program.report, level)
     seeded = False
-    for cl in closures(c, program):
-        x, restarted = _needs_slack(cl.solver, cl.columns, x0, bounds, level, rng)
-        seeded |= restarted
-        if x is None:
-            continue
-        values = np.array(report(x)).reshape(-1)
-        out = _violated(c, cl.groups, values)
+    for whole in closures(c, program):
+        # the closure without its geometry rows first: infeasible, it proves the whole one
+        # infeasible (it has fewer rows on the same variables) at a fraction of the cost
+        x, out = None, []
+        for cl in ([whole.core] if whole.core is not None else []) + [whole]:
+            x, restarted = _needs_slack(cl.solver, cl.columns, x0, bounds, level, rng)
+            seeded |= restarted
+            if x is None:
+                continue
+            values = np.array(report(x)).reshape(-1)
+            out = _violated(c, cl.groups, values)
+            if out:
+                break
         if out:
             out.sort(key=lambda vi: -(vi.value - vi.limit))
             prefix = _infeasible_prefix(c, program, cl, max(v.keyframe for v in out), x0,

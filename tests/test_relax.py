@@ -207,21 +207,22 @@ def test_a_closure_its_guess_satisfies_is_not_solved() -> None:
         program = build_program(c, SolveOptions())
         x0 = np.clip(program.bounds["x0"], program.bounds["lbx"], program.bounds["ubx"])
         calls, inside = [], 0
-        for cl in relax.closures(c, program):
-            inside += int(np.all(np.array(cl.solver.excess(x0[cl.columns])) == 0.0))
-            solver = cl.solver
+        for whole in relax.closures(c, program):
+            inside += int(np.all(np.array(whole.solver.excess(x0[whole.columns])) == 0.0))
+            for cl in [whole] + ([whole.core] if whole.core is not None else []):
+                solver = cl.solver
 
-            class Counted:
-                lo, hi, excess = solver.lo, solver.hi, solver.excess
+                class Counted:
+                    lo, hi, excess = solver.lo, solver.hi, solver.excess
 
-                def __call__(self, *args, _solver=solver, **kw):
-                    calls.append(1)
-                    return _solver(*args, **kw)
+                    def __call__(self, *args, _solver=solver, **kw):
+                        calls.append(1)
+                        return _solver(*args, **kw)
 
-                def stats(self, _solver=solver):
-                    return _solver.stats()
+                    def stats(self, _solver=solver):
+                        return _solver.stats()
 
-            cl.solver = Counted()
+                cl.solver = Counted()
         return stability_bound(c, program)[0], len(calls), inside
 
     violations, calls, inside = solves(
@@ -230,7 +231,8 @@ def test_a_closure_its_guess_satisfies_is_not_solved() -> None:
     assert violations == [] and inside >= 1 and calls == 0
     violations, calls, inside = solves("nut_second_arm.yaml",
                                        "pick left spanner side; tool_twist left spanner nut bolt")
-    assert violations and inside == 0 and calls >= 2  # the beam's closure, and its restart
+    # the beam's closure (its stability core first), and its restart
+    assert violations and inside == 0 and calls >= 2
 
 
 def test_the_bounds_name_the_prefix_that_is_infeasible_on_its_own() -> None:
@@ -470,3 +472,55 @@ def test_a_guess_towards_a_target_on_its_own_configuration_takes_the_target_when
     expected, _err = solve_ik(info.kin.model, info.base, GRASP_FRAME, T, info.home, None,
                               seed=c.k)
     np.testing.assert_array_equal(x0[start:], expected)
+
+
+def _closure_needs_slack(cl, program) -> bool:
+    """Whether ``cl`` needs slack from the program's guess and a perturbed start."""
+    from lgpforce.relax import _needs_slack
+
+    x0 = np.clip(program.bounds["x0"], program.bounds["lbx"], program.bounds["ubx"])
+    x, _ = _needs_slack(cl.solver, cl.columns, x0, program.bounds, None,
+                        np.random.default_rng(0))
+    return x is not None
+
+
+def test_a_closures_core_is_it_without_its_geometry_rows() -> None:
+    """The spanner's twist on the weighted beam: the keyframe's closure holds the spanner's
+    footprint rows against the weights; its core drops them (and only them) on the same
+    variables. The core already needs slack (the beam slides whatever the heading), and so
+    does the whole closure, which it relaxes."""
+    from lgpforce.relax import closures
+
+    problem = load_problem(ROOT / "problems" / "nut_three_weights.yaml")
+    sk = ("pick left weight_heavy side; place left weight_heavy beam; pick left spanner side; "
+          "tool_twist left spanner nut bolt")
+    c = compile_skeleton(problem, sk)
+    program = build_program(c, SolveOptions())
+    whole = next(cl for cl in closures(c, program) if cl.core is not None)
+    core = whole.core
+    kind = {r: grp.kind for grp, rows in zip(c.groups, c.group_rows(), strict=True)
+            for r in rows}
+    dropped = sorted(set(whole.rows.tolist()) - set(core.rows.tolist()))
+    assert set(core.rows.tolist()) < set(whole.rows.tolist())
+    assert dropped and all(kind[r] == "geometry" for r in dropped)
+    assert all(kind[r] != "geometry" for r in core.rows.tolist())
+    np.testing.assert_array_equal(core.columns, whole.columns)
+    assert _closure_needs_slack(core, program) and _closure_needs_slack(whole, program)
+
+
+def test_a_geometric_conflict_is_still_found_by_the_whole_closure() -> None:
+    """The cucumber placed in the vise where the block stands: the closure's stability core
+    is feasible, and only its footprint rows prove the skeleton infeasible, which the bound
+    still reports (a geometry group, whatever the arms do)."""
+    from lgpforce.relax import closures
+
+    problem = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    sk = ("pick left cucumber top; place left cucumber vise; close_vise vise cucumber; "
+          "pick left knife side; slice_cut left knife cucumber")
+    c = compile_skeleton(problem, sk)
+    program = build_program(c, SolveOptions())
+    violations, _x = stability_bound(c, program)
+    assert violations and "cucumber clear of block" in violations[0].label
+    assert violations[0].kind == "geometry"
+    tiered = [cl for cl in closures(c, program) if cl.core is not None]
+    assert tiered and not any(_closure_needs_slack(cl.core, program) for cl in tiered)
