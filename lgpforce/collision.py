@@ -476,7 +476,9 @@ class SceneCollisionChecker:
             if len(self._placed) > PLACEMENT_MEMO:
                 self._placed.clear()
             pin.updateGeometryPlacements(rg.model, rg.data, rg.gmodel, rg.gdata, q)
-            block = np.array([rg.base @ oMg.homogeneous for oMg in rg.gdata.oMg])
+            block = np.array([rg.base @ oMg.homogeneous for oMg in rg.gdata.oMg]
+                             ).reshape(-1, 4, 4)
+            block.flags.writeable = False
             self._placed[key] = block
         return block
 
@@ -590,7 +592,8 @@ _CHECKERS: dict[str, SceneCollisionChecker] = {}
 
 def checker_for(problem: Problem) -> SceneCollisionChecker:
     """The collision checker of a problem, built once (loading the meshes takes ~1 s) and
-    shared by every check: its queries place all geometry afresh, so it keeps no state."""
+    shared by every check: its queries place the geometry from their arguments alone (what it
+    keeps, robot placements per configuration among it, depends on nothing else)."""
     key = problem.model_dump_json()
     if key not in _CHECKERS:
         if len(_CHECKERS) > 8:

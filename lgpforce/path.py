@@ -755,25 +755,32 @@ class _Arm:
         if out is None:
             if len(self._memo) > FK_MEMO:
                 self._memo.clear()
-            self._fk(q)
-            if what == "tcp":
-                out = self.base @ self.data.oMf[self.tcp_id].homogeneous
-            else:
-                rows = []
-                for fid, c, _r in (self.nlp_spheres if what == "nlp" else self.all_spheres):
-                    M = self.data.oMf[fid]
-                    rows.append(c @ M.rotation.T + M.translation)
-                out = np.vstack(rows) @ self.base[:3, :3].T + self.base[:3, 3]
+            out = self._forward(q, what)
             out.flags.writeable = False
             self._memo[key] = out
         return out
 
-    def tcp(self, q: np.ndarray) -> np.ndarray:
-        """The grasp frame's world pose (4x4, read-only) at ``q``."""
-        return self._at(q, "tcp")
+    def _forward(self, q: np.ndarray, what: str) -> np.ndarray:
+        """``what`` at ``q``, computed now."""
+        self._fk(q)
+        if what == "tcp":
+            return self.base @ self.data.oMf[self.tcp_id].homogeneous
+        rows = []
+        for fid, c, _r in (self.nlp_spheres if what == "nlp" else self.all_spheres):
+            M = self.data.oMf[fid]
+            rows.append(c @ M.rotation.T + M.translation)
+        return np.vstack(rows) @ self.base[:3, :3].T + self.base[:3, 3]
+
+    def tcp(self, q: np.ndarray, keep: bool = True) -> np.ndarray:
+        """The grasp frame's world pose (4x4) at ``q``: kept for the next ask (read-only),
+        or with ``keep=False`` (an IK iterate, asked once) computed afresh."""
+        return self._at(q, "tcp") if keep else self._forward(q, "tcp")
 
     def centres(self, q: np.ndarray, which: str = "nlp") -> np.ndarray:
-        """World centres (s, 3; read-only) of the NLP's spheres or of ``"all"`` at ``q``."""
+        """World centres (s, 3; read-only) of the NLP's spheres (``"nlp"``) or of ``"all"``
+        fitted spheres at ``q``."""
+        if which not in ("nlp", "all"):
+            raise ValueError(f"which: expected 'nlp' or 'all', got {which!r}")
         return self._at(q, which)
 
     def torques(self, q: np.ndarray, load: _Load) -> np.ndarray:
@@ -1921,7 +1928,7 @@ def _ik_path(arm: _Arm, q: np.ndarray, targets: list[np.ndarray], strict: bool =
     for target in targets:
         err = np.full(6, np.inf)
         for _ in range(40):
-            T = arm.tcp(q)
+            T = arm.tcp(q, keep=False)
             err = np.concatenate([target[:3, 3] - T[:3, 3],
                                   pin.log3(target[:3, :3] @ T[:3, :3].T)])
             if np.linalg.norm(err) < 1e-10:

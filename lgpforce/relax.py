@@ -15,7 +15,7 @@ solved as an elastic program (every row relaxed by a slack, the sum of the slack
 each slack starting at its row's excess so the start is feasible) from the initial guess and
 from one perturbed start; only when both need slack, and a whole constraint group is violated
 at the optimum, is the skeleton pruned. A closure's *core* (the closure without its geometry
-rows, but the seeds, on the same variables) is solved first where it leaves rows out: it
+rows, on the same variables) is solved first where it leaves rows out: it
 relaxes the closure, so a core that needs slack proves the skeleton infeasible too, without
 the footprint rows that make the elastic program nonconvex (the spanner's against the
 weights: 60-140 iterations); a core that does not leaves the verdict to the whole closure.
@@ -32,7 +32,7 @@ exerts the operation (:func:`_infeasible_support`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -71,8 +71,8 @@ class Closure:
     rows: np.ndarray  # indices into the program's g
     groups: list[int]  # indices of the compiler's groups whose rows all lie in ``rows``
     solver: Any
-    #: the same closure without its geometry rows (but the seeds), solved first: None when
-    #: it has none to leave out
+    #: the same closure without its geometry rows, on the same variables, solved first: None
+    #: when it has none to leave out
     core: Closure | None = None
 
 
@@ -109,25 +109,23 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
         rows = np.array(sorted(set(seeds) | {r for r in range(len(support))
                                              if support[r] and support[r] <= columns}))
         cols = np.array(sorted(columns), dtype=int)
-        seed_rows = set(seeds)
-        core_rows = np.array([r for r in rows if r in seed_rows or row_kind[r] != "geometry"],
-                             dtype=int)
+        # (the seeds are stability rows: the core keeps them)
+        core_rows = np.array([r for r in rows if row_kind[r] != "geometry"], dtype=int)
         core = (_closure(k, cols, core_rows, group_rows, nlp, program.bounds)
-                if 0 < len(core_rows) < len(rows) else None)
-        out.append(replace(_closure(k, cols, rows, group_rows, nlp, program.bounds),
-                           core=core))
+                if len(core_rows) < len(rows) else None)
+        out.append(_closure(k, cols, rows, group_rows, nlp, program.bounds, core))
     program.closures = out
     return out
 
 
 def _closure(k: int, columns: np.ndarray, rows: np.ndarray, group_rows: list,
-             nlp: dict, bounds: dict) -> Closure:
+             nlp: dict, bounds: dict, core: Closure | None = None) -> Closure:
     """The closure of keyframe ``k`` over ``columns`` and ``rows``, with the groups whose
     rows all lie in ``rows``."""
     inside = set(rows.tolist())
     groups = [gi for gi, rr in enumerate(group_rows) if len(rr) and all(r in inside for r in rr)]
     return Closure(k, columns, rows, groups,
-                   _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, bounds))
+                   _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, bounds), core)
 
 
 def _elastic_solver(nlp: dict, x: Any, g: Any, columns: np.ndarray, rows: np.ndarray,

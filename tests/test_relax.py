@@ -507,6 +507,16 @@ def test_a_closures_core_is_it_without_its_geometry_rows() -> None:
     np.testing.assert_array_equal(core.columns, whole.columns)
     assert _closure_needs_slack(core, program) and _closure_needs_slack(whole, program)
 
+    class NotCalled:
+        def __call__(self, *args, **kw):
+            raise AssertionError("the whole closure was solved after its core had pruned")
+
+    solver = whole.solver
+    whole.solver = NotCalled()
+    whole.solver.excess = solver.excess
+    violations, _x = stability_bound(c, program)
+    assert violations and violations[0].label.startswith("beam-table patch equilibrium")
+
 
 def test_a_geometric_conflict_is_still_found_by_the_whole_closure() -> None:
     """The cucumber placed in the vise where the block stands: the closure's stability core
