@@ -1824,18 +1824,21 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     """Solve the compiled NLP.
 
     With ``x_start`` (a point of the same variables) and no ``solved_keyframes`` (the nominal
-    optimum, for a tightened margin level) step 1 is skipped: the whole program is tried
-    from there, the exact one first and the elastic one if that fails. With
-    ``solved_keyframes = p`` (keyframes ``1..p`` of ``x_start`` are a solved prefix of this
-    skeleton) step 1 runs from ``x_start`` for the keyframes after ``p`` only.
+    optimum, for a tightened margin level) steps 1-2 are skipped: the whole program is tried
+    from there (capped at ``POLISH_MAX_ITER``), the exact one first and the elastic one if
+    that fails. With ``solved_keyframes = p`` (keyframes ``1..p`` of ``x_start`` are a solved
+    prefix of this skeleton) step 1 starts from ``x_start`` and step 2 runs for the keyframes
+    after ``p`` only.
 
-    1. Warm start, keyframe by keyframe: only that keyframe's variables free and its
+    1. The whole exact program from the start (capped at ``DIRECT_MAX_ITER``): converged
+       and violating nothing, that is the solution. Otherwise, from the same start:
+    2. Warm start, keyframe by keyframe: only that keyframe's variables free and its
        constraints active, the exact program first (capped at ``STAGE_MAX_ITER``); if it
        fails, keyframes 1..k together (``RESTAGE_PREFIX``); if that fails too, keyframe k
        as an *elastic* program (geometry and stability groups relaxed by weighted slacks,
        kinematics hard) so every stage converges.
-    2. If the warm start needed no slack, polish with the real program from there.
-    3. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
+    3. If the warm start needed no slack, polish with the real program from there.
+    4. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
        slack means a feasible point, polished by the real program; positive slack means the
        skeleton is infeasible, and the groups that had to give are the reasons, with the
        stability groups at their limits in the same keyframes (the other side of the
@@ -1876,7 +1879,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     if x_start is not None and solved_keyframes is None:
         # from a neighbouring optimum: the exact program alone settles a tightened level
         # that is feasible nearby within a few dozen iterations; else the elastic program
-        # from the start decides (step 3)
+        # from the start decides (step 4)
         x_sol, stats = exact(x, POLISH_MAX_ITER)
         x_sol = np.clip(x_sol, lbx, ubx)
         stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
@@ -1884,6 +1887,17 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if stats.get("success", False) and not _violations(c, report(x_sol)):
             settled, status = x_sol, str(stats.get("return_status", ""))
     elastic_used = False
+    if settled is None and first_stage <= c.k:
+        # the whole program from its start (the guess, or a solved prefix's optimum) first:
+        # most converge from there faster than keyframe by keyframe; one that does not
+        # within DIRECT_MAX_ITER iterations is warm-started from the same start
+        x_direct, stats = exact(x, DIRECT_MAX_ITER)
+        x_direct = np.clip(x_direct, lbx, ubx)
+        stats_log.append(f"whole program first: {stats.get('iter_count')} iterations, "
+                         f"{stats.get('return_status')}")
+        if stats.get("success", False) and not _violations(c, report(x_direct)):
+            settled, status = x_direct, str(stats.get("return_status", ""))
+            first_stage = c.k + 1
     for k in range(first_stage, c.k + 1):
         free = block_k == k
         if not free.any():
@@ -2042,6 +2056,11 @@ RESTAGE_PREFIX = True
 #: repairs it faster; one that would have converged a little later is repaired too
 #: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s, every verdict the same).
 STAGE_MAX_ITER = 30
+#: Iterations after which the whole program's first try from its start is stopped (step 1 of
+#: :func:`solve_compiled`): in the 13 searches those that converged took 7-22 (the two-arm
+#: bottle the 22); the spanner twists, which do not converge from the guess, stop here and
+#: are warm-started keyframe by keyframe (docs/benchmarks.md).
+DIRECT_MAX_ITER = 25
 #: Iterations after which a polish from a feasible point, or the solve of a tightened margin
 #: level from the nominal optimum, is stopped: its last point is kept if it violates nothing,
 #: else the point it started from.

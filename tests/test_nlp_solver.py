@@ -376,11 +376,13 @@ def test_a_failed_stage_frees_the_earlier_keyframes_before_the_elastic_repair(
     the bottle) cannot be solved with keyframe 1 fixed: the left hand's grasp on the bottle,
     chosen at the pick, is what has to move. Solving keyframes 1-2 together with the exact
     program finds it, and the elastic twin is never built; without that step the elastic
-    program repairs the stage (and is built)."""
+    program repairs the stage (and is built). (The whole program's first try, which
+    converges here, is switched off to reach the warm start.)"""
     from lgpforce import bench, nlp, planner
 
     bench._cold()
     monkeypatch.setattr(nlp, "RESTAGE_PREFIX", restage)
+    monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", 0)
     problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
     skeleton = "pick left bottle side; grasp_twist right cap bottle top"
     result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
@@ -395,6 +397,43 @@ def test_a_failed_stage_frees_the_earlier_keyframes_before_the_elastic_repair(
         assert program.lazy.program is None
     else:
         assert "elastic" in stage and program.lazy.program is not None
+    bench._cold()
+
+
+@pytest.mark.parametrize("problem_file, skeleton, direct", [
+    ("bottle_fixturing_two_arms.yaml", "pick left bottle side; grasp_twist right cap bottle top",
+     True),
+    ("nut_second_arm.yaml", "pick left spanner top; pick right beam top; tool_twist left "
+     "spanner nut bolt", False)])
+def test_the_whole_program_is_tried_first_and_the_warm_start_takes_over(
+        monkeypatch, capsys, problem_file: str, skeleton: str, direct: bool) -> None:
+    """The whole program from the guess first: the two-arm bottle's prefix converges so, in
+    fewer Ipopt iterations than keyframe by keyframe (whose second stage fails with the
+    bottle's grasp held); the spanner's twist on the held beam does not converge within the
+    cap, and the warm start solves it as before, from the same guess."""
+    from lgpforce import bench, nlp, planner
+
+    problem = load_problem(ROOT / "problems" / problem_file)
+
+    def solve(cap: int) -> tuple[planner.PlanResult, list[str]]:
+        bench._cold()
+        monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", cap)
+        result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
+                                        require_goal=False, paths=False)
+        return result, capsys.readouterr().out.splitlines()
+
+    first, log = solve(nlp.DIRECT_MAX_ITER)
+    staged, staged_log = solve(0)
+    assert first.solved and staged.solved, (first.reasons, staged.reasons)
+    (tried,) = [line for line in log if line.startswith("whole program first:")]
+    warm = [line for line in log if line.startswith("warm start keyframe")]
+    if direct:
+        assert "Solve_Succeeded" in tried and warm == []
+        assert first.solve.iterations < staged.solve.iterations
+    else:
+        assert "User_Requested_Stop" in tried and warm
+        stages = [line for line in staged_log if line.startswith("warm start keyframe")]
+        assert warm == stages  # the same warm start, from the same guess
     bench._cold()
 
 
