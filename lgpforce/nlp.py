@@ -974,11 +974,11 @@ class Compiler:
                 continue
             c2, r2 = footprint_discs(o2)
             theirs = _disc_centres(pose2, c2)
-            for i, pa in enumerate(mine_centres):
-                for j, pb in enumerate(theirs):
-                    gap = ca.sumsqr(pa[:2] - pb[:2]) - (r1 + r2 + CLEARANCE) ** 2
-                    self.add(f"{label}: {obj} clear of {other} ({i},{j})", gap, 0.0, np.inf,
-                             "geometry")
+            # one group per object pair: a row per pair of discs (the first's discs outer)
+            gaps = [ca.sumsqr(pa[:2] - pb[:2]) - (r1 + r2 + CLEARANCE) ** 2
+                    for pa in mine_centres for pb in theirs]
+            self.add(f"{label}: {obj} clear of {other}", ca.vertcat(*gaps), 0.0, np.inf,
+                     "geometry")
 
     @staticmethod
     def _numeric_z(pose: Pose) -> float | None:

@@ -380,3 +380,32 @@ def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypat
     assert run(["verify", "plan.json"]) == ("os._exit", 120)
     calls.clear()
     assert run(["view", "plan.json"]) == 0 and calls == []  # a normal exit
+
+
+def test_two_objects_footprints_are_one_group_of_disc_pair_gaps() -> None:
+    """Placing the cucumber into the vise where the block stands: one group keeps the two
+    footprints apart, a row per pair of discs (the cucumber's outer), each the squared
+    distance of the disc centres less the squared sum of their radii and the clearance,
+    computed here from the objects' shapes and poses at the guess."""
+    import casadi as ca
+
+    from lgpforce.nlp import CLEARANCE
+    from lgpforce.planner import compile_skeleton
+    from lgpforce.problem import world_pose
+    from lgpforce.scene import footprint_discs
+
+    problem = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    c = compile_skeleton(problem, "pick left cucumber top; place left cucumber vise")
+    (group,) = [g for g in c.groups if g.label.endswith("cucumber clear of block")]
+    x0 = c._initial()
+    rows = np.array(ca.Function("rows", [ca.vertcat(*c._x)], [group.expr])(x0)).reshape(-1)
+    cucumber, block = problem.object("cucumber"), problem.object("block")
+    (c1, r1), (c2, r2) = footprint_discs(cucumber), footprint_discs(block)
+    R_c, p_c = (np.array(c.guess(v)) for v in c.pose("cucumber"))
+    T_b = world_pose(problem, "block")
+    mine = [R_c @ np.array([d[0], d[1], 0.0]) + p_c.reshape(3) for d in c1]
+    theirs = [T_b[:3, :3] @ np.array([d[0], d[1], 0.0]) + T_b[:3, 3] for d in c2]
+    expected = [float(np.sum((a[:2] - b[:2]) ** 2)) - (r1 + r2 + CLEARANCE) ** 2
+                for a in mine for b in theirs]
+    assert len(expected) == len(c1) * len(c2) > 1
+    np.testing.assert_allclose(rows, expected, atol=1e-12)
