@@ -1876,28 +1876,33 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
     if x_start is not None:
         x = np.clip(np.asarray(x_start, float), lbx, ubx)
         first_stage = c.k + 1 if solved_keyframes is None else solved_keyframes + 1
+
+    def whole(limit: int, label: str) -> tuple[np.ndarray, str] | None:
+        """The whole exact program from ``x``, stopped after ``limit`` iterations (logged as
+        ``label``): its point and status if it converged violating nothing, else None."""
+        x_sol, stats = exact(x, limit)
+        x_sol = np.clip(x_sol, lbx, ubx)
+        stats_log.append(f"{label}: {stats.get('iter_count')} iterations, "
+                         f"{stats.get('return_status')}")
+        if stats.get("success", False) and not _violations(c, report(x_sol)):
+            return x_sol, str(stats.get("return_status", ""))
+        return None
+
     if x_start is not None and solved_keyframes is None:
         # from a neighbouring optimum: the exact program alone settles a tightened level
         # that is feasible nearby within a few dozen iterations; else the elastic program
         # from the start decides (step 4)
-        x_sol, stats = exact(x, POLISH_MAX_ITER)
-        x_sol = np.clip(x_sol, lbx, ubx)
-        stats_log.append(f"from the start: {stats.get('iter_count')} iterations, "
-                         f"{stats.get('return_status')}")
-        if stats.get("success", False) and not _violations(c, report(x_sol)):
-            settled, status = x_sol, str(stats.get("return_status", ""))
+        done = whole(POLISH_MAX_ITER, "from the start")
+        if done is not None:
+            settled, status = done
     elastic_used = False
     if settled is None and first_stage <= c.k:
         # the whole program from its start (the guess, or a solved prefix's optimum) first:
         # most converge from there faster than keyframe by keyframe; one that does not
         # within DIRECT_MAX_ITER iterations is warm-started from the same start
-        x_direct, stats = exact(x, DIRECT_MAX_ITER)
-        x_direct = np.clip(x_direct, lbx, ubx)
-        stats_log.append(f"whole program first: {stats.get('iter_count')} iterations, "
-                         f"{stats.get('return_status')}")
-        if stats.get("success", False) and not _violations(c, report(x_direct)):
-            settled, status = x_direct, str(stats.get("return_status", ""))
-            first_stage = c.k + 1
+        done = whole(DIRECT_MAX_ITER, "whole program first")
+        if done is not None:
+            (settled, status), first_stage = done, c.k + 1
     for k in range(first_stage, c.k + 1):
         free = block_k == k
         if not free.any():
