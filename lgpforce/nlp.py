@@ -2064,7 +2064,9 @@ STAGE_MAX_ITER = 30
 #: Iterations after which the whole program's first try from its start is stopped (step 1 of
 #: :func:`solve_compiled`): in the 13 searches those that converged took 7-22 (the two-arm
 #: bottle the 22); the spanner twists, which do not converge from the guess, stop here and
-#: are warm-started keyframe by keyframe (docs/benchmarks.md).
+#: are warm-started keyframe by keyframe (docs/benchmarks.md). Like every cap here it counts
+#: Ipopt's iteration callbacks (:class:`_IterationCap`): about its iterations, a few more
+#: when Ipopt calls back twice at a point or in its restoration phase.
 DIRECT_MAX_ITER = 25
 #: Iterations after which a polish from a feasible point, or the solve of a tightened margin
 #: level from the nominal optimum, is stopped: its last point is kept if it violates nothing,

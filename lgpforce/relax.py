@@ -123,6 +123,8 @@ def _closure(k: int, columns: np.ndarray, rows: np.ndarray, group_rows: list,
     """The closure of keyframe ``k`` over ``columns`` and ``rows``, with the groups whose
     rows all lie in ``rows``."""
     inside = set(rows.tolist())
+    # a group only partly inside (some of its rows on other variables) is not judged: its
+    # value at the closure's point would read rows the closure did not solve
     groups = [gi for gi, rr in enumerate(group_rows) if len(rr) and all(r in inside for r in rr)]
     return Closure(k, columns, rows, groups,
                    _elastic_solver(nlp, nlp["x"], nlp["g"], columns, rows, bounds), core)

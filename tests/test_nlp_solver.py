@@ -91,7 +91,8 @@ def test_the_iteration_cap_stops_a_solve_where_it_is_told() -> None:
 def test_a_tightened_level_starts_from_the_nominal_optimum() -> None:
     """The robust program shares the nominal program's variable blocks (same keyframe and
     name) and adds its own; from the nominal optimum a tightened level is settled by the
-    exact program alone, in fewer iterations than the cold staged warm start."""
+    exact program alone, in fewer iterations than solved cold (the whole program from its
+    guess first)."""
     from lgpforce.nlp import solve_compiled, start_from
 
     problem = load_problem(ROOT / "problems" / "bottle_robust_surfaces.yaml")
@@ -122,11 +123,18 @@ def test_a_tightened_level_starts_from_the_nominal_optimum() -> None:
     assert warm.iterations < cold.iterations
 
 
-def test_a_skeleton_starts_from_its_solved_prefix_and_needs_fewer_iterations() -> None:
+@pytest.mark.parametrize("first_try", [True, False])
+def test_a_skeleton_starts_from_its_solved_prefix_and_needs_fewer_iterations(
+        monkeypatch, first_try: bool) -> None:
     """The two-arm bottle: the prefix up to the twist is solved on its own (the search's pose
-    bound); the whole skeleton's warm start then runs only for the keyframe after it."""
+    bound); the whole skeleton then starts from its optimum: the whole program's first try
+    from there, or (that try switched off) the warm start for the keyframe after it only."""
+    from lgpforce import nlp
     from lgpforce.nlp import solve_compiled
     from lgpforce.planner import _start, prefix_length
+
+    if not first_try:
+        monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", 0)
 
     problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
     sk = load_skeleton(str(ROOT / "skeletons" / "bottle_second_arm.txt"))
@@ -356,6 +364,7 @@ def test_a_stage_stopped_at_the_cap_is_repaired_from_where_it_stopped(monkeypatc
     from lgpforce import bench, nlp, solve_skeleton
 
     bench._cold()  # no kept optimum: solve it here
+    monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", 0)  # straight to the warm start
     monkeypatch.setattr(nlp, "STAGE_MAX_ITER", 20)
     monkeypatch.setattr(nlp, "RESTAGE_PREFIX", False)  # straight to the elastic repair
     problem = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
@@ -431,7 +440,7 @@ def test_the_whole_program_is_tried_first_and_the_warm_start_takes_over(
         assert "Solve_Succeeded" in tried and warm == []
         assert first.solve.iterations < staged.solve.iterations
     else:
-        assert "User_Requested_Stop" in tried and warm
+        assert "Solve_Succeeded" not in tried and warm
         stages = [line for line in staged_log if line.startswith("warm start keyframe")]
         assert warm == stages  # the same warm start, from the same guess
     bench._cold()
