@@ -1424,11 +1424,15 @@ class _PathPlanner:
                 paths[r] = _blend(seg.start[r], seg.end[r], zone_path, n, self.arms[r].home)
             else:
                 # the straight line, or through the home configuration when that starts
-                # less deep in the obstacles (Ipopt leaves a deep start slowly)
-                options = [_blend(seg.start[r], seg.end[r], zone_path, n, via)
-                           for via in (None, self.arms[r].home)]
-                paths[r] = min(options, key=lambda Q, r=r: self._violation(
-                    seg, r, Q, rules, openings, clearance))
+                # less deep in the obstacles (Ipopt leaves a deep start slowly); a straight
+                # line with no shortfall (most transits) is not compared
+                straight = _blend(seg.start[r], seg.end[r], zone_path, n, None)
+                depth = self._violation(seg, r, straight, rules, openings, clearance)
+                paths[r] = straight
+                if depth > 0.0:
+                    home = _blend(seg.start[r], seg.end[r], zone_path, n, self.arms[r].home)
+                    if self._violation(seg, r, home, rules, openings, clearance) < depth:
+                        paths[r] = home
         statuses = []
         for r in seg.moving:
             Q, status = self._optimise_robot(seg, r, paths, rules, openings, n, clearance,
