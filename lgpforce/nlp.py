@@ -1383,6 +1383,12 @@ class Compiler:
         return [range(end - grp.expr.shape[0], end)
                 for grp, end in zip(self.groups, ends, strict=True)]
 
+    def row_kinds(self) -> np.ndarray:
+        """The kind of every constraint row ("geometry", "kinematics", ...), in the program's
+        order (``g``)."""
+        return np.repeat(np.array([grp.kind for grp in self.groups], dtype=object),
+                         [grp.expr.shape[0] for grp in self.groups])
+
     def row_keyframes(self) -> np.ndarray:
         """The keyframe of every constraint row, in the program's order (``g``)."""
         return np.repeat([grp.keyframe for grp in self.groups],
@@ -2155,8 +2161,7 @@ class _Elastic:
                  hessian: _Hessian, exact_jacobian: Any = None):
         self.c = c
         g = nlp["g"]
-        sizes = [grp.expr.shape[0] for grp in c.groups]
-        kind = np.repeat([grp.kind for grp in c.groups], sizes) if sizes else np.zeros(0, str)
+        kind = c.row_kinds()
         keyframe = c.row_keyframes()
         lb = np.asarray(bounds["lbg"], float).reshape(-1)
         ub = np.asarray(bounds["ubg"], float).reshape(-1)

@@ -94,9 +94,7 @@ def closures(c: Compiler, program: Program) -> list[Closure]:
         j for i, name in enumerate(c._xnames) if name.startswith(CONFIGURATION_PREFIX)
         for j in range(starts[i], starts[i + 1]))
     group_rows = c.group_rows()
-    row_kind = np.empty(g.shape[0], dtype=object)
-    for grp, rr in zip(c.groups, group_rows, strict=True):
-        row_kind[list(rr)] = grp.kind
+    row_kind = c.row_kinds()
     for k in sorted({grp.keyframe for grp in c.groups if grp.kind == "stability"}):
         seeds = [r for gi, grp in enumerate(c.groups)
                  if grp.kind == "stability" and grp.keyframe == k
