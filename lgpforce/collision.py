@@ -476,8 +476,8 @@ class SceneCollisionChecker:
             if len(self._placed) > PLACEMENT_MEMO:
                 self._placed.clear()
             pin.updateGeometryPlacements(rg.model, rg.data, rg.gmodel, rg.gdata, q)
-            block = np.array([rg.base @ oMg.homogeneous for oMg in rg.gdata.oMg]
-                             ).reshape(-1, 4, 4)
+            block = rg.base @ np.array([oMg.homogeneous for oMg in rg.gdata.oMg]
+                                       ).reshape(-1, 4, 4)
             block.flags.writeable = False
             self._placed[key] = block
         return block
