@@ -975,10 +975,11 @@ class Compiler:
             c2, r2 = footprint_discs(o2)
             theirs = _disc_centres(pose2, c2)
             # one group per object pair: a row per pair of discs (the first's discs outer)
-            gaps = [ca.sumsqr(pa[:2] - pb[:2]) - (r1 + r2 + CLEARANCE) ** 2
-                    for pa in mine_centres for pb in theirs]
-            self.add(f"{label}: {obj} clear of {other}", ca.vertcat(*gaps), 0.0, np.inf,
-                     "geometry")
+            n1, n2 = mine_centres.shape[1], theirs.shape[1]
+            D = (mine_centres[:2, np.repeat(np.arange(n1), n2).tolist()]
+                 - theirs[:2, np.tile(np.arange(n2), n1).tolist()])
+            gaps = ca.sum1(D * D).T - (r1 + r2 + CLEARANCE) ** 2
+            self.add(f"{label}: {obj} clear of {other}", gaps, 0.0, np.inf, "geometry")
 
     @staticmethod
     def _numeric_z(pose: Pose) -> float | None:
@@ -1404,10 +1405,13 @@ def op_object(op: ForcefulOperation, c: Compiler) -> str:
     return c.problem.task.operations[op.name].object
 
 
-def _disc_centres(pose: Pose, discs: Any) -> list[Any]:
-    """World centres (3-vectors) of footprint discs (their local x, y) of a solid at
-    ``pose``."""
-    return [pose[0] @ ca.DM([d[0], d[1], 0.0]) + pose[1] for d in discs]
+def _disc_centres(pose: Pose, discs: Any) -> Any:
+    """World centres (3 x n, one column each) of footprint discs (their local x, y, an
+    n x 2 array) of a solid at ``pose``: one matrix product for all."""
+    local = np.zeros((3, len(discs)))
+    local[:2] = np.asarray(discs, float).reshape(-1, 2).T
+    R, p = ca.SX(pose[0]), ca.SX(pose[1]).reshape((3, 1))
+    return R @ ca.DM(local) + ca.repmat(p, 1, len(discs))
 
 
 def _spheres_at(R: Any, p: Any, centres: np.ndarray) -> Any:
