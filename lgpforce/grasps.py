@@ -89,6 +89,35 @@ class GraspFamily:
         return R, pos
 
 
+    def poses(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pose` of every row of ``params`` (k x parameters, numeric) at once: the
+        rotations (k, 3, 3) and positions (k, 3), the same values."""
+        P = np.asarray(params, float).reshape(-1, len(self.names))
+        k = len(P)
+        zero, one = np.zeros(k), np.ones(k)
+        if isinstance(self.shape, Cylinder):
+            yaw, s = P[:, 0], P[:, 1]
+            c, si = np.cos(yaw), np.sin(yaw)
+            if self.family == "side":
+                cols = [(zero, zero, one), (-si, c, zero), (-c, -si, zero)]
+                pos = (zero, zero, s)
+            else:
+                cols = [(-c, -si, zero), (-si, c, zero), (zero, zero, -one)]
+                pos = (zero, zero, self.shape.height - s)
+        else:
+            height = self.shape.size[2]
+            if self.family == "top":
+                x, depth = P[:, 0], P[:, 1]
+                cols = [(-one, zero, zero), (zero, one, zero), (zero, zero, -one)]
+                pos = (x, zero, height - depth)
+            else:
+                x = P[:, 0]
+                cols = [(one, zero, zero), (zero, zero, one), (zero, -one, zero)]
+                pos = (x, zero, 0.5 * height * one)
+        R = np.stack([np.stack(col, axis=-1) for col in cols], axis=-1)
+        return R, np.stack(pos, axis=-1)
+
+
 def grasp_family(obj: Object, family: str, max_opening: float) -> GraspFamily:
     """The grasp family ``family`` on ``obj``; ``max_opening`` is the gripper's full width."""
     if family not in obj.grasps:

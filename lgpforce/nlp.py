@@ -731,9 +731,9 @@ class Compiler:
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
         ignore = set(self.assembly(self.scene.root(obj))) | set(self.assembly(obj))
         obstacles = self._obstacles_numeric(ignore)
-        poses = [fam.pose(params) for params in grid]
-        R_ts = np.array([R_obj @ R_g for R_g, _p in poses])
-        p_ts = np.array([R_obj @ p_g + p_obj for _R, p_g in poses])
+        R_gs, p_gs = fam.poses(grid)
+        R_ts = R_obj @ R_gs
+        p_ts = (R_obj @ p_gs[:, :, None])[:, :, 0] + p_obj
         gaps = self._hand_gaps_numeric(robot, R_ts, p_ts, obstacles)
         scores = 5.0 * np.minimum(gaps, 0.02) - self.hand_turn(robot, R_ts, p_ts)
         scores = np.where(np.isnan(scores), -np.inf, scores)

@@ -228,6 +228,34 @@ def test_no_grasp_lies_farther_from_its_object_than_the_reach_bound_assumes() ->
     assert checked >= 20
 
 
+def test_grasp_poses_at_once_are_each_pose() -> None:
+    """``GraspFamily.poses`` (the grasp guess's grid at once) gives each row's ``pose`` bit
+    for bit, proper rotations, at 200 random parameters of every family on every object of
+    every problem."""
+    from lgpforce.grasps import GraspError, grasp_family
+
+    rng = np.random.default_rng(5)
+    checked = 0
+    for path in sorted(PROBLEMS.glob("*.yaml")):
+        for obj in load_problem(path).objects:
+            for family in obj.grasps:
+                try:
+                    fam = grasp_family(obj, family, 0.08)
+                except GraspError:
+                    continue
+                params = rng.uniform(fam.lower, fam.upper, size=(200, len(fam.names)))
+                R, p = fam.poses(params)
+                assert R.shape == (200, 3, 3) and p.shape == (200, 3)
+                for i, row in enumerate(params):
+                    R_i, p_i = fam.pose(row)
+                    assert np.array_equal(R[i], R_i) and np.array_equal(p[i], p_i)
+                np.testing.assert_allclose(R.transpose(0, 2, 1) @ R, np.broadcast_to(
+                    np.eye(3), R.shape), atol=1e-12)
+                np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+                checked += 1
+    assert checked >= 20
+
+
 @pytest.mark.parametrize(("skeleton", "message"), [
     ("pick left bottle; fly left", "unknown action 'fly'"),
     ("pick left", "expected pick <robot> <object> [<grasp>]"),
