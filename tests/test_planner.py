@@ -204,56 +204,50 @@ def test_a_grasp_out_of_reach_is_rejected_before_the_nlp() -> None:
     assert left.solved
 
 
-def test_no_grasp_lies_farther_from_its_object_than_the_reach_bound_assumes() -> None:
-    """``GraspFamily.max_offset`` (from the corners of the parameter box) bounds the grasp
-    frame's distance from the object's origin at 2,000 random parameters of every family on
-    every object of every problem, and is reached at a corner."""
+def _grasp_families() -> list:
+    """Every grasp family (at the Panda's 8 cm opening) of every object of every problem."""
     from lgpforce.grasps import GraspError, grasp_family
 
-    rng = np.random.default_rng(2)
-    checked = 0
+    out = []
     for path in sorted(PROBLEMS.glob("*.yaml")):
         for obj in load_problem(path).objects:
             for family in obj.grasps:
                 try:
-                    fam = grasp_family(obj, family, 0.08)
+                    out.append(grasp_family(obj, family, 0.08))
                 except GraspError:
                     continue
-                bound = fam.max_offset()
-                params = rng.uniform(fam.lower, fam.upper, size=(2000, len(fam.names)))
-                far = max(np.linalg.norm(fam.pose(p)[1]) for p in params)
-                assert far <= bound + 1e-12
-                assert far >= bound - 0.05  # the corners are where it is attained
-                checked += 1
-    assert checked >= 20
+    assert len(out) >= 20
+    return out
+
+
+def test_no_grasp_lies_farther_from_its_object_than_the_reach_bound_assumes() -> None:
+    """``GraspFamily.max_offset`` (from the corners of the parameter box) bounds the grasp
+    frame's distance from the object's origin at 2,000 random parameters of every family on
+    every object of every problem, and is reached at a corner."""
+    rng = np.random.default_rng(2)
+    for fam in _grasp_families():
+        bound = fam.max_offset()
+        params = rng.uniform(fam.lower, fam.upper, size=(2000, len(fam.names)))
+        far = max(np.linalg.norm(fam.pose(p)[1]) for p in params)
+        assert far <= bound + 1e-12
+        assert far >= bound - 0.05  # the corners are where it is attained
 
 
 def test_grasp_poses_at_once_are_each_pose() -> None:
     """``GraspFamily.poses`` (the grasp guess's grid at once) gives each row's ``pose`` bit
     for bit, proper rotations, at 200 random parameters of every family on every object of
     every problem."""
-    from lgpforce.grasps import GraspError, grasp_family
-
     rng = np.random.default_rng(5)
-    checked = 0
-    for path in sorted(PROBLEMS.glob("*.yaml")):
-        for obj in load_problem(path).objects:
-            for family in obj.grasps:
-                try:
-                    fam = grasp_family(obj, family, 0.08)
-                except GraspError:
-                    continue
-                params = rng.uniform(fam.lower, fam.upper, size=(200, len(fam.names)))
-                R, p = fam.poses(params)
-                assert R.shape == (200, 3, 3) and p.shape == (200, 3)
-                for i, row in enumerate(params):
-                    R_i, p_i = fam.pose(row)
-                    assert np.array_equal(R[i], R_i) and np.array_equal(p[i], p_i)
-                np.testing.assert_allclose(R.transpose(0, 2, 1) @ R, np.broadcast_to(
-                    np.eye(3), R.shape), atol=1e-12)
-                np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
-                checked += 1
-    assert checked >= 20
+    for fam in _grasp_families():
+        params = rng.uniform(fam.lower, fam.upper, size=(200, len(fam.names)))
+        R, p = fam.poses(params)
+        assert R.shape == (200, 3, 3) and p.shape == (200, 3)
+        for i, row in enumerate(params):
+            R_i, p_i = fam.pose(row)
+            assert np.array_equal(R[i], R_i) and np.array_equal(p[i], p_i)
+        np.testing.assert_allclose(R.transpose(0, 2, 1) @ R,
+                                   np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
 
 
 @pytest.mark.parametrize(("skeleton", "message"), [
