@@ -21,12 +21,6 @@ _SOLVED: OrderedDict[tuple, tuple[pin.Model, np.ndarray, float]] = OrderedDict()
 SOLVED_CACHE = 4096
 #: Damping of the least-squares step.
 _DAMPING = 1e-4 * np.eye(6)
-#: A restart whose residual has not fallen ``STALL_GAIN`` below its best of ``STALL_WINDOW``
-#: iterations before is stopped: it has stalled against a joint limit or in a local minimum
-#: (in the 13 searches about half of all iterations were such restarts running out their
-#: ``iterations``, and none that stalled so converged later; docs/benchmarks.md).
-STALL_WINDOW = 20
-STALL_GAIN = 0.01
 
 
 def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
@@ -36,8 +30,10 @@ def solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray,
     """Configuration placing ``frame`` (+ ``offset`` in it) at ``target`` (4x4, world).
 
     With ``axis_only`` only the position and the z axis are matched (yaw about z free).
-    Returns the best configuration found and its residual norm (metres/radians); the same
-    question asked again is answered from a cache.
+    Returns the configuration of the restart that got closest and that restart's last
+    residual norm (metres/radians): the configuration it converged at, or, when no restart
+    converges, where its iterations ran out (one damped step past the residual's point);
+    the same question asked again is answered from a cache.
     """
     key = (id(model), frame, np.asarray(base, float).tobytes(),
            np.asarray(target, float).tobytes(), np.asarray(q0, float).tobytes(),
@@ -74,7 +70,7 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
     for attempt in range(restarts):
         q = (start.copy() if attempt == 0
              else rng.uniform(lower, upper) * 0.8 + 0.2 * start)
-        err_norm, errors, floor = np.inf, [], np.inf
+        err_norm = np.inf
         for _ in range(iterations):
             pin.framesForwardKinematics(model, data, q)
             M = data.oMf[fid]
@@ -91,11 +87,6 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
             err_norm = math.sqrt(e @ e)
             if err_norm < tol:
                 break
-            errors.append(err_norm)
-            if len(errors) > STALL_WINDOW:
-                floor = min(floor, errors[-STALL_WINDOW - 1])
-                if err_norm > (1.0 - STALL_GAIN) * floor:
-                    break  # stalled
             Jfull[:3] = J[:3] - pin.skew(arm) @ J[3:]
             Jfull[3:] = J[3:]
             step = Jfull.T @ np.linalg.solve(Jfull @ Jfull.T + _DAMPING, e)

@@ -73,34 +73,6 @@ def test_unreachable_target_reports_its_residual(model: pin.Model) -> None:
     assert err >= np.linalg.norm(target[:3, 3] - p_q) - 1e-9
 
 
-def test_stalled_restarts_stop_early(model: pin.Model, monkeypatch: pytest.MonkeyPatch
-                                     ) -> None:
-    """Every restart toward a target 3 m away stalls at the arm's reach: each stops
-    ``STALL_WINDOW`` iterations after its last 1% gain instead of running out its 200
-    iterations, and the residual is within 1% of the one restarts run to the end reach (an
-    arm stretched to its reach oscillates a little about its best)."""
-    target = np.eye(4)
-    target[:3, 3] = [3.0, 0.0, 0.5]
-    calls: list[int] = []
-    fk = pin.framesForwardKinematics
-
-    def counted(*args: object) -> None:
-        calls.append(1)
-        fk(*args)
-
-    monkeypatch.setattr(ik.pin, "framesForwardKinematics", counted)
-    _q, err = ik._solve_ik(model, np.eye(4), FRAME, target, pin.neutral(model), None, False,
-                           4, 200, 0, 1e-4)
-    stopped = len(calls)
-    calls.clear()
-    monkeypatch.setattr(ik, "STALL_WINDOW", 10**6)
-    _q, err_full = ik._solve_ik(model, np.eye(4), FRAME, target, pin.neutral(model), None,
-                                False, 4, 200, 0, 1e-4)
-    assert len(calls) == 4 * 200
-    assert stopped < 4 * 200 / 2
-    assert abs(err - err_full) <= 0.01 * err_full
-
-
 def test_answers_repeated_questions_from_the_cache(model: pin.Model) -> None:
     """The same question is answered from the cache (a copy: changing it does not change
     the next answer); a different seed is a different question."""
