@@ -303,6 +303,21 @@ def _checkout(path: Path) -> Path:
     return path
 
 
+def measured_checkout(root: Path) -> tuple[Path, str | None]:
+    """The lgpforce checkout this process imports, which is what every benchmark measures as
+    *now*, and a warning when it is not the repository ``root`` the problems come from (an
+    editable install of another clone, say); None when it is."""
+    import lgpforce
+
+    here = Path(lgpforce.__file__).resolve().parents[1]
+    root = Path(root).resolve()
+    if here == root:
+        return here, None
+    return here, (f"warning: the lgpforce this command runs (and measures as *now*) is the one "
+                  f"at {here}, not the checkout at {root} the problems come from; to measure "
+                  f"that one: pip install -e {root} (or PYTHONPATH={root})")
+
+
 def byte_compile(package_root: Path) -> None:
     """Write the ``.pyc`` files of ``package_root/lgpforce`` (``python -m compileall``), so
     that neither side of a comparison compiles its modules from source in every fresh process
@@ -345,10 +360,8 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     """Every problem file of ``root`` searched by the lgpforce checkout at ``against`` and by
     this one, alternately, each run a fresh ``lgpforce solve`` process (imports, mesh loading
     and solver builds included); medians of ``repeat`` runs."""
-    import lgpforce
-
     against = _checkout(against)
-    here = Path(lgpforce.__file__).resolve().parents[1]
+    here, _warning = measured_checkout(root)
     for package in (against, here):
         byte_compile(package)
     compile_program()  # (a previous release without lgpforce.jit ignores the cache entry)
@@ -466,8 +479,6 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     import subprocess
     import sys
 
-    import lgpforce
-
     def run(package: Path) -> list[dict]:
         proc = subprocess.run([sys.executable, "-c", _BOUND_LOOP, str(root.resolve()),
                                str(repeat), json.dumps(BOUND_CASES)], capture_output=True,
@@ -479,7 +490,7 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
                                f"{proc.stderr.strip()[-500:]}")
         return [json.loads(ln) for ln in lines]
 
-    here = Path(lgpforce.__file__).resolve().parents[1]
+    here, _warning = measured_checkout(root)
     then = None
     if against is not None:
         against = _checkout(against)

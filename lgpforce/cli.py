@@ -394,9 +394,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         bench_skeletons,
         bound_table,
         calibration_seconds,
+        measured_checkout,
         search_table,
         skeleton_table,
     )
+    from lgpforce.problem import ProblemError
 
     if args.suite == "sweep":
         return _cmd_sweep(args)
@@ -405,6 +407,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"error: --root {root}: expected the repository root (with problems/ and "
               "skeletons/)", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.suite == "search" and not any((root / "problems").glob("*.yaml")):
+        print(f"error: --root {root}: no problem files in {root / 'problems'}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    _here, warning = measured_checkout(root)
+    if warning:
+        print(warning, file=sys.stderr)
     if args.suite == "robust":
         from lgpforce.bench_robust import run
 
@@ -433,7 +442,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         else:
             rows = bench_skeletons(root, args.repeat, progress=not args.quiet)
             table = skeleton_table(rows, args.repeat)
-    except AgainstError as exc:
+    except (AgainstError, ProblemError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.out:

@@ -78,3 +78,37 @@ def test_both_checkouts_are_byte_compiled_before_a_comparison(tmp_path: Path) ->
     (package / "broken.py").write_text("def f(:\n")
     with pytest.raises(AgainstError, match="byte-compiling lgpforce failed"):
         byte_compile(tmp_path)
+
+
+def test_a_benchmark_says_when_it_measures_another_checkout(tmp_path: Path, capsys) -> None:
+    """Every benchmark measures the lgpforce this process imports as *now*: from this
+    repository nothing is said; given another repository root (its problems), the command
+    warns which checkout it measures and how to measure the other."""
+    from lgpforce.bench import measured_checkout
+
+    here, warning = measured_checkout(ROOT)
+    assert here == ROOT and warning is None
+    (tmp_path / "problems").mkdir()
+    (tmp_path / "skeletons").mkdir()
+    here, warning = measured_checkout(tmp_path)
+    assert here == ROOT
+    assert warning is not None and str(ROOT) in warning and str(tmp_path.resolve()) in warning
+    shutil.copy(ROOT / "problems" / "nut_fingers.yaml", tmp_path / "problems")
+    assert main(["bench", "search", "--root", str(tmp_path), "--quiet", "--repeat", "1"]) == 0
+    captured = capsys.readouterr()
+    assert "warning: the lgpforce this command runs" in captured.err
+    assert f"pip install -e {tmp_path.resolve()}" in captured.err
+    assert "| nut_fingers | `hand_twist left nut bolt top` |" in captured.out
+
+
+def test_a_benchmark_without_its_problem_files_is_a_clean_error(tmp_path: Path,
+                                                                capsys) -> None:
+    """A root with no problem files (search) or without the files a suite's cases name
+    (skeletons) exits 2 with the reason, no traceback."""
+    (tmp_path / "problems").mkdir()
+    (tmp_path / "skeletons").mkdir()
+    assert main(["bench", "search", "--root", str(tmp_path), "--quiet"]) == 2
+    assert "no problem files in" in capsys.readouterr().err
+    assert main(["bench", "skeletons", "--root", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "file not found" in err and "Traceback" not in err
