@@ -386,6 +386,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from lgpforce.bench import (
+        BOUND_CASES,
         AgainstError,
         against_table,
         bench_against,
@@ -419,11 +420,21 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         docs = Path(args.out).parent if args.out else None
         say = (lambda _m: None) if args.quiet else (lambda m: print(m, flush=True))
-        run(root, docs, seeds=args.seeds, say=say)
+        try:
+            run(root, docs, seeds=args.seeds, say=say)
+        except ProblemError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         print(f"figures in {docs / 'images'} and tables in {docs / 'robustness.md'}" if docs
               else "(give --out docs/robustness.md to write the figures and tables)")
         return EXIT_OK
     against = Path(args.against) if args.against else None
+    missing = sorted({f"{root / 'problems' / name}.yaml" for name, _sk in BOUND_CASES
+                      if not (root / "problems" / f"{name}.yaml").is_file()})
+    if args.suite == "bound" and missing:
+        print(f"error: --root {root}: the bound's cases need {', '.join(missing)}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         if args.suite == "bound":
             table = bound_table(bench_bound(root, args.repeat, against), args.repeat,

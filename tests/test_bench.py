@@ -104,11 +104,14 @@ def test_a_benchmark_says_when_it_measures_another_checkout(tmp_path: Path, caps
 def test_a_benchmark_without_its_problem_files_is_a_clean_error(tmp_path: Path,
                                                                 capsys) -> None:
     """A root with no problem files (search) or without the files a suite's cases name
-    (skeletons) exits 2 with the reason, no traceback."""
+    (skeletons, robust, bound) exits 2 with the reason, no traceback."""
     (tmp_path / "problems").mkdir()
     (tmp_path / "skeletons").mkdir()
     assert main(["bench", "search", "--root", str(tmp_path), "--quiet"]) == 2
     assert "no problem files in" in capsys.readouterr().err
-    assert main(["bench", "skeletons", "--root", str(tmp_path), "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "error:" in err and "file not found" in err and "Traceback" not in err
+    for suite in ("skeletons", "robust"):
+        assert main(["bench", suite, "--root", str(tmp_path), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "error:" in err and "file not found" in err and "Traceback" not in err
+    assert main(["bench", "bound", "--root", str(tmp_path), "--quiet"]) == 2
+    assert "the bound's cases need" in capsys.readouterr().err
