@@ -88,7 +88,6 @@ class GraspFamily:
         R = ca.horzcat(*cols) if symbolic else np.column_stack(cols)
         return R, pos
 
-
     def poses(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`pose` of every row of ``params`` (k x parameters, numeric) at once: the
         rotations (k, 3, 3) and positions (k, 3), the same values."""
