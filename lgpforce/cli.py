@@ -429,12 +429,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
               else "(give --out docs/robustness.md to write the figures and tables)")
         return EXIT_OK
     against = Path(args.against) if args.against else None
-    missing = sorted({f"{root / 'problems' / name}.yaml" for name, _sk in BOUND_CASES
-                      if not (root / "problems" / f"{name}.yaml").is_file()})
-    if args.suite == "bound" and missing:
-        print(f"error: --root {root}: the bound's cases need {', '.join(missing)}",
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
+    if args.suite == "bound":
+        missing = sorted({f"{root / 'problems' / name}.yaml" for name, _sk in BOUND_CASES
+                          if not (root / "problems" / f"{name}.yaml").is_file()})
+        if missing:
+            print(f"error: --root {root}: the bound's cases need {', '.join(missing)}",
+                  file=sys.stderr)
+            return EXIT_BAD_INPUT
     try:
         if args.suite == "bound":
             table = bound_table(bench_bound(root, args.repeat, against), args.repeat,
