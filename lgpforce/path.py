@@ -148,13 +148,15 @@ _IPOPT_PRINT_LEVEL = 0  # raise to debug
 #: settled (``acceptable_*``: any optimality error, constraints to 1e-6, the objective changing
 #: by < 1 % from the iteration before): the coal check judges the path, and smoothness need
 #: not be optimal to many digits. (Three such iterations in a row, as before, the iterates of
-#: the Gauss-Newton program often never give: docs/path.md.)
+#: the Gauss-Newton program often never give: docs/path.md.) No second-order corrections
+#: (``max_soc`` 0): with the Gauss-Newton Hessian they kept a two-arm transit cycling between
+#: two points to the iteration cap (60 iterations; 29 without them).
 IPOPT_OPTIONS: dict[str, Any] = {
     "tol": 1e-3, "acceptable_tol": 1e20, "acceptable_dual_inf_tol": 1e20,
     "acceptable_obj_change_tol": 1e-2, "acceptable_iter": 1, "constr_viol_tol": 1e-6,
     "acceptable_constr_viol_tol": 1e-6, "mu_strategy": "monotone", "mu_init": 1e-3,
     "bound_push": 1e-6, "bound_frac": 1e-6, "mumps_permuting_scaling": 0, "mumps_scaling": 0,
-    "min_refinement_steps": 0}
+    "min_refinement_steps": 0, "max_soc": 0}
 
 
 @dataclass(frozen=True)
