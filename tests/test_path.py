@@ -216,6 +216,18 @@ def test_paths_are_collision_free_within_limits_and_meet_the_keyframes(case, req
     assert traj["segments"][-1]["samples"][-1] == len(next(iter(samples.values()))) - 1
 
 
+def test_every_optimised_segment_settles_before_the_iteration_cap(second_arm) -> None:
+    """The path program's Ipopt stops at the first feasible iterate whose objective has
+    settled, without second-order corrections (docs/path.md): the two-arm bottle's first
+    transit, which with three settled iterates required, or with the corrections, cycled
+    between two points until the cap, settles too."""
+    _problem, _plan, paths = second_arm
+    solved = [s for s in paths.segments if s["ipopt_status"] not in (None, GUESS_FEASIBLE)]
+    assert solved, "the plan has a segment that needs the solver"
+    for seg in solved:
+        assert seg["ipopt_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"), seg
+
+
 def test_held_objects_follow_the_hand(cutting) -> None:
     problem, plan, paths = cutting
     traj = paths.trajectory
