@@ -92,6 +92,13 @@ VISE_MIN_JAW_LENGTH = 0.06
 VISE_PEDESTAL_THICKNESS = 0.02
 
 
+#: One keyframe to check (:meth:`SceneCollisionChecker.check_many`): robot configurations,
+#: object poses, allowed pairs and vise openings, as :meth:`SceneCollisionChecker.check` takes
+#: them.
+KeyframeQuery = tuple[Mapping[str, np.ndarray] | None, Mapping[str, np.ndarray] | None,
+                      Iterable[Iterable[str]], Mapping[str, float] | None]
+
+
 @dataclass(frozen=True)
 class Collision:
     """One unexpected contact between two bodies.
@@ -511,11 +518,35 @@ class SceneCollisionChecker:
         its geometry pairs); the exclusion rules are in the module docstring.
         """
         T = self._place(configurations, object_poses, vise_openings)
-        i, j = self._pairs_i, self._pairs_j
-        mask = self._aabb_overlap(T, i, j)
+        mask = self._aabb_overlap(T)
         if allowed:
             mask &= ~self._allowed_mask(allowed)
-        i, j = i[mask], j[mask]
+        return self._collisions(T, mask)
+
+    def check_many(self, queries: Iterable[KeyframeQuery]) -> list[list[Collision]]:
+        """:meth:`check` for many keyframes (a dense path check's samples), each a
+        ``(configurations, object_poses, allowed, vise_openings)`` tuple: the same answers,
+        one list per query, with the bounding-box test of every sample done at once."""
+        queries = list(queries)
+        if not queries:
+            return []
+        T = np.stack([self._place(q, p, v) for q, p, _a, v in queries])
+        overlap = self._aabb_overlap(T)
+        exempt: dict[int, np.ndarray] = {}  # per allowed-pairs object of this batch
+        out = []
+        for k, (_q, _p, allowed, _v) in enumerate(queries):
+            mask = overlap[k]
+            if allowed:
+                if id(allowed) not in exempt:
+                    exempt[id(allowed)] = ~self._allowed_mask(allowed)
+                mask = mask & exempt[id(allowed)]
+            out.append(self._collisions(T[k], mask))
+        return out
+
+    def _collisions(self, T: np.ndarray, mask: np.ndarray) -> list[Collision]:
+        """The collisions of :meth:`check` under placements ``T`` among the candidate
+        geometry pairs ``mask`` selects (bounding boxes overlapping, contact not allowed)."""
+        i, j = self._pairs_i[mask], self._pairs_j[mask]
         tfs: dict[int, coal.Transform3s] = {}
         deepest: dict[tuple[int, int], float] = {}
         result = coal.CollisionResult()
@@ -578,13 +609,15 @@ class SceneCollisionChecker:
             best = min(best, float(d))
         return best
 
-    def _aabb_overlap(self, T: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """World AABB overlap test of geometry pairs (i, j) under placements T."""
-        R = T[:, :3, :3]
-        centre = np.einsum("nab,nb->na", R, self._aabb_c) + T[:, :3, 3]
-        half = np.einsum("nab,nb->na", np.abs(R), self._aabb_h)
-        gap = np.abs(centre[i] - centre[j]) - half[i] - half[j]
-        return np.all(gap <= 0.0, axis=1)
+    def _aabb_overlap(self, T: np.ndarray) -> np.ndarray:
+        """World AABB overlap test of the candidate geometry pairs under placements ``T``
+        (``(..., n, 4, 4)``, leading axes for several keyframes): ``(..., pairs)``."""
+        R = T[..., :3, :3]
+        centre = np.einsum("...nab,nb->...na", R, self._aabb_c) + T[..., :3, 3]
+        half = np.einsum("...nab,nb->...na", np.abs(R), self._aabb_h)
+        i, j = self._pairs_i, self._pairs_j
+        gap = np.abs(centre[..., i, :] - centre[..., j, :]) - half[..., i, :] - half[..., j, :]
+        return np.all(gap <= 0.0, axis=-1)
 
 
 _CHECKERS: dict[str, SceneCollisionChecker] = {}

@@ -1756,7 +1756,7 @@ class _PathPlanner:
             end_pairs = base_pairs | _allowed_at(self.problem, self.plan, seg.action)
             mid_pairs = base_pairs
         ts = [0.0, float(n)] if ends_only else [i / o.dense for i in range(n * o.dense + 1)]
-        collisions: dict[tuple[str, str], tuple[float, float]] = {}
+        queries = []
         for t in ts:
             i = min(int(math.floor(t)), n - 1) if n > 0 else 0
             u = t - i
@@ -1777,7 +1777,10 @@ class _PathPlanner:
                 openings = dict(open_a)
             elif ends_only:
                 openings = dict(open_b)
-            for c in self.checker.check(qs, poses, allowed, openings):
+            queries.append((qs, poses, allowed, openings))
+        collisions: dict[tuple[str, str], tuple[float, float]] = {}
+        for t, found in zip(ts, self.checker.check_many(queries), strict=True):
+            for c in found:
                 key = (c.a, c.b)
                 if key not in collisions or c.depth > collisions[key][0]:
                     collisions[key] = (c.depth, t)

@@ -337,6 +337,35 @@ def test_check_matches_brute_force_distances() -> None:
     assert hits >= 10
 
 
+def test_check_many_answers_each_query_as_check_does() -> None:
+    """The batched check (a dense path check's samples at once) gives every query the very
+    collisions ``check`` gives it alone, whatever pairs each query allows."""
+    right = dict(ROBOT, name="right", base={"xyz": [1.0, 0.0, 0.0], "rpy": [0, 0, math.pi]})
+    checker = SceneCollisionChecker(make_problem(robots=[ROBOT, right]))
+    model = load_arm()
+    rng = np.random.default_rng(5)
+    hand = {frozenset({"object/bottle", "robot/left"})}
+    stack = {frozenset({"object/cap", "object/bottle"})}
+    queries = []
+    for k in range(30):
+        configurations = {"left": rng.uniform(model.lowerPositionLimit, model.upperPositionLimit),
+                          "right": rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)}
+        poses = {}
+        for name in ("bottle", "cap", "other"):
+            T = translation(*rng.uniform([0.2, -0.3, -0.02], [0.8, 0.3, 0.5]))
+            T[:3, :3] = pin.rpy.rpyToMatrix(*rng.uniform(-math.pi, math.pi, 3))
+            poses[name] = T
+        if k % 2:  # the bottle through the left hand, the cap on it: contacts to allow
+            bottle = translation(*(tcp(configurations["left"])[:3, 3] - [0.0, 0.0, 0.05]))
+            poses |= {"bottle": bottle, "cap": bottle @ translation(0, 0, 0.1)}
+        queries.append((configurations, poses, [frozenset(), hand, stack, hand | stack][k % 4],
+                        None))
+    one_by_one = [checker.check(q, p, a, v) for q, p, a, v in queries]
+    assert checker.check_many(queries) == one_by_one
+    assert sum(bool(found) for found in one_by_one) >= 10  # the queries do collide
+    assert checker.check_many([]) == []
+
+
 def test_allowed_robot_object_contacts(scene: SceneCollisionChecker) -> None:
     hand = tcp(NEUTRAL_Q)
     bottle = translation(*(hand[:3, 3] - [0.0, 0.0, 0.05]))  # the bottle through the fingers
