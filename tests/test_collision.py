@@ -300,6 +300,16 @@ def test_two_robots_reaching_the_same_point() -> None:
                          allowed=resting_pairs(problem)) == []
 
 
+def _random_object_poses(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """The bottle, the cap and the other object anywhere above the table, turned anyhow."""
+    poses = {}
+    for name in ("bottle", "cap", "other"):
+        T = translation(*rng.uniform([0.2, -0.3, -0.02], [0.8, 0.3, 0.5]))
+        T[:3, :3] = pin.rpy.rpyToMatrix(*rng.uniform(-math.pi, math.pi, 3))
+        poses[name] = T
+    return poses
+
+
 def test_check_matches_brute_force_distances() -> None:
     """Every body pair no rule excludes: reported iff coal's signed distance < -tolerance."""
     right = dict(ROBOT, name="right", base={"xyz": [1.0, 0.0, 0.0], "rpy": [0, 0, math.pi]})
@@ -320,11 +330,7 @@ def test_check_matches_brute_force_distances() -> None:
         q0 = NEUTRAL_Q + rng.normal(0.0, 0.5, 7)
         configurations = {"left": np.clip(q0, model.lowerPositionLimit, model.upperPositionLimit),
                           "right": rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)}
-        poses = {}
-        for name in ("bottle", "cap", "other"):
-            T = translation(*rng.uniform([0.2, -0.3, -0.02], [0.8, 0.3, 0.5]))
-            T[:3, :3] = pin.rpy.rpyToMatrix(*rng.uniform(-math.pi, math.pi, 3))
-            poses[name] = T
+        poses = _random_object_poses(rng)
         found = {frozenset((c.a, c.b)): c.depth for c in checker.check(configurations, poses)}
         for a, b in checked:
             d = checker.distance(a, b, configurations, poses)
@@ -350,11 +356,7 @@ def test_check_many_answers_each_query_as_check_does() -> None:
     for k in range(30):
         configurations = {"left": rng.uniform(model.lowerPositionLimit, model.upperPositionLimit),
                           "right": rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)}
-        poses = {}
-        for name in ("bottle", "cap", "other"):
-            T = translation(*rng.uniform([0.2, -0.3, -0.02], [0.8, 0.3, 0.5]))
-            T[:3, :3] = pin.rpy.rpyToMatrix(*rng.uniform(-math.pi, math.pi, 3))
-            poses[name] = T
+        poses = _random_object_poses(rng)
         if k % 2:  # the bottle through the left hand, the cap on it: contacts to allow
             bottle = translation(*(tcp(configurations["left"])[:3, 3] - [0.0, 0.0, 0.05]))
             poses |= {"bottle": bottle, "cap": bottle @ translation(0, 0, 0.1)}
