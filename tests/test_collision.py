@@ -6,7 +6,6 @@ import copy
 import itertools
 import math
 import pathlib
-import time
 
 import coal
 import numpy as np
@@ -447,19 +446,28 @@ def test_shipped_initial_scene_is_collision_free(path: pathlib.Path) -> None:
     assert pairs(found) == KNOWN_INITIAL_COLLISIONS.get(path.stem, set()), [str(c) for c in found]
 
 
-def test_check_is_fast_for_two_robots() -> None:
+def test_the_bounding_box_prefilter_drops_no_collision_and_most_pairs() -> None:
+    """What keeps a check cheap without a timing: the world bounding-box test sends coal a
+    small share of the candidate pairs, and never drops one coal finds colliding (every pair
+    sent to coal gives the same collisions), for random configurations of two robots."""
     problem = load_problem(next(p for p in PROBLEMS if p.stem == "bottle_fixturing_two_arms"))
     checker = SceneCollisionChecker(problem)
     model = load_arm()
     rng = np.random.default_rng(3)
-    qs = [{r.name: rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)
-           for r in problem.robots} for _ in range(100)]
-    allowed = resting_pairs(problem)
-    start = time.perf_counter()
-    for configurations in qs:
-        checker.check(configurations, allowed=allowed)
-    per_check = (time.perf_counter() - start) / len(qs)
-    assert per_check < 0.05, f"{1000 * per_check:.1f} ms per check"
+    allowed = ~checker._allowed_mask(resting_pairs(problem))
+    passed, hits = 0, 0
+    for _ in range(100):
+        configurations = {r.name: rng.uniform(model.lowerPositionLimit, model.upperPositionLimit)
+                          for r in problem.robots}
+        T = checker._place(configurations, None, None)
+        overlap = checker._aabb_overlap(T)
+        found = checker._collisions(T, overlap & allowed)
+        assert found == checker._collisions(T, allowed)
+        assert found == checker.check(configurations, allowed=resting_pairs(problem))
+        passed += int(overlap.sum())
+        hits += bool(found)
+    assert passed < 0.2 * 100 * len(checker._pairs_i)
+    assert hits >= 10  # some configurations do collide
 
 
 def test_robot_placements_are_pinocchios_at_every_query() -> None:
