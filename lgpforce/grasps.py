@@ -64,57 +64,42 @@ class GraspFamily:
         symbolic = isinstance(params, ca.SX | ca.MX)
         p = [params[i] for i in range(len(self.names))]
         cat = (lambda *xs: ca.vertcat(*xs)) if symbolic else (lambda *xs: np.array(xs, float))
-        cos, sin = (ca.cos, ca.sin) if symbolic else (np.cos, np.sin)
-        if isinstance(self.shape, Cylinder):
-            yaw, s = p
-            c, si = cos(yaw), sin(yaw)
-            if self.family == "side":
-                # approach from direction u = (c, s, 0) towards the axis; close along t.
-                cols = [cat(0.0, 0.0, 1.0), cat(-si, c, 0.0), cat(-c, -si, 0.0)]
-                pos = cat(0.0, 0.0, s)
-            else:
-                cols = [cat(-c, -si, 0.0), cat(-si, c, 0.0), cat(0.0, 0.0, -1.0)]
-                pos = cat(0.0, 0.0, self.shape.height - s)
-        else:
-            height = self.shape.size[2]
-            if self.family == "top":
-                x, depth = p
-                cols = [cat(-1.0, 0.0, 0.0), cat(0.0, 1.0, 0.0), cat(0.0, 0.0, -1.0)]
-                pos = cat(x, 0.0, height - depth)
-            else:
-                (x,) = p
-                cols = [cat(1.0, 0.0, 0.0), cat(0.0, 0.0, 1.0), cat(0.0, -1.0, 0.0)]
-                pos = cat(x, 0.0, 0.5 * height)
+        cols, pos = self._frame(p, *((ca.cos, ca.sin) if symbolic else (np.cos, np.sin)))
+        cols = [cat(*col) for col in cols]
         R = ca.horzcat(*cols) if symbolic else np.column_stack(cols)
-        return R, pos
+        return R, cat(*pos)
 
     def poses(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`pose` of every row of ``params`` (k x parameters, numeric) at once: the
         rotations (k, 3, 3) and positions (k, 3), the same values."""
         P = np.asarray(params, float).reshape(-1, len(self.names))
-        k = len(P)
-        zero, one = np.zeros(k), np.ones(k)
+        cols, pos = self._frame([P[:, i] for i in range(P.shape[1])], np.cos, np.sin)
+
+        def stacked(entries: tuple) -> np.ndarray:  # (k, 3): constants repeated
+            return np.stack([np.broadcast_to(np.asarray(e, float), (len(P),)) for e in entries],
+                            axis=-1)
+
+        return np.stack([stacked(col) for col in cols], axis=-1), stacked(pos)
+
+    def _frame(self, p: list, cos: Any, sin: Any) -> tuple[list[tuple], tuple]:
+        """The grasp frame's rotation columns and position in the object frame, entry by
+        entry (constants, or expressions in the parameters ``p``: numbers, arrays of them or
+        CasADi symbols, with ``cos`` and ``sin`` to match)."""
         if isinstance(self.shape, Cylinder):
-            yaw, s = P[:, 0], P[:, 1]
-            c, si = np.cos(yaw), np.sin(yaw)
+            yaw, s = p
+            c, si = cos(yaw), sin(yaw)
             if self.family == "side":
-                cols = [(zero, zero, one), (-si, c, zero), (-c, -si, zero)]
-                pos = (zero, zero, s)
-            else:
-                cols = [(-c, -si, zero), (-si, c, zero), (zero, zero, -one)]
-                pos = (zero, zero, self.shape.height - s)
-        else:
-            height = self.shape.size[2]
-            if self.family == "top":
-                x, depth = P[:, 0], P[:, 1]
-                cols = [(-one, zero, zero), (zero, one, zero), (zero, zero, -one)]
-                pos = (x, zero, height - depth)
-            else:
-                x = P[:, 0]
-                cols = [(one, zero, zero), (zero, zero, one), (zero, -one, zero)]
-                pos = (x, zero, 0.5 * height * one)
-        R = np.stack([np.stack(col, axis=-1) for col in cols], axis=-1)
-        return R, np.stack(pos, axis=-1)
+                # approach from direction u = (c, s, 0) towards the axis; close along t.
+                return ([(0.0, 0.0, 1.0), (-si, c, 0.0), (-c, -si, 0.0)], (0.0, 0.0, s))
+            return ([(-c, -si, 0.0), (-si, c, 0.0), (0.0, 0.0, -1.0)],
+                    (0.0, 0.0, self.shape.height - s))
+        height = self.shape.size[2]
+        if self.family == "top":
+            x, depth = p
+            return ([(-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)],
+                    (x, 0.0, height - depth))
+        (x,) = p
+        return ([(1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, -1.0, 0.0)], (x, 0.0, 0.5 * height))
 
 
 def grasp_family(obj: Object, family: str, max_opening: float) -> GraspFamily:
