@@ -13,7 +13,7 @@ from collections import OrderedDict
 import numpy as np
 import pinocchio as pin
 
-from lgpforce.spatial import cross3
+from lgpforce.spatial import cross3, solve_vector
 
 #: Solved IK problems (the search compiles many skeletons sharing a prefix, whose actions ask
 #: for the same guesses): key -> (model kept alive, configuration, residual).
@@ -89,7 +89,7 @@ def _solve_ik(model: pin.Model, base: np.ndarray, frame: str, target: np.ndarray
                 break
             Jfull[:3] = J[:3] - pin.skew(arm) @ J[3:]
             Jfull[3:] = J[3:]
-            step = Jfull.T @ np.linalg.solve(Jfull @ Jfull.T + _DAMPING, e)
+            step = Jfull.T @ solve_vector(Jfull @ Jfull.T + _DAMPING, e)
             q = np.minimum(np.maximum(q + np.minimum(np.maximum(step, -0.4), 0.4), lower), upper)
         if err_norm < best_err:
             best_q, best_err = q.copy(), err_norm

@@ -86,7 +86,7 @@ from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_g
 from lgpforce.nlp import TWIST_ANGLE
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, rpy_to_matrix, shape_height
 from lgpforce.robots import load_arm
-from lgpforce.spatial import cross3, homogeneous, inverse, list_to_pose, pose_to_list
+from lgpforce.spatial import cross3, homogeneous, inverse, list_to_pose, pose_to_list, solve_vector
 from lgpforce.spheres import fit_link_spheres
 
 __all__ = ["PathOptions", "PathResult", "plan_paths"]
@@ -1944,7 +1944,7 @@ def _ik_path(arm: _Arm, q: np.ndarray, targets: list[np.ndarray], strict: bool =
             if np.linalg.norm(err) < 1e-10:
                 break
             J = numeric_frame_jacobian(arm.model, q, arm.frame, arm.base_se3)
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), err)
+            dq = J.T @ solve_vector(J @ J.T + 1e-8 * np.eye(6), err)
             q = np.clip(q + dq, arm.lower, arm.upper)
         if strict and np.linalg.norm(err[:3]) > 1e-4:
             return None

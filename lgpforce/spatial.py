@@ -11,6 +11,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+try:  # the kernel np.linalg.solve calls for a vector right-hand side
+    from numpy.linalg import _umath_linalg
+except ImportError:  # pragma: no cover - a numpy without the private module
+    _umath_linalg = None
+
 
 def rot_z(yaw: Any) -> Any:
     """Rotation about z by ``yaw`` (numpy for numbers, CasADi for symbols)."""
@@ -26,6 +31,17 @@ def cross3(a: Any, b: Any) -> np.ndarray:
     without its overhead on single vectors (~40 us, about 20x this)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
                      a[0] * b[1] - a[1] * b[0]])
+
+
+def solve_vector(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve(A, b)`` for a nonsingular square float matrix and a vector: the same
+    LAPACK kernel (the result bit for bit), without the Python checks around it that cost
+    three quarters of the call on the 6 x 6 systems of the IK loops (about 12 us, 3 us here).
+    A singular ``A`` gives NaN entries (and numpy's RuntimeWarning) instead of
+    ``LinAlgError``: the callers damp their systems."""
+    if _umath_linalg is None:  # pragma: no cover
+        return np.linalg.solve(A, b)
+    return _umath_linalg.solve1(A, b, signature="dd->d")
 
 
 def rot_x(angle: float) -> np.ndarray:

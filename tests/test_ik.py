@@ -97,3 +97,18 @@ def test_cross_is_numpys_bit_for_bit() -> None:
     for _ in range(200):
         a, b = rng.normal(size=3), rng.normal(size=3)
         assert np.array_equal(cross3(a, b), np.cross(a, b))
+
+
+def test_solve_vector_is_numpys_solve_bit_for_bit() -> None:
+    """The IK loops' damped 6 x 6 systems (and other sizes) solved by ``solve_vector`` give
+    ``np.linalg.solve``'s answer exactly, and a wrong shape is still refused."""
+    from lgpforce.spatial import solve_vector
+
+    rng = np.random.default_rng(0)
+    for n in (1, 3, 6, 7):
+        for _ in range(100):
+            J = rng.normal(size=(n, n + 1))
+            A, b = J @ J.T + 1e-4 * np.eye(n), rng.normal(size=n)
+            assert np.array_equal(solve_vector(A, b), np.linalg.solve(A, b))
+    with pytest.raises(ValueError):
+        solve_vector(np.eye(6), np.ones(5))
