@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import difflib
 import re
+import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -579,14 +580,59 @@ def reach_sphere(model: pin.Model, frame: str) -> tuple[np.ndarray, float] | Non
     return np.array(model.jointPlacements[chain[0]].translation, float), radius
 
 
+#: Per thread: the work data of each model (``id`` -> (model kept alive, data)), the validated
+#: bases (their bytes -> SE3) and the gravity-rotated copies of payload-free models, which the
+#: numeric helpers reuse: the path level and the verifier call them per sample, where making
+#: a model's data, validating a base and copying a model took 70 of a call's ~120 us.
+_NUMERIC = threading.local()
+#: Entries each of those per-thread memos keeps (least recently used dropped first).
+NUMERIC_CACHE = 64
+
+
+def _memo(name: str) -> OrderedDict:
+    table = getattr(_NUMERIC, name, None)
+    if table is None:
+        table = OrderedDict()
+        setattr(_NUMERIC, name, table)
+    return table
+
+
+def _remember(table: OrderedDict, key: Any, value: Any) -> Any:
+    table[key] = value
+    while len(table) > NUMERIC_CACHE:
+        table.popitem(last=False)
+    return value
+
+
+def _work_data(model: pin.Model) -> pin.Data:
+    """This thread's data of ``model`` (each helper below overwrites what it reads)."""
+    table = _memo("data")
+    entry = table.get(id(model))
+    if entry is None or entry[0] is not model:
+        entry = _remember(table, id(model), (model, model.createData()))
+    return entry[1]
+
+
+def _numeric_base(base: pin.SE3 | np.ndarray | None) -> pin.SE3:
+    """``_as_base(base)`` for reading only, validated once per distinct base."""
+    if base is None:
+        return _as_base(None)
+    matrix = base.homogeneous if isinstance(base, pin.SE3) else np.asarray(base, dtype=float)
+    key = matrix.tobytes() + str(matrix.shape).encode()
+    table = _memo("bases")
+    if key not in table:
+        _remember(table, key, _as_base(base))
+    return table[key]
+
+
 def numeric_frame_pose(
     model: pin.Model, q: Any, frame: str, base: pin.SE3 | np.ndarray | None = None
 ) -> pin.SE3:
     """World placement of ``frame`` with plain Pinocchio (``base * oMf``)."""
     fid = _frame_id(model, frame)
-    data = model.createData()
+    data = _work_data(model)
     pin.framesForwardKinematics(model, data, _numeric_q(model, q))
-    return _as_base(base) * data.oMf[fid]
+    return _numeric_base(base) * data.oMf[fid]
 
 
 def numeric_frame_jacobian(
@@ -594,12 +640,12 @@ def numeric_frame_jacobian(
 ) -> np.ndarray:
     """6 x nv LOCAL_WORLD_ALIGNED frame Jacobian with plain Pinocchio, in world axes."""
     fid = _frame_id(model, frame)
-    data = model.createData()
+    data = _work_data(model)
     qn = _numeric_q(model, q)
     pin.computeJointJacobians(model, data, qn)
     pin.updateFramePlacements(model, data)
     jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-    rot = _as_base(base).rotation
+    rot = _numeric_base(base).rotation
     return np.vstack([rot @ jac[:3], rot @ jac[3:]])
 
 
@@ -612,9 +658,20 @@ def numeric_gravity(
 ) -> np.ndarray:
     """Generalized gravity with plain Pinocchio: numeric payloads appended to their joints,
     world gravity rotated into the model frame (``R_base^T g``)."""
+    rot = _numeric_base(base).rotation
+    g_model = rot.T @ np.asarray(gravity, dtype=float).reshape(3)
+    if not payloads:  # the model with that gravity, copied once
+        table = _memo("gravity")
+        key = (id(model), g_model.tobytes())
+        entry = table.get(key)
+        if entry is None or entry[0] is not model:
+            work = model.copy()
+            work.gravity = pin.Motion(g_model, np.zeros(3))
+            entry = _remember(table, key, (model, work, work.createData()))
+        _model, work, data = entry
+        return np.array(pin.computeGeneralizedGravity(work, data, _numeric_q(work, q)))
     work = model.copy()
-    rot = _as_base(base).rotation
-    work.gravity = pin.Motion(rot.T @ np.asarray(gravity, dtype=float).reshape(3), np.zeros(3))
+    work.gravity = pin.Motion(g_model, np.zeros(3))
     for payload in payloads:
         fid = _frame_id(work, payload.frame)
         frame = work.frames[fid]

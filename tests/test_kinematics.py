@@ -225,6 +225,51 @@ def test_numeric_helpers_match_reference(panda: pin.Model, base_name: str) -> No
         )
 
 
+def test_numeric_helpers_reuse_nothing_stale(panda: pin.Model) -> None:
+    """The numeric helpers keep each model's data, each validated base and each gravity-
+    rotated model copy per thread: their values are those of Pinocchio on fresh data, bit for
+    bit, with models, bases and frames interleaved, from two threads at once; a base that
+    is not a rotation is still refused every time."""
+    import concurrent.futures
+
+    other = load_arm(finger_opening=0.01)
+
+    def fresh(model: pin.Model, q: np.ndarray, frame: str, base: pin.SE3) -> tuple:
+        data = model.createData()
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        fid = model.getFrameId(frame)
+        J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        work = model.copy()
+        work.gravity = pin.Motion(base.rotation.T @ np.array([0.0, 0.0, -9.81]), np.zeros(3))
+        g = pin.computeGeneralizedGravity(work, work.createData(), q)
+        pin.framesForwardKinematics(model, data, q)
+        return ((base * data.oMf[fid]).homogeneous,
+                np.vstack([base.rotation @ J[:3], base.rotation @ J[3:]]), g)
+
+    def run(seed: int) -> int:
+        checked = 0
+        for i, q in enumerate(random_configs(panda, 30, seed=seed)):
+            model = (panda, other)[i % 2]
+            base = list(BASES.values())[(i // 2) % 2]
+            frame = FRAMES[i % 3]
+            pose, J, g = fresh(model, q, frame, base)
+            assert np.array_equal(numeric_frame_pose(model, q, frame, base).homogeneous, pose)
+            assert np.array_equal(numeric_frame_jacobian(model, q, frame, base), J)
+            assert np.array_equal(numeric_gravity(model, q, base), g)
+            assert np.array_equal(numeric_gravity(model, q, base.homogeneous), g)
+            checked += 1
+        return checked
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        assert sum(pool.map(run, [41, 42, 43, 44])) == 120
+    skewed = np.eye(4)
+    skewed[0, 1] = 0.1
+    for _ in range(2):
+        with pytest.raises(KinematicsError):
+            numeric_frame_jacobian(panda, pin.neutral(panda), "panda_hand_tcp", skewed)
+
+
 @pytest.mark.parametrize("base_name", list(BASES))
 def test_payload_gravity_matches_appended_inertia(panda: pin.Model, base_name: str) -> None:
     base = BASES[base_name]
