@@ -1961,6 +1961,19 @@ def _resample(Q: np.ndarray, n: int) -> np.ndarray:
     return (1 - u) * Q[i] + u * Q[i + 1]
 
 
+def prepare(problem: Problem) -> None:
+    """Build what the path level of every plan of ``problem`` shares, before a plan exists:
+    the problem's collision checker (its meshes) and each robot's model and sphere fits (the
+    path worker does it while the search solves keyframes, so the first segment it plans
+    does not pay it)."""
+    checker_for(problem)
+    for robot in problem.robots:
+        load_arm(robot.model, robot.finger_opening)
+        _link_spheres(robot.model, robot.finger_opening)
+        _all_link_spheres(robot.model, robot.finger_opening)
+        fit_link_spheres(robot.model, robot.finger_opening, links=[BASE_LINK])
+
+
 def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
                waypoints: int = PathOptions.waypoints, dense: int = PathOptions.dense,
                options: PathOptions | None = None) -> PathResult:

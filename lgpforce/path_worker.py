@@ -84,6 +84,15 @@ def prestart() -> None:
         _WORKER[0] = None
 
 
+def prepare(problem: Any) -> None:
+    """Start the worker if it is enabled and not running, and have it prepare ``problem``'s
+    path level (its collision models and robot models) before any plan of it exists."""
+    prestart()
+    worker = _WORKER[0]
+    if worker is not None:
+        worker.prepare(problem)
+
+
 def ready_worker() -> PathWorker | None:
     """The running worker if it is ready for a task (starting it if it is not running)."""
     if not enabled():
@@ -149,6 +158,7 @@ class PathWorker:
         self._ready = False
         self._task = 0
         self._plan: str | None = None  # the key of the plan the worker holds
+        self._prepared: str | None = None  # the problem it was last asked to prepare
 
     def _readable(self, timeout: float) -> bool:
         try:
@@ -181,6 +191,19 @@ class PathWorker:
                 self.close()
             self.busy = self.abandoned = False
         return not self.dead and not self.busy
+
+    def prepare(self, problem: Any) -> None:
+        """Ask it to build what every plan of ``problem`` shares (``lgpforce.path.prepare``)
+        while it has nothing else to do; no answer comes. Once per problem."""
+        key = problem.model_dump_json()
+        if self.dead or key == self._prepared:
+            return
+        try:
+            _write(self.proc.stdin, ("prepare", 0, problem))
+        except Exception:
+            self.close()
+            return
+        self._prepared = key
 
     def submit(self, key: str, plan: dict[str, Any], problem: Any, options: Any,
                segment: Any) -> bool:
@@ -262,6 +285,12 @@ def _serve(answer_fd: int) -> None:
             kind, task, payload = _read(inp)
         except (EOFError, ValueError):
             return
+        if kind == "prepare":
+            try:
+                path.prepare(payload)
+            except Exception:  # the segment that needs it fails there and reports it
+                pass
+            continue
         if kind != "segment":
             continue
         key, context, segment = payload

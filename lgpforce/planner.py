@@ -406,7 +406,7 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
     sk = check(problem, skeleton)
     options = options or SolveOptions()
     if require_goal if paths is None else paths:
-        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
+        path_worker.prepare(problem)  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
         # with bound_first the bounds judge the lean compile, and the whole program is

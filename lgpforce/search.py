@@ -212,7 +212,8 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
     else:
         from lgpforce import path_worker
 
-        path_worker.prestart()  # warm while the keyframes are solved (docs/path.md)
+        # warm while the keyframes are solved, this problem's collision models included
+        path_worker.prepare(problem)  # (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
         n = 0
         for n, sk in enumerate(deepening_skeletons(task, shortest, max_length), start=1):

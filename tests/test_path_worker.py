@@ -76,6 +76,51 @@ def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch)
     worker.close()
 
 
+def test_a_prepared_worker_plans_the_serial_trajectory(plan_and_problem, monkeypatch) -> None:
+    """A worker asked to prepare the problem first (its collision models and robot models,
+    while the search solves keyframes; no answer comes) still answers every segment in step:
+    the serial trajectory, bit for bit. A problem is sent once; another one again."""
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    worker = _ready_worker(monkeypatch)
+    sent = []
+    write = path_worker._write
+    monkeypatch.setattr(path_worker, "_write",
+                        lambda stream, message: (sent.append(message[0]), write(stream, message)))
+    path_worker.prepare(problem)
+    path_worker.prepare(problem)
+    assert sent == ["prepare"]
+    both = _plan(plan, problem)
+    assert both.timing["worker_segments"] >= 1
+    assert _without_times(both.trajectory) == _without_times(serial.trajectory)
+    other = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    path_worker.prepare(other)
+    assert sent.count("prepare") == 2 and not worker.dead
+    worker.close()
+
+
+def test_prepare_builds_what_the_plans_path_levels_share(plan_and_problem, monkeypatch) -> None:
+    """After ``path.prepare`` the path level of a plan of that problem builds no collision
+    checker of its own."""
+    from lgpforce import collision
+
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(collision, "_CHECKERS", {})
+    built = []
+    init = collision.SceneCollisionChecker.__init__
+
+    def counting(self, *args, **kwargs):
+        built.append(1)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(collision.SceneCollisionChecker, "__init__", counting)
+    P.prepare(problem)
+    assert len(built) == 1
+    P._PathPlanner(plan, problem, P.PathOptions())
+    assert len(built) == 1
+
+
 def test_no_segment_is_planned_twice(monkeypatch) -> None:
     """A plan with more transits than the worker takes at once (the pusher's four), this
     process slowed down so that the worker finishes first: every segment is planned once, here
