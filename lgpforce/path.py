@@ -1963,11 +1963,13 @@ def _resample(Q: np.ndarray, n: int) -> np.ndarray:
 
 def prepare(problem: Problem) -> None:
     """Build what the path level of every plan of ``problem`` shares, before a plan exists:
-    the problem's collision checker (its meshes) and each robot's model and sphere fits (the
-    path worker does it while the search solves keyframes, so the first segment it plans
-    does not pay it)."""
+    the problem's collision checker (its meshes), each robot's model and sphere fits and the
+    path program of each robot model (the path worker does it while the search solves
+    keyframes, so the first segment it plans does not pay it)."""
     checker_for(problem)
+    options = PathOptions()
     for robot in problem.robots:
+        _ = _solver(robot.model, robot.finger_opening, options.waypoints, options).solver
         load_arm(robot.model, robot.finger_opening)
         _link_spheres(robot.model, robot.finger_opening)
         _all_link_spheres(robot.model, robot.finger_opening)
