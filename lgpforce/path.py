@@ -1202,7 +1202,7 @@ class _PathPlanner:
         lender = _Lender(self, key, done)
         try:
             self._plan_segments(segs, done, lender, current)
-            lender.transits([s for s in segs if s.index not in done and s is not lender.lent])
+            lender.transits([s for s in segs if s.index not in done])
         finally:
             lender.abandon()
         timeline = {r: [np.asarray(q, float).copy()]
@@ -1251,8 +1251,10 @@ class _PathPlanner:
                 seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
                                [robot] if motion is not None else [], k, op, i, motion)
                 segs.append(seg)
+                # one transit for the worker while this process plans the operation; the
+                # transit after it is known (and lent) once the operation's motion is
                 lender.offer([s for s in segs if s.kind == "transit" and s.index not in done],
-                             at_least=1)
+                             at_least=1, depth=1)
                 done[seg.index] = record, path = lender.timed(seg)
                 lender.collect(wait=False)
                 current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
@@ -1834,16 +1836,18 @@ class _PathPlanner:
 
 
 class _Lender:
-    """Which segments of a plan the path worker (:mod:`lgpforce.path_worker`) plans: one
-    at a time, the last transit not yet planned, while this process plans the others from
-    the first. When this process has none left and the worker has not answered within twice
-    this process's longest segment (the worker runs at the lowest priority: a busy machine
-    may starve it), this process plans the lent one itself."""
+    """Which segments of a plan the path worker (:mod:`lgpforce.path_worker`) plans: the last
+    transits not yet planned, up to ``path_worker.DEPTH`` held at once (the next one waits in
+    its queue while it plans one, so it is not idle while this process is inside a segment),
+    while this process plans the others from the first. When this process has none left and
+    the worker has not answered within twice this process's longest segment (the worker runs
+    at the lowest priority: a busy machine may starve it), this process plans the lent ones
+    itself."""
 
     def __init__(self, planner: _PathPlanner, key: str | None,
                  done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]]):
         self.planner, self.key, self.done = planner, key, done
-        self.lent: _Segment | None = None
+        self.lent: list[_Segment] = []  # in the order sent (the worker answers in it)
         self.worker: Any = None
         self.longest = 0.0
 
@@ -1854,44 +1858,59 @@ class _Lender:
         self.longest = max(self.longest, time.perf_counter() - t0)
         return out
 
-    def offer(self, waiting: list[_Segment], at_least: int = 2) -> None:
-        """Lend the last of ``waiting`` if nothing is lent, the worker is ready and at least
-        ``at_least`` wait (one stays for this process)."""
+    def offer(self, waiting: list[_Segment], at_least: int = 2, depth: int | None = None
+              ) -> None:
+        """Lend the last of ``waiting`` not yet lent while the worker takes tasks, fewer than
+        ``depth`` are lent (default ``path_worker.DEPTH``) and at least ``at_least`` of them
+        wait (one stays for this process)."""
         from lgpforce import path_worker
 
-        if self.lent is not None or self.key is None or len(waiting) < at_least:
+        if self.key is None:
             return
-        worker = path_worker.ready_worker()
         p = self.planner
-        if worker is not None and worker.submit(self.key, p.plan, p.problem, p.options,
-                                                waiting[-1]):
-            self.worker, self.lent = worker, waiting[-1]
+        while len(self.lent) < (path_worker.DEPTH if depth is None else depth):
+            free = [s for s in waiting if not any(s is lent for lent in self.lent)]
+            if len(free) < at_least:
+                return
+            worker = path_worker.ready_worker()
+            if worker is None or (self.lent and worker is not self.worker):
+                return
+            if not worker.submit(self.key, p.plan, p.problem, p.options, free[-1]):
+                return
+            self.worker = worker
+            self.lent.append(free[-1])
 
     def collect(self, wait: bool) -> None:
-        """Take the lent segment's answer if it has come (or, with ``wait``, waiting the
-        bounded time, then planning it here)."""
-        if self.lent is None or not (wait or self.worker.finished()):
-            return
-        lent, self.lent = self.lent, None
-        answer = self.worker.result(timeout=max(1.0, 2.0 * self.longest))
-        if answer is None:  # failed, or too slow: plan it here
-            self.done[lent.index] = self.timed(lent)
-            return
-        record, path, timing = answer
-        self.done[lent.index] = (record, path)
-        for name, seconds in timing.items():
-            self.planner.timing[name] = self.planner.timing.get(name, 0.0) + seconds
-        self.planner.timing["worker_segments"] += 1
+        """Take the answers that have come for the lent segments, oldest first (or, with
+        ``wait``, the oldest one waiting the bounded time; if it does not come, plan every
+        lent segment here)."""
+        while self.lent and (wait or self.worker.finished()):
+            lent = self.lent.pop(0)
+            answer = self.worker.result(timeout=max(1.0, 2.0 * self.longest))
+            if answer is None:  # failed, or too slow: plan it (and any after it) here
+                for seg in [lent, *self.lent]:
+                    self.done[seg.index] = self.timed(seg)
+                self.lent = []
+                return
+            record, path, timing = answer
+            self.done[lent.index] = (record, path)
+            for name, seconds in timing.items():
+                self.planner.timing[name] = self.planner.timing.get(name, 0.0) + seconds
+            self.planner.timing["worker_segments"] += 1
+            if wait:
+                return
 
     def transits(self, queue: list[_Segment]) -> None:
-        """Plan the transits ``queue`` (and the lent one): this process from the first, the
-        worker the one lent to it (which leaves the queue: planned here only if the worker
-        fails or is too slow, in :meth:`collect`)."""
-        queue = [s for s in queue if s is not self.lent]
-        while queue or self.lent is not None:
+        """Plan the transits ``queue`` (and the lent ones): this process from the first, the
+        worker those lent to it (which leave the queue: planned here only if the worker fails
+        or is too slow, in :meth:`collect`)."""
+        while True:
+            queue = [s for s in queue if not any(s is lent for lent in self.lent)]
+            if not (queue or self.lent):
+                return
             self.offer(queue)
-            queue = [s for s in queue if s is not self.lent]
-            if self.lent is not None and (not queue or self.worker.finished()):
+            queue = [s for s in queue if not any(s is lent for lent in self.lent)]
+            if self.lent and (not queue or self.worker.finished()):
                 self.collect(wait=True)
                 continue
             if queue:
@@ -1899,10 +1918,10 @@ class _Lender:
                 self.done[seg.index] = self.timed(seg)
 
     def abandon(self) -> None:
-        """After an error or an interrupt: the lent segment's answer is not read."""
-        if self.lent is not None and self.worker is not None:
+        """After an error or an interrupt: the lent segments' answers are not read."""
+        if self.lent and self.worker is not None:
             self.worker.abandon()
-            self.lent = None
+        self.lent = []
 
 
 def _public(check: dict[str, Any]) -> dict[str, Any]:

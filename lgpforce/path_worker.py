@@ -38,6 +38,9 @@ from typing import Any
 ENV = "LGPFORCE_PATH_WORKER"
 #: Workers started at most per process (one that fails is not restarted for ever).
 MAX_STARTS = 3
+#: Tasks the worker may hold at once (it plans them in turn): a second one queued behind the
+#: first keeps it busy while this process is inside a segment of its own.
+DEPTH = 2
 _MAGIC = b"LGPW"
 _HEADER = struct.Struct("<4sQ")
 _MAX_MESSAGE = 1 << 30
@@ -94,12 +97,13 @@ def prepare(problem: Any) -> None:
 
 
 def ready_worker() -> PathWorker | None:
-    """The running worker if it is ready for a task (starting it if it is not running)."""
+    """The running worker if it takes a task now (:meth:`PathWorker.accepts`; starting it if
+    it is not running)."""
     if not enabled():
         return None
     prestart()
     worker = _WORKER[0]
-    return worker if worker is not None and worker.ready() else None
+    return worker if worker is not None and worker.accepts() else None
 
 
 def _source() -> str:
@@ -135,7 +139,8 @@ def _read(stream: Any) -> Any:
 
 
 class PathWorker:
-    """The worker process seen from this one: one task at a time, each with a number."""
+    """The worker process seen from this one: numbered tasks, up to :data:`DEPTH` at once,
+    answered in the order they were sent."""
 
     def __init__(self) -> None:
         import lgpforce
@@ -153,8 +158,10 @@ class PathWorker:
             os.close(write_end)
         self.answers = os.fdopen(read_end, "rb", buffering=0)
         self.dead = False
-        self.busy = False  # a task was sent and its answer not read yet
-        self.abandoned = False  # ... and nobody waits for it: read and dropped when it comes
+        #: tasks sent whose answers are wanted, oldest first
+        self.inflight: list[int] = []
+        #: tasks sent whose answers nobody waits for: read and dropped when they come
+        self.dropped: set[int] = set()
         self._ready = False
         self._task = 0
         self._plan: str | None = None  # the key of the plan the worker holds
@@ -173,8 +180,18 @@ class PathWorker:
             self.close()
             return None
 
-    def ready(self) -> bool:
-        """Whether it has finished starting (without waiting) and is alive and idle."""
+    @property
+    def busy(self) -> bool:
+        """A task was sent whose answer has not been read."""
+        return bool(self.inflight or self.dropped)
+
+    @property
+    def abandoned(self) -> bool:
+        """A task was sent whose answer nobody waits for (read and dropped when it comes)."""
+        return bool(self.dropped)
+
+    def _started(self) -> bool:
+        """Whether it has said it is ready (without waiting), alive and this lgpforce."""
         if self.dead:
             return False
         if not self._ready:
@@ -184,13 +201,31 @@ class PathWorker:
             self._ready = message == ("ready", _source())
             if not self._ready:  # another version of lgpforce, or garbage
                 self.close()
-                return False
-        if self.busy and self.abandoned and self._readable(0.0):
-            message = self._receive()  # the late answer of a task planned here instead
-            if message is not None and message[1] != self._task:
-                self.close()
-            self.busy = self.abandoned = False
+        return self._ready and not self.dead
+
+    def _drop_late(self) -> None:
+        """Read and drop the late answers that have come (tasks planned here instead)."""
+        while self.dropped and not self.dead and self._readable(0.0):
+            message = self._receive()
+            if message is None or message[1] not in self.dropped:
+                self.close()  # out of step
+                return
+            self.dropped.discard(message[1])
+
+    def ready(self) -> bool:
+        """Whether it has finished starting (without waiting) and is alive and idle."""
+        if not self._started():
+            return False
+        self._drop_late()
         return not self.dead and not self.busy
+
+    def accepts(self) -> bool:
+        """Whether it takes another task now: started and alive, no late answer still to
+        come, fewer than :data:`DEPTH` tasks held."""
+        if not self._started():
+            return False
+        self._drop_late()
+        return not self.dead and not self.dropped and len(self.inflight) < DEPTH
 
     def prepare(self, problem: Any) -> None:
         """Ask it to build what every plan of ``problem`` shares (``lgpforce.path.prepare``)
@@ -216,35 +251,39 @@ class PathWorker:
             self.close()
             return False
         self._plan = key
-        self.busy = True
+        self.inflight.append(self._task)
         return True
 
     def finished(self) -> bool:
-        """Whether the submitted segment's answer has arrived (without waiting)."""
-        return self.busy and not self.dead and self._readable(0.0)
+        """Whether the oldest held segment's answer has arrived (without waiting)."""
+        return bool(self.inflight) and not self.dead and self._readable(0.0)
 
     def result(self, timeout: float) -> tuple[Any, Any, dict[str, float]] | None:
-        """The submitted segment's ``(record, path, timing)``, waiting at most ``timeout``
+        """The oldest held segment's ``(record, path, timing)``, waiting at most ``timeout``
         seconds; None if the worker failed, died or is too slow (the caller then plans the
-        segment itself; a late answer is dropped)."""
+        segment itself; when too slow, every held segment: their late answers are dropped)."""
+        if not self.inflight:
+            return None
         if not self._readable(timeout):
             self.abandon()
             return None
-        message = self._receive()
-        self.busy = False
-        if message is None or message[0] != "done" or message[1] != self._task:
+        task = self.inflight.pop(0)
+        message = self._receive()  # None (and closed) if it has gone
+        if message is None or message[0] != "done" or message[1] != task:
             self.close()  # its own error (the local run raises it), or out of step
             return None
         return message[2]
 
     def abandon(self) -> None:
-        """Nobody waits for the submitted task's answer any more."""
-        if self.busy:
-            self.abandoned = True
+        """Nobody waits for the held tasks' answers any more."""
+        self.dropped.update(self.inflight)
+        self.inflight.clear()
 
     def close(self) -> None:
         """Stop the worker (killed: nothing of it is kept)."""
-        self.dead, self.busy = True, False
+        self.dead = True
+        self.inflight.clear()
+        self.dropped.clear()
         for stream in (self.proc.stdin, self.answers):
             try:
                 if stream is not None:

@@ -61,12 +61,24 @@ def _ready_worker(monkeypatch) -> path_worker.PathWorker:
 
 
 def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch) -> None:
+    """The worker holds up to two segments at once (the second queued behind the first) and
+    answers them in turn: the trajectory is the serial one."""
     plan, problem = plan_and_problem
     monkeypatch.setattr(path_worker, "_DISABLED", [True])
     serial = _plan(plan, problem)
     assert serial.ok and serial.timing["worker_segments"] == 0
     worker = _ready_worker(monkeypatch)
+    held: list[int] = []
+    submit = path_worker.PathWorker.submit
+
+    def submit_counted(self, *args):
+        sent = submit(self, *args)
+        held.append(len(self.inflight))
+        return sent
+
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_counted)
     both = _plan(plan, problem)
+    assert max(held) == path_worker.DEPTH == 2
     segments = both.trajectory["segments"]
     transits = sum(s["kind"] == "transit" for s in segments)
     assert transits >= 3 and len(segments) > transits  # operations between the transits
@@ -200,6 +212,7 @@ def test_a_worker_that_gets_no_cpu_does_not_hold_up_the_plan(plan_and_problem,
     assert both.timing["worker_segments"] == 0
     assert _without_times(both.trajectory) == _without_times(serial.trajectory)
     assert worker.busy and worker.abandoned and not worker.dead
+    assert not worker.accepts()  # no new task while a late answer is still to come
     os.kill(worker.proc.pid, signal.SIGCONT)
     deadline = time.monotonic() + 60.0
     while not worker.ready():  # its answer arrives, is dropped, and it is idle again
