@@ -1870,15 +1870,17 @@ class _Lender:
         p = self.planner
         while len(self.lent) < (path_worker.DEPTH if depth is None else depth):
             free = [s for s in waiting if not any(s is lent for lent in self.lent)]
-            if len(free) < at_least:
+            # a transit in which no robot moves is planned here at once: not worth a trip
+            moving = [s for s in free if s.moving]
+            if len(free) < at_least or not moving:
                 return
             worker = path_worker.ready_worker()
             if worker is None or (self.lent and worker is not self.worker):
                 return
-            if not worker.submit(self.key, p.plan, p.problem, p.options, free[-1]):
+            if not worker.submit(self.key, p.plan, p.problem, p.options, moving[-1]):
                 return
             self.worker = worker
-            self.lent.append(free[-1])
+            self.lent.append(moving[-1])
 
     def collect(self, wait: bool) -> None:
         """Take the answers that have come for the lent segments, oldest first (or, with

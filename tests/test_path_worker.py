@@ -305,3 +305,40 @@ def test_the_command_exits_quickly_with_its_output_whole_and_no_worker_left(tmp_
     while _processes_with(marker) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _processes_with(marker) == []
+
+
+def test_the_worker_is_lent_the_last_moving_transits(monkeypatch) -> None:
+    """The lender gives the worker the last transits not yet lent, up to ``DEPTH`` held at
+    once and one at a time while an operation is planned, always leaving ``at_least - 1``
+    for this process, and never one in which no robot moves (planned here at once)."""
+    from types import SimpleNamespace
+
+    class FakeWorker:
+        def __init__(self) -> None:
+            self.inflight: list[int] = []
+
+        def accepts(self) -> bool:
+            return len(self.inflight) < path_worker.DEPTH
+
+        def submit(self, key, plan, problem, options, segment) -> bool:
+            self.inflight.append(segment.index)
+            return True
+
+    fake = FakeWorker()
+    monkeypatch.setattr(path_worker, "ready_worker",
+                        lambda: fake if fake.accepts() else None)
+    planner = SimpleNamespace(plan={}, problem=None, options=None)
+    segs = [SimpleNamespace(index=i, moving=[] if i == 3 else ["left"]) for i in range(5)]
+    lender = P._Lender(planner, "plan", {})
+    lender.offer(segs[:3], at_least=1, depth=1)  # while an operation is planned
+    assert fake.inflight == [2]
+    lender.offer([segs[0], segs[1], segs[3], segs[4]])
+    assert fake.inflight == [2, 4]  # full: two held
+    fake.inflight.pop(0)
+    lender.lent.pop(0)
+    lender.offer([segs[0], segs[1], segs[3]])
+    assert fake.inflight == [4, 1]  # segment 3 moves no robot: the one before it
+    fake.inflight.clear()
+    lender.lent.clear()
+    lender.offer([segs[0]])
+    assert fake.inflight == []  # the last one stays here
