@@ -1251,8 +1251,9 @@ class _PathPlanner:
                 seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
                                [robot] if motion is not None else [], k, op, i, motion)
                 segs.append(seg)
-                # one transit for the worker while this process plans the operation; the
-                # transit after it is known (and lent) once the operation's motion is
+                # one transit for the worker while this process plans the operation (the
+                # transit after the operation starts where its motion ends: it is known, and
+                # lent, once the operation is planned)
                 lender.offer([s for s in segs if s.kind == "transit" and s.index not in done],
                              at_least=1, depth=1)
                 done[seg.index] = record, path = lender.timed(seg)
