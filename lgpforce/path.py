@@ -106,6 +106,8 @@ BASE_LINK = "panda_link0"
 HELD_SPHERES = 8
 #: Extra radius of the spheres covering carried objects [m].
 HELD_MARGIN = 0.003
+#: Obstacle sets a path planner keeps (``_PathPlanner._obstacles``) before forgetting them.
+OBSTACLE_MEMO = 4096
 #: Soft-minimum temperature [m] merging a sphere's obstacle slots.
 SOFTMIN_TAU = 0.004
 #: Obstacles farther than this from a sphere (at the guess) fill no slot [m].
@@ -1060,6 +1062,7 @@ class _PathPlanner:
         self.gravity = np.array([0.0, 0.0, -float(problem.gravity)])
         self.timing = {"nlp": 0.0, "coal": 0.0, "build": 0.0, "worker_segments": 0}
         self.static_obstacles: dict[tuple, _Obstacles] = {}
+        self._obstacle_memo: dict[tuple, tuple[dict[str, tuple], _Obstacles]] = {}
         # the surface a robot stands on is the half-space z >= its top for that robot's spheres
         self.floors = {r: self.checker.standing_surface(r) for r in self.arms}
         self.floor_top = {r: (next(s.centre[2] for s in problem.surfaces if s.name == f)
@@ -1086,7 +1089,23 @@ class _PathPlanner:
 
     def _obstacles(self, robot: str, rules: dict[str, tuple], qs: dict[str, np.ndarray],
                    openings: dict[str, float]) -> _Obstacles:
-        """Everything ``robot`` must stay clear of, with the others at ``qs``."""
+        """Everything ``robot`` must stay clear of, with the others at ``qs`` (read-only).
+        What it carries is not among them, so its own configuration does not matter: the
+        obstacles are kept per rules, openings and the other robots' configurations (a
+        segment asks at every waypoint, the others mostly still)."""
+        key = (robot, id(rules), tuple(sorted(openings.items())),
+               tuple((r, np.asarray(q, float).tobytes()) for r, q in qs.items() if r != robot))
+        kept = self._obstacle_memo.get(key)
+        if kept is not None and kept[0] is rules:
+            return kept[1]
+        if len(self._obstacle_memo) > OBSTACLE_MEMO:
+            self._obstacle_memo.clear()
+        obstacles = self._obstacles_now(robot, rules, qs, openings)
+        self._obstacle_memo[key] = (rules, obstacles)
+        return obstacles
+
+    def _obstacles_now(self, robot: str, rules: dict[str, tuple], qs: dict[str, np.ndarray],
+                       openings: dict[str, float]) -> _Obstacles:
         tcps = {r: self.arms[r].tcp(q) for r, q in qs.items()}
         poses = _Scene.place(rules, tcps)
         mine = set(_Scene.carried_by(rules, robot))

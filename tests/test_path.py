@@ -571,3 +571,35 @@ def test_an_arms_kinematics_are_pinocchios_at_every_query(second_arm) -> None:
                                    expected @ base[:3, :3].T + base[:3, 3], atol=1e-12)
         with pytest.raises(ValueError):
             arm.tcp(qs[i])[0, 3] = 0.0
+
+
+def test_a_robots_obstacles_are_kept_per_the_other_robots_configuration(second_arm) -> None:
+    """The obstacles of one robot are kept per the rules, the vise openings and the other
+    robots' configurations: the same arrays whatever its own configuration (what it carries
+    is not among them), new ones when the other robot moves, each equal to a fresh build."""
+    from lgpforce.path import _PathPlanner, _Segment
+
+    problem, plan, _paths = second_arm
+    planner = _PathPlanner(plan, problem, PathOptions())
+    k = 2
+    kf = plan["keyframes"][k]
+    q = {r: np.asarray(v, float) for r, v in kf["q"].items()}
+    seg = _Segment(0, "transit", k, kf["action"], q, q, ["left"], k - 1)
+    rules = planner.scene.rules(seg.state_kf, seg.moving)
+    openings = {v.name: v.max_opening for v in problem.vises}
+    rng = np.random.default_rng(3)
+    limits = planner.arms["left"].lower, planner.arms["left"].upper
+    own = [rng.uniform(*limits) for _ in range(3)]
+    kept = [planner._obstacles("left", rules, {"left": o, "right": q["right"]}, openings)
+            for o in own]
+    assert kept[0] is kept[1] is kept[2]
+    moved = q["right"] + 0.2
+    other = planner._obstacles("left", rules, {"left": own[0], "right": moved}, openings)
+    assert other is not kept[0]
+    for obs, right in ((kept[0], q["right"]), (other, moved)):
+        fresh = planner._obstacles_now("left", rules, {"left": own[1], "right": right}, openings)
+        assert obs.names == fresh.names
+        for field in ("R", "c", "half", "ro", "box", "rnd"):
+            assert np.array_equal(getattr(obs, field), getattr(fresh, field))
+    robot_rows = [i for i, n in enumerate(other.names) if n == "robot/right"]
+    assert robot_rows and not np.array_equal(other.c[robot_rows], kept[0].c[robot_rows])
