@@ -284,6 +284,20 @@ def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray
     return out + inside - obs.rnd - radii[:, None]
 
 
+def _gaps_along(arm: _Arm, Q: np.ndarray, Hc: np.ndarray, radii: np.ndarray,
+                obstacles: list[_Obstacles]) -> list[np.ndarray]:
+    """The (S, K) gaps of ``arm``'s spheres and the carried ones (``Hc``: their centres in the
+    grasp frame) at each waypoint of ``Q`` to that waypoint's obstacles: one call of
+    :func:`_gaps` when every waypoint has the same obstacles (the other robots still)."""
+    Cs = []
+    for q in Q:
+        T = arm.tcp(q)
+        Cs.append(np.vstack([arm.centres(q), (T[:3, :3] @ Hc + T[:3, 3:4]).T]))
+    if all(obs is obstacles[0] for obs in obstacles):
+        return np.split(_gaps(np.concatenate(Cs), np.tile(radii, len(Q)), obstacles[0]), len(Q))
+    return [_gaps(C, radii, obs) for C, obs in zip(Cs, obstacles, strict=True)]
+
+
 # --- the NLP -------------------------------------------------------------------------------
 
 
@@ -1478,11 +1492,11 @@ class _PathPlanner:
         radii = np.concatenate([arm.nlp_radii, Hr])
         total, ends = 0.0, []
         n = len(Q) - 1
+        obstacles = [self._obstacles(robot, rules, still | {robot: Q[i]}, openings)
+                     for i in range(n + 1)]
+        gaps = _gaps_along(arm, Q, Hc, radii, obstacles)
         for i in (0, n, *range(1, n)):
-            obs = self._obstacles(robot, rules, still | {robot: Q[i]}, openings)
-            T = arm.tcp(Q[i])
-            C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
-            g = _gaps(C, radii, obs)
+            obs, g = obstacles[i], gaps[i]
             g[radii <= 0] = np.inf
             own_base = np.array([nm == f"{robot}/{BASE_LINK}" for nm in obs.names], bool)
             g[np.ix_(~arm.self_mask, own_base)] = np.inf
@@ -1598,12 +1612,7 @@ class _PathPlanner:
         radii = np.concatenate([arm.nlp_radii, Hr])
 
         def all_gaps(Q: np.ndarray) -> list[np.ndarray]:
-            out = []
-            for i in range(n + 1):
-                T = arm.tcp(Q[i])
-                C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
-                out.append(_gaps(C, radii, obstacles[i]))
-            return out
+            return _gaps_along(arm, Q, Hc, radii, obstacles)
 
         top = self.floor_top[robot]
 

@@ -577,15 +577,14 @@ def test_a_robots_obstacles_are_kept_per_the_other_robots_configuration(second_a
     """The obstacles of one robot are kept per the rules, the vise openings and the other
     robots' configurations: the same arrays whatever its own configuration (what it carries
     is not among them), new ones when the other robot moves, each equal to a fresh build."""
-    from lgpforce.path import _PathPlanner, _Segment
+    from lgpforce.path import _PathPlanner
 
     problem, plan, _paths = second_arm
     planner = _PathPlanner(plan, problem, PathOptions())
     k = 2
     kf = plan["keyframes"][k]
     q = {r: np.asarray(v, float) for r, v in kf["q"].items()}
-    seg = _Segment(0, "transit", k, kf["action"], q, q, ["left"], k - 1)
-    rules = planner.scene.rules(seg.state_kf, seg.moving)
+    rules = planner.scene.rules(k - 1, ["left"])  # while the left arm moves to keyframe k
     openings = {v.name: v.max_opening for v in problem.vises}
     rng = np.random.default_rng(3)
     limits = planner.arms["left"].lower, planner.arms["left"].upper
@@ -603,3 +602,28 @@ def test_a_robots_obstacles_are_kept_per_the_other_robots_configuration(second_a
             assert np.array_equal(getattr(obs, field), getattr(fresh, field))
     robot_rows = [i for i, n in enumerate(other.names) if n == "robot/right"]
     assert robot_rows and not np.array_equal(other.c[robot_rows], kept[0].c[robot_rows])
+
+
+def test_the_gaps_of_a_whole_path_in_one_call_are_those_waypoint_by_waypoint(second_arm
+                                                                          ) -> None:
+    """With the other robots still every waypoint has the same obstacles, and a path's gaps
+    come from one call: the same numbers, bit for bit, as each waypoint's own call, and
+    waypoints with different obstacles are still taken one by one."""
+    from lgpforce.path import _gaps, _gaps_along, _PathPlanner
+
+    problem, plan, _paths = second_arm
+    planner = _PathPlanner(plan, problem, PathOptions())
+    kf = plan["keyframes"][2]
+    q = {r: np.asarray(v, float) for r, v in kf["q"].items()}
+    rules = planner.scene.rules(1, ["left"])  # while the left arm moves to keyframe 2
+    openings = {v.name: v.max_opening for v in problem.vises}
+    arm = planner.arms["left"]
+    rng = np.random.default_rng(4)
+    Q = np.array([rng.uniform(arm.lower, arm.upper) for _ in range(6)])
+    Hc, radii = np.zeros((3, 0)), arm.nlp_radii
+    for right in ([q["right"]] * 6, [q["right"] + 0.05 * i for i in range(6)]):
+        obstacles = [planner._obstacles("left", rules, {"left": Q[i], "right": right[i]},
+                                        openings) for i in range(6)]
+        along = _gaps_along(arm, Q, Hc, radii, obstacles)
+        for i in range(6):
+            assert np.array_equal(along[i], _gaps(arm.centres(Q[i]), radii, obstacles[i]))
