@@ -1408,10 +1408,9 @@ def op_object(op: ForcefulOperation, c: Compiler) -> str:
 def _disc_centres(pose: Pose, discs: Any) -> Any:
     """World centres (3 x n, one column each) of footprint discs (their local x, y, an
     n x 2 array) of a solid at ``pose``: one matrix product for all."""
-    local = np.zeros((3, len(discs)))
-    local[:2] = np.asarray(discs, float).reshape(-1, 2).T
-    R, p = ca.SX(pose[0]), ca.SX(pose[1]).reshape((3, 1))
-    return R @ ca.DM(local) + ca.repmat(p, 1, len(discs))
+    local = np.zeros((len(discs), 3))
+    local[:, :2] = np.asarray(discs, float).reshape(-1, 2)
+    return _spheres_at(ca.SX(pose[0]), ca.SX(pose[1]).reshape((3, 1)), local)
 
 
 def _spheres_at(R: Any, p: Any, centres: np.ndarray) -> Any:
