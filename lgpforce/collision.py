@@ -517,11 +517,7 @@ class SceneCollisionChecker:
         Returns the collisions sorted by decreasing depth, one per body pair (the deepest of
         its geometry pairs); the exclusion rules are in the module docstring.
         """
-        T = self._place(configurations, object_poses, vise_openings)
-        mask = self._aabb_overlap(T)
-        if allowed:
-            mask &= ~self._allowed_mask(allowed)
-        return self._collisions(T, mask)
+        return self.check_many([(configurations, object_poses, allowed, vise_openings)])[0]
 
     def check_many(self, queries: Iterable[KeyframeQuery]) -> list[list[Collision]]:
         """:meth:`check` for many keyframes (a dense path check's samples), each a
