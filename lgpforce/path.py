@@ -284,17 +284,24 @@ def _gaps(centres: np.ndarray, radii: np.ndarray, obs: _Obstacles) -> np.ndarray
     return out + inside - obs.rnd - radii[:, None]
 
 
-def _gaps_along(arm: _Arm, Q: np.ndarray, Hc: np.ndarray, radii: np.ndarray,
-                obstacles: list[_Obstacles]) -> list[np.ndarray]:
-    """The (S, K) gaps of ``arm``'s spheres and the carried ones (``Hc``: their centres in the
-    grasp frame) at each waypoint of ``Q`` to that waypoint's obstacles: one call of
-    :func:`_gaps` when every waypoint has the same obstacles (the other robots still)."""
+def _centres_along(arm: _Arm, Q: np.ndarray, Hc: np.ndarray) -> list[np.ndarray]:
+    """World centres (S, 3) of ``arm``'s spheres and the carried ones (``Hc``: their centres
+    in the grasp frame, 3 x H) at each waypoint of ``Q``."""
     Cs = []
     for q in Q:
         T = arm.tcp(q)
         Cs.append(np.vstack([arm.centres(q), (T[:3, :3] @ Hc + T[:3, 3:4]).T]))
+    return Cs
+
+
+def _gaps_along(Cs: list[np.ndarray], radii: np.ndarray, obstacles: list[_Obstacles]
+                ) -> list[np.ndarray]:
+    """The (S, K) gaps of the sphere centres ``Cs`` of each waypoint (:func:`_centres_along`)
+    to that waypoint's obstacles: one call of :func:`_gaps` when every waypoint has the same
+    obstacles (the other robots still)."""
     if all(obs is obstacles[0] for obs in obstacles):
-        return np.split(_gaps(np.concatenate(Cs), np.tile(radii, len(Q)), obstacles[0]), len(Q))
+        return np.split(_gaps(np.concatenate(Cs), np.tile(radii, len(Cs)), obstacles[0]),
+                        len(Cs))
     return [_gaps(C, radii, obs) for C, obs in zip(Cs, obstacles, strict=True)]
 
 
@@ -1494,7 +1501,7 @@ class _PathPlanner:
         n = len(Q) - 1
         obstacles = [self._obstacles(robot, rules, still | {robot: Q[i]}, openings)
                      for i in range(n + 1)]
-        gaps = _gaps_along(arm, Q, Hc, radii, obstacles)
+        gaps = _gaps_along(_centres_along(arm, Q, Hc), radii, obstacles)
         for i in (0, n, *range(1, n)):
             obs, g = obstacles[i], gaps[i]
             g[radii <= 0] = np.inf
@@ -1611,21 +1618,17 @@ class _PathPlanner:
                                      openings) for i in range(n + 1)]
         radii = np.concatenate([arm.nlp_radii, Hr])
 
-        def all_gaps(Q: np.ndarray) -> list[np.ndarray]:
-            return _gaps_along(arm, Q, Hc, radii, obstacles)
-
         top = self.floor_top[robot]
 
-        def plane_gaps(Q: np.ndarray) -> np.ndarray:
-            out = []
-            for i in range(n + 1):
-                T = arm.tcp(Q[i])
-                C = np.vstack([arm.centres(Q[i]), (T[:3, :3] @ Hc + T[:3, 3:4]).T])
-                out.append(C[:, 2] - radii - (top if top is not None else -1e3))
-            return np.array(out)  # (n + 1, s)
+        def all_gaps(Q: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+            """The obstacle gaps at each waypoint, and the plane gaps ((n + 1, s): above the
+            standing surface)."""
+            Cs = _centres_along(arm, Q, Hc)
+            plane = np.array([C[:, 2] - radii - (top if top is not None else -1e3)
+                              for C in Cs])
+            return _gaps_along(Cs, radii, obstacles), plane
 
-        gaps0 = all_gaps(guess)
-        plane0 = plane_gaps(guess)
+        gaps0, plane0 = all_gaps(guess)
         A = max(1, int(round(o.approach * n)))
         zones = (seg.kind == "transit" and 1 in targets, seg.kind == "transit"
                  and (n - 1) in targets)
@@ -1743,10 +1746,10 @@ class _PathPlanner:
             Q = X
             if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level", GUESS_FEASIBLE):
                 break  # no better selection repairs a failed solve
-            gaps = all_gaps(Q)
+            gaps, plane = all_gaps(Q)
             worst = min(float(np.min(np.where(masks[i], np.inf, gaps[i] - bounds[i]),
                                      initial=np.inf)) for i in range(1, n))
-            worst = min(worst, float(np.min(plane_gaps(Q)[1:n] - plane_lb[1:n], initial=np.inf)))
+            worst = min(worst, float(np.min(plane[1:n] - plane_lb[1:n], initial=np.inf)))
             if worst > -ACTIVATION_TOL:
                 break
         self.timing["build"] += solver.build_seconds - built  # (the Ipopt part on first use)

@@ -609,7 +609,7 @@ def test_the_gaps_of_a_whole_path_in_one_call_are_those_waypoint_by_waypoint(sec
     """With the other robots still every waypoint has the same obstacles, and a path's gaps
     come from one call: the same numbers, bit for bit, as each waypoint's own call, and
     waypoints with different obstacles are still taken one by one."""
-    from lgpforce.path import _gaps, _gaps_along, _PathPlanner
+    from lgpforce.path import _centres_along, _gaps, _gaps_along, _PathPlanner
 
     problem, plan, _paths = second_arm
     planner = _PathPlanner(plan, problem, PathOptions())
@@ -624,6 +624,6 @@ def test_the_gaps_of_a_whole_path_in_one_call_are_those_waypoint_by_waypoint(sec
     for right in ([q["right"]] * 6, [q["right"] + 0.05 * i for i in range(6)]):
         obstacles = [planner._obstacles("left", rules, {"left": Q[i], "right": right[i]},
                                         openings) for i in range(6)]
-        along = _gaps_along(arm, Q, Hc, radii, obstacles)
+        along = _gaps_along(_centres_along(arm, Q, Hc), radii, obstacles)
         for i in range(6):
             assert np.array_equal(along[i], _gaps(arm.centres(Q[i]), radii, obstacles[i]))
