@@ -678,15 +678,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _note_compiling() -> None:
-    """Say so when this run planned paths in CasADi's VM while their compiled functions were
-    being built in the background (once per machine, ``lgpforce.jit``)."""
+    """Say so when this run planned paths, or solved keyframe programs, in CasADi's VM while
+    their compiled functions were being built in the background (once per machine for the
+    path level, once per program for the keyframes; ``lgpforce.jit``)."""
     jit = sys.modules.get("lgpforce.jit")
-    if jit is not None and jit.pending():
-        from lgpforce.cache import cache_dir
+    if jit is None:
+        return
+    from lgpforce.cache import cache_dir
 
+    if jit.pending():
         print("note: the path level's CasADi functions are being compiled in the background "
               f"(once per machine, about 10 s); later runs load them from {cache_dir()} and "
               "plan paths faster", file=sys.stderr)
+    if jit.pending_programs():
+        n = len(jit.pending_programs())
+        print(f"note: {n} keyframe program{'s' if n > 1 else ''} of this run "
+              f"{'are' if n > 1 else 'is'} being compiled in the background (about 10 s "
+              f"each); later runs of this problem load them from {cache_dir()} and solve "
+              "faster", file=sys.stderr)
 
 
 #: Commands that end without tearing the interpreter down (:func:`console`): they leave no

@@ -296,7 +296,170 @@ def build(cc: str, source: Path, so: Path) -> int:
             left.unlink(missing_ok=True)
 
 
-if __name__ == "__main__":  # the background compilation started by _start
+# -- keyframe programs -----------------------------------------------------------------------
+
+#: The layout of a keyframe program's library (part of its digest): the program itself
+#: (``nlp``), the functions Ipopt's nlpsol generates for it and the Hessian of its Lagrangian.
+PROGRAM_FORMAT = ("lgpforce.jit program 1: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, "
+                  "nlp_hess_l (lgpforce.nlp.lagrangian_hessian)")
+#: The one process per cache that compiles requested programs, one after another.
+PROGRAM_LOCK = "jitnlp.lock"
+
+#: Names of the programs this process built in the VM because their library was not (yet)
+#: in the cache: :func:`pending_programs`.
+_PENDING_PROGRAMS: list[str] = []
+
+
+def pending_programs() -> list[str]:
+    """The keyframe programs this process solved in CasADi's VM while their libraries were
+    missing (requested: a later process loads them)."""
+    return list(_PENDING_PROGRAMS)
+
+
+def program_path(fn: Any, cc: str, print_: _Fingerprint | None = None) -> Path | None:
+    """The cache entry of the library of the keyframe program ``fn`` (``x, p -> f, g``, an SX
+    function), None with the cache off. Its digest names the layout, the CasADi version, the
+    compiler and flags, ``fn``'s sparsity and instruction count and its outputs at the probe
+    inputs: the program's derivatives follow from those."""
+    import casadi as ca
+
+    print_ = print_ or _Fingerprint.of(fn, sparsity=False)
+    sparsity = "|".join(s.serialize() for s in
+                        [fn.sparsity_in(i) for i in range(fn.n_in())]
+                        + [fn.sparsity_out(i) for i in range(fn.n_out())])
+    key = "\n".join([PROGRAM_FORMAT, ca.__version__, cc, " ".join(FLAGS),
+                     str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
+                     hashlib.sha256(print_.outputs).hexdigest()])
+    return cache_file("jitnlp", key, ".so")
+
+
+def program(fn: Any, options: dict) -> Any:
+    """Ipopt on the keyframe program ``fn`` (``x, p -> f, g``) from its compiled library
+    (``nlpsol`` with ``options``, every function compiled), or None where the cache does not
+    hold it: then it is requested, and compiled in the background by the cache's one
+    compiling process (or here and now with ``LGPFORCE_JIT=wait``)."""
+    import casadi as ca
+
+    how, cc = mode(), compiler()
+    if how == "off" or cc is None or fn.class_name() != "SXFunction":
+        return None
+    print_ = _Fingerprint.of(fn, sparsity=False)
+    so = program_path(fn, cc, print_)
+    if so is None or so.with_suffix(".failed").exists():
+        return None
+    if not so.exists():
+        request = so.with_suffix(".request")
+        try:
+            so.parent.mkdir(parents=True, exist_ok=True)
+            if not request.exists():
+                fn.save(str(request.with_suffix(f".{os.getpid()}.tmp")))
+                os.replace(request.with_suffix(f".{os.getpid()}.tmp"), request)
+        except (OSError, RuntimeError):
+            return None
+        if how == "wait":
+            compile_program_request(cc, request)
+        else:
+            _start_program_compiler(cc, so.parent)
+        if not so.exists():
+            _PENDING_PROGRAMS.append(fn.name())
+            return None
+    try:
+        if print_.matches(ca.external("nlp", str(so))):
+            return ca.nlpsol("lgp", "ipopt", str(so), options)
+    except OSError:  # gone since it was found (the cache cleared)
+        return None
+    except RuntimeError:
+        pass
+    write_atomically(so.with_suffix(".failed"), b"the library does not reproduce the program "
+                     b"at the probe inputs\n")
+    return None
+
+
+def _start_program_compiler(cc: str, directory: Path) -> None:
+    """Start the cache's compiling process unless one is running (it takes every request)."""
+    lock = directory / PROGRAM_LOCK
+    if lock.exists() and not _stale(lock):
+        return
+    try:
+        subprocess.Popen([sys.executable, "-m", "lgpforce.jit", "programs", cc, str(directory)],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True)
+    except OSError:
+        pass
+
+
+def compile_program_requests(cc: str, directory: Path) -> int:
+    """Compile every program requested in ``directory``, oldest first, until none is left,
+    holding the cache's program lock (returns at once if another live process holds it); how
+    many were compiled."""
+    lock = directory / PROGRAM_LOCK
+    if lock.exists() and _stale(lock):
+        lock.unlink(missing_ok=True)
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+    except OSError:
+        return 0
+    done, tried = 0, set()
+    try:
+        while True:
+            requests = sorted((r for r in directory.glob("jitnlp-*.request") if r not in tried),
+                              key=lambda r: r.stat().st_mtime if r.exists() else 0.0)
+            if not requests:
+                return done
+            tried.add(requests[0])  # (once each, even if it could not be removed)
+            done += compile_program_request(cc, requests[0]) == 0
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def compile_program_request(cc: str, request: Path) -> int:
+    """Build the library of one requested program: the program's functions as
+    ``lgpforce.nlp`` builds them for Ipopt, compiled, installed only if every one of them
+    reproduces the virtual machine bit for bit at the probe inputs (else ``.failed``, never
+    tried again); the request is removed. The compiler's exit code (1: refused)."""
+    import casadi as ca
+
+    from lgpforce.nlp import program_functions
+
+    so = request.with_suffix(".so")
+    stem = so.stem.replace("-", "_")
+    source = so.with_name(f"{stem}_{os.getpid()}.c")
+    tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
+    try:
+        if so.exists() or so.with_suffix(".failed").exists():
+            return 0
+        functions = program_functions(ca.Function.load(str(request)))
+        generator = ca.CodeGenerator(source.name, {})
+        for fn in functions:
+            generator.add(fn)
+        generator.generate(str(source.parent) + os.sep)
+        done = subprocess.run([cc, *FLAGS, str(source), "-o", str(tmp)],
+                              stdin=subprocess.DEVNULL, capture_output=True)
+        if done.returncode != 0:
+            write_atomically(so.with_suffix(".failed"), done.stderr[-4000:])
+            return done.returncode
+        same = all(_Fingerprint.of(fn, sparsity=False).matches(ca.external(fn.name(), str(tmp)))
+                   for fn in functions)
+        if not same:
+            write_atomically(so.with_suffix(".failed"), b"a compiled function does not "
+                             b"reproduce the virtual machine at the probe inputs\n")
+            return 1
+        os.replace(tmp, so)
+        return 0
+    except (OSError, RuntimeError) as error:
+        write_atomically(so.with_suffix(".failed"), str(error).encode()[-4000:])
+        return 1
+    finally:
+        for left in (tmp, source, request):
+            left.unlink(missing_ok=True)
+
+
+if __name__ == "__main__":  # a background compilation started by _start or a program miss
     if hasattr(os, "nice"):
         os.nice(10)
+    if sys.argv[1] == "programs":
+        compile_program_requests(sys.argv[2], Path(sys.argv[3]))
+        sys.exit(0)
     sys.exit(build(sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])))

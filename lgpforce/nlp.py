@@ -24,6 +24,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lgpforce import jit
 from lgpforce import mechanics as mech
 from lgpforce.arguments import is_count, is_number
 from lgpforce.grasps import GraspFamily, grasp_family
@@ -1586,10 +1587,14 @@ class Program:
     def solver(self) -> Any:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
-            base = self.lazy.hessian.base
-            self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
-                                  hessian=self.lazy.hessian.exact(),
-                                  jacobian=None if base is None else base.jacobian(self.nlp))
+            hessian = self.lazy.hessian
+            jacobian = None if hessian.base is None else hessian.base.jacobian(self.nlp)
+            # from its compiled library where one is cached (the same functions bit for bit)
+            self._solver = None if jacobian is not None else hessian.compiled(self.options,
+                                                                                self.cap)
+            if self._solver is None:
+                self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
+                                      hessian=hessian.exact(), jacobian=jacobian)
             # the derivatives hold the prefix's functions they call, not its program: let the
             # program go with its cache entry
             self.lazy.hessian.base = None
@@ -1620,14 +1625,23 @@ class _Hessian:
             self._fn = self._extended(self.base)
         if self._fn is None:
             nlp = self.nlp
-            x, g = nlp["x"], nlp["g"]
-            p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
-            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
-            lagrangian = lam_f * nlp["f"] + (ca.dot(lam_g, g) if g.shape[0] else 0)
-            self._fn = ca.Function("exact_hessian", [x, p, lam_f, lam_g],
-                                   [ca.triu(ca.hessian(lagrangian, x)[0])],
-                                   ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+            self._fn = lagrangian_hessian(nlp["x"], nlp["p"] if "p" in nlp else ca.SX(0, 1),
+                                          nlp["f"], nlp["g"])
         return self._fn
+
+    def compiled(self, options: SolveOptions, callback: ca.Callback) -> Any:
+        """The exact solver from the program's compiled library (``lgpforce.jit.program``)
+        where the cache holds it, else None (requested). Only a Hessian generated whole (no
+        built prefix to extend) is compiled; the library's own Hessian is then this one's, so
+        the elastic twin and programs extending this one take it as they would the VM's."""
+        if (options.hessian != "exact" or self._fn is not None
+                or (self.base is not None and self.base.hessian.built)):
+            return None
+        solver = jit.program(program_function(self.nlp), _ipopt_options(options,
+                                                                         callback=callback))
+        if solver is not None:
+            self._fn = solver.get_function("nlp_hess_l")
+        return solver
 
     def _extended(self, base: _BuiltPrefix) -> Any:
         """The prefix's Hessian (on the leading variables and rows) plus that of the rows and
@@ -2030,18 +2044,55 @@ def _ipopt(nlp: dict, options: SolveOptions, max_iter: int | None = None,
            ) -> Any:
     """Ipopt on ``nlp`` (``hessian``, ``jacobian``: the ``hess_lag`` and ``jac_g``
     functions to use instead of generating them)."""
+    extra = {}
+    if hessian is not None:
+        extra["hess_lag"] = hessian
+    if jacobian is not None:
+        extra["jac_g"] = jacobian
+    return ca.nlpsol("lgp", "ipopt", nlp, _ipopt_options(options, max_iter, callback) | extra)
+
+
+def _ipopt_options(options: SolveOptions, max_iter: int | None = None,
+                   callback: ca.Callback | None = None) -> dict:
+    """nlpsol's options of a keyframe program's Ipopt (its derivatives aside)."""
     ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
              "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
              "fixed_mu_oracle": FIXED_MU_ORACLE, "sb": "yes",
              "hessian_approximation": options.hessian}
     extra = {"iteration_callback": callback} if callback is not None else {}
-    if hessian is not None:
-        extra["hess_lag"] = hessian
-    if jacobian is not None:
-        extra["jac_g"] = jacobian
-    return ca.nlpsol("lgp", "ipopt", nlp, {"ipopt": ipopt, "print_time": False,
-                                           "error_on_fail": False} | NO_MULTIPLIER_GRADIENT
-                     | extra)
+    return {"ipopt": ipopt, "print_time": False, "error_on_fail": False} | \
+        NO_MULTIPLIER_GRADIENT | extra
+
+
+def lagrangian_hessian(x: Any, p: Any, f: Any, g: Any, name: str = "exact_hessian") -> Any:
+    """The upper triangle of the Hessian of ``lam_f * f + lam_g . g`` in ``x``, Ipopt's
+    ``hess_lag`` (inputs x, p, lam_f, lam_g)."""
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+    lagrangian = lam_f * f + (ca.dot(lam_g, g) if g.shape[0] else 0)
+    return ca.Function(name, [x, p, lam_f, lam_g], [ca.triu(ca.hessian(lagrangian, x)[0])],
+                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+def program_function(nlp: dict) -> Any:
+    """The keyframe program ``nlp`` as one SX function ``nlp: x, p -> f, g`` (``p`` empty
+    for a nominal program): what ``lgpforce.jit`` compiles and keys a library by."""
+    p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+    return ca.Function("nlp", [nlp["x"], p], [nlp["f"], nlp["g"]], ["x", "p"], ["f", "g"])
+
+
+def program_functions(fn: Any) -> list:
+    """Every function of the program ``fn`` (:func:`program_function`) that Ipopt calls, as
+    the exact solver builds them (nlpsol's ``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
+    ``nlp_jac_g`` and :func:`lagrangian_hessian` as ``nlp_hess_l``), led by ``fn``: what a
+    compiled program library holds (``lgpforce.jit``)."""
+    x = ca.SX.sym("x", fn.nnz_in(0))
+    p = ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
+    f, g = fn(x, p)
+    nlp = {"x": x, "f": f, "g": g} | ({"p": p} if fn.nnz_in(1) else {})
+    hessian = lagrangian_hessian(x, p, f, g, "nlp_hess_l")
+    solver = ca.nlpsol("lgp", "ipopt", nlp, NO_MULTIPLIER_GRADIENT | {"hess_lag": hessian})
+    return [program_function(nlp)] + [solver.get_function(name) for name in
+                                      ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g")] + [hessian]
 
 
 #: nlpsol options that skip building ``nlp_grad``, the gradient of the Lagrangian CasADi would

@@ -43,6 +43,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
     monkeypatch.delenv("LGPFORCE_JIT", raising=False)
     monkeypatch.setattr(jit, "_PENDING", [])
+    monkeypatch.setattr(jit, "_PENDING_PROGRAMS", [])
     if jit.compiler() is None:
         pytest.skip("no C compiler on this machine")
     return tmp_path
@@ -251,25 +252,159 @@ def test_a_lock_left_by_a_dead_compilation_is_taken_over(cache):
     assert not jit._stale(alive)
 
 
-@pytest.mark.parametrize("compiling", [True, False])
+@pytest.mark.parametrize("compiling", ["nothing", "path", "programs"])
 def test_lgpforce_solve_says_when_it_ran_while_compiling(cache, monkeypatch, capsys, compiling):
-    """``lgpforce solve`` ends with a note on stderr when it planned paths in the VM while the
-    compiled functions were being built (a first run on a machine), and says nothing once
-    they are in the cache or with --quiet / --json."""
+    """``lgpforce solve`` ends with a note on stderr when it planned paths (or solved
+    keyframe programs) in the VM while their compiled functions were being built (a first
+    run on a machine, or of a problem), and says nothing once they are in the cache or with
+    --quiet / --json."""
     from lgpforce import cli
 
     def solve(args):  # what a solve leaves behind, without solving
-        if compiling:
+        if compiling == "path":
             jit._PENDING.append("path_rows")
+        elif compiling == "programs":
+            jit._PENDING_PROGRAMS.extend(["nlp", "nlp"])
         return 0
 
     from lgpforce import path_worker
 
     monkeypatch.setattr(cli, "_cmd_solve", solve)
     monkeypatch.setattr(path_worker, "prestart", lambda: None)
+    monkeypatch.setattr(jit, "_PENDING_PROGRAMS", [])
     for flags in ([], ["--quiet"], ["--json"]):
         jit._PENDING.clear()
+        jit._PENDING_PROGRAMS.clear()
         assert cli.main(["solve", "problems/nut_fingers.yaml", *flags]) == 0
         err = capsys.readouterr().err
-        assert ("being compiled in the background" in err) == (compiling and not flags)
-        assert str(cache) in err or not (compiling and not flags)
+        noted = compiling != "nothing" and not flags
+        assert ("being compiled in the background" in err) == noted
+        assert ("2 keyframe programs of this run are" in err) == (noted
+                                                                   and compiling == "programs")
+        assert str(cache) in err or not noted
+
+
+# -- keyframe programs -----------------------------------------------------------------------
+
+def _toy_program(offset: float = 0.0) -> dict:
+    """A small constrained program (a parameter, branches, products of variables; ``offset``
+    changes its second row and its Hessian)."""
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 1)
+    f = (x[0] - 1) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2 + ca.fmax(x[2], 0) ** 2
+    g = ca.vertcat(x[0] ** 2 + x[1] ** 2 + x[2] ** 2 - 2 - p, ca.sin(x[0] * x[2]) * (1 + offset))
+    return {"x": x, "p": p, "f": f, "g": g}
+
+
+def _nlp_function(nlp: dict) -> ca.Function:
+    from lgpforce.nlp import program_function
+
+    return program_function(nlp)
+
+
+def test_a_program_miss_is_requested_and_compiled_once_for_later_processes(cache, monkeypatch):
+    """A miss asks the cache's one compiling process for the library and this process keeps
+    the VM; once compiled, the library is loaded (every function Ipopt calls compiled), and a
+    live compiling process's lock keeps a second one from starting."""
+    from lgpforce.nlp import SolveOptions, _ipopt_options
+
+    started = []
+    monkeypatch.setattr(jit, "_start_program_compiler", lambda cc, d: started.append(d))
+    fn = _nlp_function(_toy_program())
+    options = _ipopt_options(SolveOptions())
+    assert jit.program(fn, options) is None
+    assert started == [cache] and jit.pending_programs() == ["nlp"]
+    so = jit.program_path(fn, jit.compiler())
+    assert [p.name for p in cache.iterdir()] == [so.with_suffix(".request").name]
+    (cache / jit.PROGRAM_LOCK).write_text(str(os.getpid()))  # a live process compiles
+    assert jit.compile_program_requests(jit.compiler(), cache) == 0
+    (cache / jit.PROGRAM_LOCK).unlink()
+    assert jit.compile_program_requests(jit.compiler(), cache) == 1
+    assert [p.name for p in cache.iterdir()] == [so.name]  # request, source and lock gone
+    solver = jit.program(fn, options)
+    for name in ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l"):
+        assert solver.get_function(name).class_name() == "External"
+    sol = solver(x0=[0.5, 0.5, 0.5], p=0.1, lbg=[-np.inf, -0.5], ubg=[0.0, 0.5])
+    assert solver.stats()["success"] and float(sol["g"][0]) <= 1e-7
+
+
+def test_a_changed_program_is_a_miss_and_a_wrong_program_library_is_refused(cache):
+    """Another program (one constant changed) has another library; a library in the place
+    of the wrong program is refused, marked, and neither loaded nor compiled again."""
+    from lgpforce.nlp import SolveOptions, _ipopt_options
+
+    options = _ipopt_options(SolveOptions())
+    fn, other = _nlp_function(_toy_program()), _nlp_function(_toy_program(offset=0.25))
+    cc = jit.compiler()
+    assert jit.program_path(fn, cc) != jit.program_path(other, cc)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LGPFORCE_JIT", "wait")
+        assert jit.program(other, options) is not None
+    jit.program_path(other, cc).rename(jit.program_path(fn, cc))
+    assert jit.program(fn, options) is None
+    assert jit.program_path(fn, cc).with_suffix(".failed").exists()
+    assert not jit.program_path(fn, cc).with_suffix(".request").exists()
+
+
+def test_a_program_whose_compiled_functions_differ_is_not_installed(cache, monkeypatch):
+    """The compiling process checks every function of a library against the VM before
+    installing it: a library whose Hessian differs (here: another program's) is not
+    installed but marked, and the request is gone."""
+    fn = _nlp_function(_toy_program())
+    so = jit.program_path(fn, jit.compiler())
+    request = so.with_suffix(".request")
+    fn.save(str(request))
+    other = _nlp_function(_toy_program(offset=0.25))
+    other.save(str(cache / "other.request"))
+    assert jit.compile_program_request(jit.compiler(), cache / "other.request") == 0
+    real = ca.external
+
+    def swapped(name, path):  # this library, but the other program's Hessian in it
+        return real(name, str(cache / "other.so") if name == "nlp_hess_l" else path)
+
+    monkeypatch.setattr(ca, "external", swapped)
+    assert jit.compile_program_request(jit.compiler(), request) == 1
+    assert not so.exists() and so.with_suffix(".failed").exists() and not request.exists()
+
+
+@pytest.mark.parametrize(("problem_file", "skeleton", "margin"), [
+    ("cutting_knife_top_soft.yaml", "cutting_top.txt", 0.0),
+    ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3),  # robust: a parameter
+])
+def test_a_compiled_keyframe_program_solves_as_the_virtual_machine_bit_for_bit(
+        cache, monkeypatch, problem_file, skeleton, margin):
+    """A skeleton's exact program from its compiled library: every function Ipopt calls
+    gives the VM's values at random points, and the solve (warm start, elastic repairs,
+    polish) ends at the same point bit for bit."""
+    from lgpforce import load_problem
+    from lgpforce.bench import _cold
+    from lgpforce.nlp import SolveOptions, solve_compiled
+    from lgpforce.planner import _compiled
+    from lgpforce.skeleton import load_skeleton
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    problem = load_problem(os.path.join(root, "problems", problem_file))
+    sk = load_skeleton(os.path.join(root, "skeletons", skeleton))
+    results, solvers = [], []
+    for setting in ("off", "wait"):
+        monkeypatch.setenv("LGPFORCE_JIT", setting)
+        _cold()
+        c, program = _compiled(problem, sk, margin, SolveOptions())
+        solvers.append(program.solver)
+        results.append(solve_compiled(c, program=program, margin=margin))
+    vm, fast = solvers
+    assert fast.get_function("nlp_hess_l").class_name() == "External"
+    assert vm.get_function("nlp_hess_l").class_name() != "External"
+    rng = np.random.default_rng(3)
+    nx, ng, npar = vm.size1_in("x0"), vm.size1_in("lbg"), vm.size1_in("p")
+    for _ in range(3):
+        x, p = rng.normal(0.0, 0.5, nx), np.full(npar, margin)
+        lam = [rng.uniform(0.5, 2.0), rng.normal(0.0, 1.0, ng)]
+        for name, args in (("nlp_jac_g", [x, p]), ("nlp_grad_f", [x, p]),
+                           ("nlp_hess_l", [x, p, *lam])):
+            a, b = (s.get_function(name).call([ca.DM(v) for v in args]) for s in solvers)
+            for u, v in zip(a, b, strict=True):
+                assert u.sparsity() == v.sparsity()
+                assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
+    a, b = results
+    assert a.success and b.success
+    assert a.x.tobytes() == b.x.tobytes() and a.iterations == b.iterations
