@@ -300,8 +300,10 @@ def build(cc: str, source: Path, so: Path) -> int:
 
 #: The layout of a keyframe program's library (part of its digest): the program itself
 #: (``nlp``), the functions Ipopt's nlpsol generates for it and the Hessian of its Lagrangian.
-PROGRAM_FORMAT = ("lgpforce.jit program 1: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, "
-                  "nlp_hess_l (lgpforce.nlp.lagrangian_hessian)")
+PROGRAM_FORMAT = "lgpforce.jit program 2: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l"
+#: Where a program's Hessian comes from: ``lgpforce.nlp.lagrangian_hessian`` (the keyframe
+#: programs give it to Ipopt) or nlpsol's own (the stability bound's closures).
+HESSIANS = ("lagrangian", "nlpsol")
 #: The one process per cache that compiles requested programs, one after another.
 PROGRAM_LOCK = "jitnlp.lock"
 
@@ -316,39 +318,42 @@ def pending_programs() -> list[str]:
     return list(_PENDING_PROGRAMS)
 
 
-def program_path(fn: Any, cc: str, print_: _Fingerprint | None = None) -> Path | None:
-    """The cache entry of the library of the keyframe program ``fn`` (``x, p -> f, g``, an SX
-    function), None with the cache off. Its digest names the layout, the CasADi version, the
-    compiler and flags, ``fn``'s sparsity and instruction count and its outputs at the probe
-    inputs: the program's derivatives follow from those."""
+def program_path(fn: Any, cc: str, print_: _Fingerprint | None = None,
+                 hessian: str = "lagrangian") -> Path | None:
+    """The cache entry of the library of the program ``fn`` (``x, p -> f, g``, an SX
+    function) with its ``hessian`` (:data:`HESSIANS`), None with the cache off. Its digest
+    names the layout, the Hessian, the CasADi version, the compiler and flags, ``fn``'s
+    sparsity and instruction count and its outputs at the probe inputs: the program's
+    derivatives follow from those."""
     import casadi as ca
 
     print_ = print_ or _Fingerprint.of(fn, sparsity=False)
     sparsity = "|".join(s.serialize() for s in
                         [fn.sparsity_in(i) for i in range(fn.n_in())]
                         + [fn.sparsity_out(i) for i in range(fn.n_out())])
-    key = "\n".join([PROGRAM_FORMAT, ca.__version__, cc, " ".join(FLAGS),
+    key = "\n".join([PROGRAM_FORMAT, hessian, ca.__version__, cc, " ".join(FLAGS),
                      str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
                      hashlib.sha256(print_.outputs).hexdigest()])
     return cache_file("jitnlp", key, ".so")
 
 
-def program(fn: Any, options: dict) -> Any:
-    """Ipopt on the keyframe program ``fn`` (``x, p -> f, g``) from its compiled library
-    (``nlpsol`` with ``options``, every function compiled), or None where the cache does not
-    hold it: then it is requested, and compiled in the background by the cache's one
-    compiling process (or here and now with ``LGPFORCE_JIT=wait``)."""
+def program(fn: Any, options: dict, hessian: str = "lagrangian", name: str = "lgp") -> Any:
+    """Ipopt on the program ``fn`` (``x, p -> f, g``) with its ``hessian``
+    (:data:`HESSIANS`) from its compiled library (``nlpsol`` ``name`` with ``options``, every
+    function compiled), or None where the cache does not hold it: then it is requested, and
+    compiled in the background by the cache's one compiling process (or here and now with
+    ``LGPFORCE_JIT=wait``)."""
     import casadi as ca
 
     how, cc = mode(), compiler()
     if how == "off" or cc is None or fn.class_name() != "SXFunction":
         return None
     print_ = _Fingerprint.of(fn, sparsity=False)
-    so = program_path(fn, cc, print_)
+    so = program_path(fn, cc, print_, hessian)
     if so is None or so.with_suffix(".failed").exists():
         return None
     if not so.exists():
-        request = so.with_suffix(".request")
+        request = so.with_suffix(f".{hessian}.request")
         try:
             so.parent.mkdir(parents=True, exist_ok=True)
             if not request.exists():
@@ -365,7 +370,7 @@ def program(fn: Any, options: dict) -> Any:
             return None
     try:
         if print_.matches(ca.external("nlp", str(so))):
-            return ca.nlpsol("lgp", "ipopt", str(so), options)
+            return ca.nlpsol(name, "ipopt", str(so), options)
     except OSError:  # gone since it was found (the cache cleared)
         return None
     except RuntimeError:
@@ -404,14 +409,21 @@ def compile_program_requests(cc: str, directory: Path) -> int:
     done, tried = 0, set()
     try:
         while True:
-            requests = sorted((r for r in directory.glob("jitnlp-*.request") if r not in tried),
-                              key=lambda r: r.stat().st_mtime if r.exists() else 0.0)
+            requests = sorted((r for r in directory.glob("jitnlp-*.*.request") if r not in tried),
+                              key=_mtime)
             if not requests:
                 return done
             tried.add(requests[0])  # (once each, even if it could not be removed)
             done += compile_program_request(cc, requests[0]) == 0
     finally:
         lock.unlink(missing_ok=True)
+
+
+def _mtime(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:  # taken meanwhile
+        return 0.0
 
 
 def compile_program_request(cc: str, request: Path) -> int:
@@ -423,14 +435,15 @@ def compile_program_request(cc: str, request: Path) -> int:
 
     from lgpforce.nlp import program_functions
 
-    so = request.with_suffix(".so")
+    hessian = request.suffixes[-2].lstrip(".")  # <digest>.<hessian>.request
+    so = request.with_suffix("").with_suffix(".so")
     stem = so.stem.replace("-", "_")
     source = so.with_name(f"{stem}_{os.getpid()}.c")
     tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
     try:
         if so.exists() or so.with_suffix(".failed").exists():
             return 0
-        functions = program_functions(ca.Function.load(str(request)))
+        functions = program_functions(ca.Function.load(str(request)), hessian)
         generator = ca.CodeGenerator(source.name, {})
         for fn in functions:
             generator.add(fn)

@@ -2080,19 +2080,23 @@ def program_function(nlp: dict) -> Any:
     return ca.Function("nlp", [nlp["x"], p], [nlp["f"], nlp["g"]], ["x", "p"], ["f", "g"])
 
 
-def program_functions(fn: Any) -> list:
+def program_functions(fn: Any, hessian: str = "lagrangian") -> list:
     """Every function of the program ``fn`` (:func:`program_function`) that Ipopt calls, as
-    the exact solver builds them (nlpsol's ``nlp_f``, ``nlp_g``, ``nlp_grad_f``,
-    ``nlp_jac_g`` and :func:`lagrangian_hessian` as ``nlp_hess_l``), led by ``fn``: what a
-    compiled program library holds (``lgpforce.jit``)."""
+    its solver builds them (nlpsol's ``nlp_f``, ``nlp_g``, ``nlp_grad_f``, ``nlp_jac_g`` and
+    the Hessian ``nlp_hess_l``: :func:`lagrangian_hessian` for a keyframe program, nlpsol's
+    own with ``hessian="nlpsol"``), led by ``fn``: what a compiled program library holds
+    (``lgpforce.jit``)."""
     x = ca.SX.sym("x", fn.nnz_in(0))
     p = ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
     f, g = fn(x, p)
     nlp = {"x": x, "f": f, "g": g} | ({"p": p} if fn.nnz_in(1) else {})
-    hessian = lagrangian_hessian(x, p, f, g, "nlp_hess_l")
-    solver = ca.nlpsol("lgp", "ipopt", nlp, NO_MULTIPLIER_GRADIENT | {"hess_lag": hessian})
-    return [program_function(nlp)] + [solver.get_function(name) for name in
-                                      ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g")] + [hessian]
+    own = hessian == "lagrangian"
+    hess = lagrangian_hessian(x, p, f, g, "nlp_hess_l") if own else None
+    solver = ca.nlpsol("lgp", "ipopt", nlp, NO_MULTIPLIER_GRADIENT
+                       | ({"hess_lag": hess} if own else {}))
+    return [program_function(nlp)] + [solver.get_function(name) for name in (
+        "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g")] + [hess if own else
+                                                         solver.get_function("nlp_hess_l")]
 
 
 #: nlpsol options that skip building ``nlp_grad``, the gradient of the Lagrangian CasADi would

@@ -38,6 +38,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lgpforce import jit
 from lgpforce.nlp import (
     NO_MULTIPLIER_GRADIENT,
     TOLERANCE,
@@ -46,6 +47,7 @@ from lgpforce.nlp import (
     Violation,
     _AtLevel,
     _bound_excess,
+    program_function,
 )
 
 #: Total slack above which a closure counts as infeasible (its rows are normalised: ratios
@@ -166,10 +168,14 @@ class _ElasticSolver:
 
     def __call__(self, **kw: Any) -> dict:
         if self._solver is None:
-            self._solver = ca.nlpsol("stability_bound", "ipopt", self.problem, {
-                "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
-                          "mu_strategy": "adaptive"},
-                "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT)
+            options = {"ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
+                                 "mu_strategy": "adaptive"},
+                       "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT
+            # from its compiled library where one is cached (the same functions bit for bit)
+            self._solver = jit.program(program_function(self.problem), options, "nlpsol",
+                                       "stability_bound")
+            if self._solver is None:
+                self._solver = ca.nlpsol("stability_bound", "ipopt", self.problem, options)
         return self._solver(**kw)
 
     def stats(self) -> dict:

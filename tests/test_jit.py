@@ -314,7 +314,7 @@ def test_a_program_miss_is_requested_and_compiled_once_for_later_processes(cache
     assert jit.program(fn, options) is None
     assert started == [cache] and jit.pending_programs() == ["nlp"]
     so = jit.program_path(fn, jit.compiler())
-    assert [p.name for p in cache.iterdir()] == [so.with_suffix(".request").name]
+    assert [p.name for p in cache.iterdir()] == [so.with_suffix(".lagrangian.request").name]
     (cache / jit.PROGRAM_LOCK).write_text(str(os.getpid()))  # a live process compiles
     assert jit.compile_program_requests(jit.compiler(), cache) == 0
     (cache / jit.PROGRAM_LOCK).unlink()
@@ -342,7 +342,7 @@ def test_a_changed_program_is_a_miss_and_a_wrong_program_library_is_refused(cach
     jit.program_path(other, cc).rename(jit.program_path(fn, cc))
     assert jit.program(fn, options) is None
     assert jit.program_path(fn, cc).with_suffix(".failed").exists()
-    assert not jit.program_path(fn, cc).with_suffix(".request").exists()
+    assert not jit.program_path(fn, cc).with_suffix(".lagrangian.request").exists()
 
 
 def test_a_program_whose_compiled_functions_differ_is_not_installed(cache, monkeypatch):
@@ -351,11 +351,11 @@ def test_a_program_whose_compiled_functions_differ_is_not_installed(cache, monke
     installed but marked, and the request is gone."""
     fn = _nlp_function(_toy_program())
     so = jit.program_path(fn, jit.compiler())
-    request = so.with_suffix(".request")
+    request = so.with_suffix(".lagrangian.request")
     fn.save(str(request))
     other = _nlp_function(_toy_program(offset=0.25))
-    other.save(str(cache / "other.request"))
-    assert jit.compile_program_request(jit.compiler(), cache / "other.request") == 0
+    other.save(str(cache / "other.lagrangian.request"))
+    assert jit.compile_program_request(jit.compiler(), cache / "other.lagrangian.request") == 0
     real = ca.external
 
     def swapped(name, path):  # this library, but the other program's Hessian in it
@@ -408,3 +408,39 @@ def test_a_compiled_keyframe_program_solves_as_the_virtual_machine_bit_for_bit(
     a, b = results
     assert a.success and b.success
     assert a.x.tobytes() == b.x.tobytes() and a.iterations == b.iterations
+
+
+@pytest.mark.parametrize(("problem_file", "skeleton"), [
+    ("cutting_knife_top_hard.yaml", "cutting_top.txt"),  # rejected by its closures
+    ("bottle_fixturing_high_friction_table.yaml", "bottle_table.txt"),  # passed by them
+])
+def test_compiled_stability_bound_closures_give_the_virtual_machines_verdict(
+        cache, monkeypatch, problem_file, skeleton):
+    """The stability bound's closures (nlpsol's own Hessian) from their compiled libraries:
+    the same verdict, violated values and point bit for bit as in the VM."""
+    from lgpforce import load_problem
+    from lgpforce.bench import _cold
+    from lgpforce.nlp import SolveOptions
+    from lgpforce.planner import _compiled
+    from lgpforce.relax import bound_verdict
+    from lgpforce.skeleton import load_skeleton
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    problem = load_problem(os.path.join(root, "problems", problem_file))
+    sk = load_skeleton(os.path.join(root, "skeletons", skeleton))
+    verdicts, solvers = [], []
+    for setting in ("off", "wait"):
+        monkeypatch.setenv("LGPFORCE_JIT", setting)
+        _cold()
+        c, program = _compiled(problem, sk, 0.0, SolveOptions())
+        violations, x, prefix, support = bound_verdict(c, program)
+        verdicts.append(([(v.label, v.keyframe, float(v.value).hex(), v.limit) for v in violations],
+                         None if x is None else x.tobytes(), prefix, support))
+        solvers.append([cl.solver._solver for whole in program.closures
+                        for cl in (whole, whole.core) if cl is not None
+                        and cl.solver._solver is not None])
+    assert verdicts[0] == verdicts[1]
+    assert bool(verdicts[0][0]) == ("hard" in problem_file)
+    assert solvers[1] and all(s.get_function("nlp_hess_l").class_name() == "External"
+                              for s in solvers[1])
+    assert all(s.get_function("nlp_hess_l").class_name() != "External" for s in solvers[0])
