@@ -12,6 +12,7 @@ import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from lgpforce.nlp import SolveOptions
 from lgpforce.path import compile_program
@@ -70,6 +71,9 @@ class SkeletonRow:
 def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[SkeletonRow]:
     """Solve every case ``repeat`` times (seed 0); one row per case."""
     compile_program()  # the path program's compiled Jacobian in the cache before any run
+    compile_programs([(f"{p} / {sk}", lambda p=p, sk=sk: solve_skeleton(
+        load_problem(root / "problems" / p), str(root / "skeletons" / sk), SolveOptions(seed=0)))
+        for p, sk, _ in SKELETON_CASES], progress)
     rows = []
     for problem_file, skeleton_file, expected in SKELETON_CASES:
         problem = load_problem(root / "problems" / problem_file)
@@ -100,6 +104,33 @@ def bench_skeletons(root: Path, repeat: int = 3, progress: bool = True) -> list[
                   f"{row.median_s:6.2f} s  {row.variables:3d} vars {row.constraints:4d} cons"
                   f"{mark}", flush=True)
     return rows
+
+
+def compile_programs(runs: list[tuple[str, Any]], progress: bool = True) -> None:
+    """Run each ``(label, run)`` once with ``LGPFORCE_JIT=wait``: every keyframe program and
+    closure the runs build compiled into the cache first (``lgpforce.jit``, once per machine;
+    nothing to do when it holds them), so that no timed run pays or misses a compilation."""
+    import os
+
+    from lgpforce import jit
+
+    if jit.mode() == "off" or jit.compiler() is None:
+        return
+    before = os.environ.get("LGPFORCE_JIT")
+    os.environ["LGPFORCE_JIT"] = "wait"
+    try:
+        for label, run in runs:
+            _cold()
+            start = time.perf_counter()
+            run()
+            if progress and time.perf_counter() - start > 5.0:
+                print(f"compiled the programs of {label} in {time.perf_counter() - start:.0f} s "
+                      "(once per machine)", flush=True)
+    finally:
+        if before is None:
+            os.environ.pop("LGPFORCE_JIT", None)
+        else:
+            os.environ["LGPFORCE_JIT"] = before
 
 
 def skeleton_text_len(path: str) -> int:
@@ -199,6 +230,9 @@ def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
     from lgpforce.search import search
 
     compile_program()
+    compile_programs([(path.stem, lambda path=path: search(load_problem(path), max_length,
+                                                           time_limit=600.0))
+                      for path in sorted((root / "problems").glob("*.yaml"))], progress)
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         problem = load_problem(path)
@@ -334,15 +368,15 @@ def byte_compile(package_root: Path) -> None:
 
 
 def _solve_in_process(package_root: Path, problem: Path, max_length: int,
-                      timeout: float) -> tuple[dict, float]:
-    """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path:
-    the JSON line it prints and its wall time."""
+                      timeout: float, **env_: str) -> tuple[dict, float]:
+    """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path
+    (``env_``: more environment): the JSON line it prints and its wall time."""
     import json
     import os
     import subprocess
     import sys
 
-    env = dict(os.environ, PYTHONPATH=str(package_root))
+    env = dict(os.environ, PYTHONPATH=str(package_root)) | env_
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "lgpforce", "solve", str(problem), "--json",
                            "--max-length", str(max_length)], env=env, capture_output=True,
@@ -365,6 +399,11 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     for package in (against, here):
         byte_compile(package)
     compile_program()  # (a previous release without lgpforce.jit ignores the cache entry)
+    if progress:
+        print("compiling this version's keyframe programs where the cache lacks them "
+              "(once per machine)", flush=True)
+    for path in sorted((root / "problems").glob("*.yaml")):
+        _solve_in_process(here, path.resolve(), max_length, timeout, LGPFORCE_JIT="wait")
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}
@@ -479,10 +518,10 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     import subprocess
     import sys
 
-    def run(package: Path) -> list[dict]:
+    def run(package: Path, repeat: int = repeat, **env_: str) -> list[dict]:
         proc = subprocess.run([sys.executable, "-c", _BOUND_LOOP, str(root.resolve()),
                                str(repeat), json.dumps(BOUND_CASES)], capture_output=True,
-                              text=True, env=dict(os.environ, PYTHONPATH=str(package)),
+                              text=True, env=dict(os.environ, PYTHONPATH=str(package)) | env_,
                               cwd=package, timeout=1800)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
         if proc.returncode != 0 or len(lines) != len(BOUND_CASES):
@@ -497,6 +536,7 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
         for package in (against, here):
             byte_compile(package)
         then = run(against)
+    run(here, 1, LGPFORCE_JIT="wait")  # its closures compiled first (lgpforce.jit)
     now = run(here)
     return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)
             for (p, sk), n, t in zip(BOUND_CASES, now, then or now, strict=True)]
