@@ -406,6 +406,7 @@ def compile_program_requests(cc: str, directory: Path) -> int:
         os.close(fd)
     except OSError:
         return 0
+    _remove_leftovers(directory)
     done, tried = 0, set()
     try:
         while True:
@@ -417,6 +418,26 @@ def compile_program_requests(cc: str, directory: Path) -> int:
             done += compile_program_request(cc, requests[0]) == 0
     finally:
         lock.unlink(missing_ok=True)
+
+
+def _remove_leftovers(directory: Path) -> None:
+    """Remove the sources and half-built libraries of program compilations whose process has
+    died (killed midway): their names end in that process's id."""
+    for left in [*directory.glob("jitnlp_*_*.c"), *directory.glob("jitnlp-*.*.tmp.so")]:
+        pid = (left.stem.rsplit("_", 1)[-1] if left.suffix == ".c"
+               else left.name.split(".")[1])
+        if pid.isdigit() and not _alive(int(pid)):
+            left.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's
+        return True
+    return True
 
 
 def _mtime(path: Path) -> float:

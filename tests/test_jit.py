@@ -317,9 +317,18 @@ def test_a_program_miss_is_requested_and_compiled_once_for_later_processes(cache
     assert [p.name for p in cache.iterdir()] == [so.with_suffix(".lagrangian.request").name]
     (cache / jit.PROGRAM_LOCK).write_text(str(os.getpid()))  # a live process compiles
     assert jit.compile_program_requests(jit.compiler(), cache) == 0
-    (cache / jit.PROGRAM_LOCK).unlink()
+    import subprocess
+
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    (cache / jit.PROGRAM_LOCK).write_text(str(gone.pid))  # one killed midway left these:
+    stem = so.stem.replace("-", "_")
+    (cache / f"{stem}_{gone.pid}.c").write_text("half a source")
+    (cache / f"{so.stem}.{gone.pid}.tmp.so").write_text("half a library")
+    (cache / f"{stem}_1.c").write_text("a live compilation's source")  # (process 1 lives)
     assert jit.compile_program_requests(jit.compiler(), cache) == 1
-    assert [p.name for p in cache.iterdir()] == [so.name]  # request, source and lock gone
+    (cache / f"{stem}_1.c").unlink()  # (kept: its process is alive)
+    assert [p.name for p in cache.iterdir()] == [so.name]  # request, leftovers and lock gone
     solver = jit.program(fn, options)
     for name in ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l"):
         assert solver.get_function(name).class_name() == "External"
