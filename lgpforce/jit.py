@@ -299,11 +299,15 @@ def build(cc: str, source: Path, so: Path) -> int:
 # -- keyframe programs -----------------------------------------------------------------------
 
 #: The layout of a keyframe program's library (part of its digest): the program itself
-#: (``nlp``), the functions Ipopt's nlpsol generates for it and the Hessian of its Lagrangian.
-PROGRAM_FORMAT = "lgpforce.jit program 2: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l"
-#: Where a program's Hessian comes from: ``lgpforce.nlp.lagrangian_hessian`` (the keyframe
-#: programs give it to Ipopt) or nlpsol's own (the stability bound's closures).
-HESSIANS = ("lagrangian", "nlpsol")
+#: (``nlp``), the functions Ipopt's nlpsol generates for it and the Hessian of its Lagrangian;
+#: or what a program adds to its prefix's derivatives (``added``, ``added_hessian``,
+#: ``added_jac_g``).
+PROGRAM_FORMAT = ("lgpforce.jit program 2: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_jac_g, nlp_hess_l"
+                  " | added, added_hessian, added_jac_g")
+#: What a library holds (``lgpforce.nlp.library_functions``): a program with the Hessian of
+#: ``lgpforce.nlp.lagrangian_hessian`` (the keyframe programs give it to Ipopt) or nlpsol's
+#: own (the stability bound's closures), or what a program adds to its built prefix's.
+KINDS = ("lagrangian", "nlpsol", "added")
 #: The one process per cache that compiles requested programs, one after another.
 PROGRAM_LOCK = "jitnlp.lock"
 
@@ -319,41 +323,65 @@ def pending_programs() -> list[str]:
 
 
 def program_path(fn: Any, cc: str, print_: _Fingerprint | None = None,
-                 hessian: str = "lagrangian") -> Path | None:
-    """The cache entry of the library of the program ``fn`` (``x, p -> f, g``, an SX
-    function) with its ``hessian`` (:data:`HESSIANS`), None with the cache off. Its digest
-    names the layout, the Hessian, the CasADi version, the compiler and flags, ``fn``'s
-    sparsity and instruction count and its outputs at the probe inputs: the program's
-    derivatives follow from those."""
+                 kind: str = "lagrangian") -> Path | None:
+    """The cache entry of the library of kind ``kind`` (:data:`KINDS`) of ``fn`` (``x, p ->
+    f, g``, an SX function), None with the cache off. Its digest names the layout, the kind,
+    the CasADi version, the compiler and flags, ``fn``'s sparsity and instruction count and
+    its outputs at the probe inputs: the library's derivatives follow from those."""
     import casadi as ca
 
     print_ = print_ or _Fingerprint.of(fn, sparsity=False)
     sparsity = "|".join(s.serialize() for s in
                         [fn.sparsity_in(i) for i in range(fn.n_in())]
                         + [fn.sparsity_out(i) for i in range(fn.n_out())])
-    key = "\n".join([PROGRAM_FORMAT, hessian, ca.__version__, cc, " ".join(FLAGS),
+    key = "\n".join([PROGRAM_FORMAT, kind, ca.__version__, cc, " ".join(FLAGS),
                      str(fn.n_instructions()), hashlib.sha256(sparsity.encode()).hexdigest(),
                      hashlib.sha256(print_.outputs).hexdigest()])
     return cache_file("jitnlp", key, ".so")
 
 
 def program(fn: Any, options: dict, hessian: str = "lagrangian", name: str = "lgp") -> Any:
-    """Ipopt on the program ``fn`` (``x, p -> f, g``) with its ``hessian``
-    (:data:`HESSIANS`) from its compiled library (``nlpsol`` ``name`` with ``options``, every
+    """Ipopt on the program ``fn`` (``x, p -> f, g``) with its ``hessian`` (a kind of
+    :data:`KINDS`) from its compiled library (``nlpsol`` ``name`` with ``options``, every
     function compiled), or None where the cache does not hold it: then it is requested, and
     compiled in the background by the cache's one compiling process (or here and now with
     ``LGPFORCE_JIT=wait``)."""
+    import casadi as ca
+
+    so = _library(fn, hessian)
+    try:
+        return None if so is None else ca.nlpsol(name, "ipopt", str(so), options)
+    except (OSError, RuntimeError):  # gone since it was found (the cache cleared)
+        return None
+
+
+def derivatives(fn: Any, kind: str, names: tuple[str, ...]) -> dict[str, Any] | None:
+    """The functions ``names`` of ``fn``'s compiled library of kind ``kind`` (as
+    :func:`program`), or None where the cache does not hold it (requested)."""
+    import casadi as ca
+
+    so = _library(fn, kind)
+    try:
+        return None if so is None else {n: ca.external(n, str(so)) for n in names}
+    except (OSError, RuntimeError):
+        return None
+
+
+def _library(fn: Any, kind: str) -> Path | None:
+    """The library of kind ``kind`` of ``fn`` where the cache holds one that reproduces
+    ``fn`` at the probe inputs; else None, and a missing one is requested (compiled first with
+    ``LGPFORCE_JIT=wait``), a wrong one marked ``.failed``."""
     import casadi as ca
 
     how, cc = mode(), compiler()
     if how == "off" or cc is None or fn.class_name() != "SXFunction":
         return None
     print_ = _Fingerprint.of(fn, sparsity=False)
-    so = program_path(fn, cc, print_, hessian)
+    so = program_path(fn, cc, print_, kind)
     if so is None or so.with_suffix(".failed").exists():
         return None
     if not so.exists():
-        request = so.with_suffix(f".{hessian}.request")
+        request = so.with_suffix(f".{kind}.request")
         try:
             so.parent.mkdir(parents=True, exist_ok=True)
             if not request.exists():
@@ -369,8 +397,8 @@ def program(fn: Any, options: dict, hessian: str = "lagrangian", name: str = "lg
             _PENDING_PROGRAMS.append(fn.name())
             return None
     try:
-        if print_.matches(ca.external("nlp", str(so))):
-            return ca.nlpsol(name, "ipopt", str(so), options)
+        if print_.matches(ca.external(fn.name(), str(so))):
+            return so
     except OSError:  # gone since it was found (the cache cleared)
         return None
     except RuntimeError:
@@ -454,9 +482,9 @@ def compile_program_request(cc: str, request: Path) -> int:
     tried again); the request is removed. The compiler's exit code (1: refused)."""
     import casadi as ca
 
-    from lgpforce.nlp import program_functions
+    from lgpforce.nlp import library_functions
 
-    hessian = request.suffixes[-2].lstrip(".")  # <digest>.<hessian>.request
+    kind = request.suffixes[-2].lstrip(".")  # <digest>.<kind>.request
     so = request.with_suffix("").with_suffix(".so")
     stem = so.stem.replace("-", "_")
     source = so.with_name(f"{stem}_{os.getpid()}.c")
@@ -464,7 +492,7 @@ def compile_program_request(cc: str, request: Path) -> int:
     try:
         if so.exists() or so.with_suffix(".failed").exists():
             return 0
-        functions = program_functions(ca.Function.load(str(request)), hessian)
+        functions = library_functions(ca.Function.load(str(request)), kind)
         generator = ca.CodeGenerator(source.name, {})
         for fn in functions:
             generator.add(fn)

@@ -1588,7 +1588,8 @@ class Program:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
             hessian = self.lazy.hessian
-            jacobian = None if hessian.base is None else hessian.base.jacobian(self.nlp)
+            jacobian = (None if hessian.base is None
+                        else hessian.base.jacobian(self.nlp, hessian))
             # from its compiled library where one is cached (the same functions bit for bit)
             self._solver = None if jacobian is not None else hessian.compiled(self.options,
                                                                                 self.cap)
@@ -1612,6 +1613,7 @@ class _Hessian:
     def __init__(self, nlp: dict, options: SolveOptions, base: _BuiltPrefix | None = None):
         self.nlp, self.options, self.base = nlp, options, base
         self._fn: Any = None
+        self._added: dict[str, Any] = {}  # what it adds to its prefix's (:meth:`added`)
 
     @property
     def built(self) -> bool:
@@ -1631,9 +1633,10 @@ class _Hessian:
 
     def compiled(self, options: SolveOptions, callback: ca.Callback) -> Any:
         """The exact solver from the program's compiled library (``lgpforce.jit.program``)
-        where the cache holds it, else None (requested). Only a Hessian generated whole (no
-        built prefix to extend) is compiled; the library's own Hessian is then this one's, so
-        the elastic twin and programs extending this one take it as they would the VM's."""
+        where the cache holds it, else None (requested). A program whose Hessian extends a
+        built prefix's is not one library: what it adds is (:meth:`added`). The library's
+        own Hessian is then this one's, so the elastic twin and programs extending this one
+        take it as they would the VM's."""
         if (options.hessian != "exact" or self._fn is not None
                 or (self.base is not None and self.base.hessian.built)):
             return None
@@ -1652,17 +1655,31 @@ class _Hessian:
         nx, ng = x.shape[0], g.shape[0]
         n_p = base.variables
         p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
-        lam_f, lam_rest = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng - base.rows)
-        added = lam_f * base.objective + (ca.dot(lam_rest, g[base.rows:]) if ng > base.rows
-                                          else 0)
-        rest = ca.Function("added_hessian", [x, p, lam_f, lam_rest],
-                           [ca.triu(ca.hessian(added, x)[0])])
+        rest = self.added(base, "added_hessian")
         X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
         LF, LG = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
         H_prefix = base.hessian.exact()(X[:n_p], P, LF, LG[:base.rows])
         H = rest(X, P, LF, LG[base.rows:]) + ca.diagcat(H_prefix, ca.MX(nx - n_p, nx - n_p))
         return ca.Function("exact_hessian", [X, P, LF, LG], [H],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+    def added(self, base: _BuiltPrefix, name: str) -> Any:
+        """``added_hessian`` or ``added_jac_g`` (:func:`added_functions`) of what this
+        program adds to ``base``: both from their compiled library where the cache holds it
+        (``lgpforce.jit.derivatives``, the same values bit for bit), else generated here (and
+        the library requested)."""
+        nlp = self.nlp
+        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        g_rest = nlp["g"][base.rows:]
+        if not self._added and self.options.hessian == "exact":
+            fn = ca.Function("added", [nlp["x"], p], [base.objective, g_rest], ["x", "p"],
+                             ["f", "g"])
+            self._added = jit.derivatives(fn, "added", ("added_hessian", "added_jac_g")) or {}
+        if name not in self._added:
+            self._added[name] = (
+                added_hessian(nlp["x"], p, base.objective, g_rest) if name == "added_hessian"
+                else added_jacobian(nlp["x"], p, g_rest))
+        return self._added[name]
 
     def elastic(self, rows: np.ndarray, n_slack: int, f_scale: float) -> Any:
         """``hess_lag`` of an elastic program whose constraint ``r`` is exact row
@@ -1698,18 +1715,16 @@ class _BuiltPrefix:
     def hessian(self) -> _Hessian:
         return self.program.lazy.hessian
 
-    def jacobian(self, nlp: dict) -> Any:
-        """``jac_g`` of ``nlp`` (the extending program): the prefix solver's own for the
-        leading rows (on the leading variables), the added rows' generated; None before the
-        prefix's solver is built."""
+    def jacobian(self, nlp: dict, hessian: _Hessian) -> Any:
+        """``jac_g`` of ``nlp`` (the extending program, whose Hessian is ``hessian``): the
+        prefix solver's own for the leading rows (on the leading variables), the added rows'
+        (:meth:`_Hessian.added`); None before the prefix's solver is built."""
         if self.program._solver is None:
             return None
         prefix = self.program._solver.get_function("nlp_jac_g")
-        x, g = nlp["x"], nlp["g"]
-        nx = x.shape[0]
+        nx = nlp["x"].shape[0]
         p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
-        rest = ca.Function("added_jac_g", [x, p], [g[self.rows:],
-                                                   ca.jacobian(g[self.rows:], x)])
+        rest = hessian.added(self, "added_jac_g")
         X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
         g_prefix, J_prefix = prefix(X[:self.variables], P)
         g_rest, J_rest = rest(X, P)
@@ -2071,6 +2086,34 @@ def lagrangian_hessian(x: Any, p: Any, f: Any, g: Any, name: str = "exact_hessia
     lagrangian = lam_f * f + (ca.dot(lam_g, g) if g.shape[0] else 0)
     return ca.Function(name, [x, p, lam_f, lam_g], [ca.triu(ca.hessian(lagrangian, x)[0])],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+def added_hessian(x: Any, p: Any, objective: Any, g_rest: Any) -> Any:
+    """The upper triangle of the Hessian in ``x`` of ``lam_f * objective + lam_g . g_rest``:
+    what a program's rows ``g_rest`` and objective terms add to its prefix's (inputs x, p,
+    lam_f, lam_g)."""
+    lam_f, lam_rest = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_rest.shape[0])
+    added = lam_f * objective + (ca.dot(lam_rest, g_rest) if g_rest.shape[0] else 0)
+    return ca.Function("added_hessian", [x, p, lam_f, lam_rest],
+                       [ca.triu(ca.hessian(added, x)[0])])
+
+
+def added_jacobian(x: Any, p: Any, g_rest: Any) -> Any:
+    """The rows ``g_rest`` and their Jacobian in ``x`` (inputs x, p)."""
+    return ca.Function("added_jac_g", [x, p], [g_rest, ca.jacobian(g_rest, x)])
+
+
+def library_functions(fn: Any, kind: str) -> list:
+    """The functions of a compiled library of ``fn`` (``lgpforce.jit``), led by ``fn``: a
+    program's (:func:`program_functions`, ``kind`` its Hessian's origin) or, with ``kind``
+    ``"added"`` and ``fn: x, p -> objective terms, rows`` what a program adds to its prefix's
+    (:func:`added_hessian`, :func:`added_jacobian`)."""
+    if kind != "added":
+        return program_functions(fn, kind)
+    x = ca.SX.sym("x", fn.nnz_in(0))
+    p = ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
+    objective, g_rest = fn(x, p)
+    return [fn, added_hessian(x, p, objective, g_rest), added_jacobian(x, p, g_rest)]
 
 
 def program_function(nlp: dict) -> Any:

@@ -453,3 +453,47 @@ def test_compiled_stability_bound_closures_give_the_virtual_machines_verdict(
     assert solvers[1] and all(s.get_function("nlp_hess_l").class_name() == "External"
                               for s in solvers[1])
     assert all(s.get_function("nlp_hess_l").class_name() != "External" for s in solvers[0])
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.2], ids=["nominal", "robust"])
+def test_what_a_program_adds_to_its_prefix_is_compiled_bit_for_bit(cache, monkeypatch, margin):
+    """The one-arm bottle's whole program extends its solved prefix (the pose bound's): the
+    Hessian and constraint Jacobian of the rows and objective terms it adds come from their
+    compiled library, and the program's Hessian and Jacobian built on them give the VM's
+    values bit for bit, as does its solve."""
+    from lgpforce import load_problem, planner
+    from lgpforce.nlp import SolveOptions, solve_compiled
+    from lgpforce.planner import _compiled, check
+    from lgpforce.skeleton import load_skeleton
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    problem = load_problem(os.path.join(root, "problems", "bottle_fixturing_one_arm.yaml"))
+    whole = check(problem, os.path.join(root, "skeletons", "bottle_red_mat.txt"))
+    functions, results = [], []
+    for setting in ("off", "wait"):
+        monkeypatch.setenv("LGPFORCE_JIT", setting)
+        planner.clear_programs()
+        _, prefix = _compiled(problem, load_skeleton("; ".join(
+            str(a) for a in whole.actions[:3])), margin, SolveOptions())
+        _ = prefix.solver  # built, as the pose bound's solve builds it
+        c, program = _compiled(problem, whole, margin, SolveOptions())
+        hessian = program.lazy.hessian
+        assert hessian.base is not None
+        functions.append((hessian.exact(), program.solver.get_function("nlp_jac_g")))
+        kinds = {f.class_name() for f in hessian._added.values()}
+        assert kinds == ({"External"} if setting == "wait" else {"SXFunction"})
+        results.append(solve_compiled(c, program=program, margin=margin))
+    rng = np.random.default_rng(5)
+    nlp = program.nlp
+    nx, ng = nlp["x"].shape[0], nlp["g"].shape[0]
+    npar = nlp["p"].shape[0] if "p" in nlp else 0
+    for _ in range(3):
+        x, p = rng.normal(0.0, 0.5, nx), rng.uniform(0.0, 1.0, npar)
+        for k, args in enumerate(([x, p, rng.uniform(0.5, 2.0), rng.normal(0.0, 1.0, ng)],
+                                  [x, p])):
+            a, b = (fns[k].call([ca.DM(v) for v in args]) for fns in functions)
+            for u, v in zip(a, b, strict=True):
+                assert u.sparsity() == v.sparsity()
+                assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
+    a, b = results
+    assert a.success and b.success and a.x.tobytes() == b.x.tobytes()
