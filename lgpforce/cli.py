@@ -692,10 +692,10 @@ def _note_compiling() -> None:
               "plan paths faster", file=sys.stderr)
     if jit.pending_programs():
         n = len(jit.pending_programs())
-        print(f"note: {n} keyframe program{'s' if n > 1 else ''} of this run "
-              f"{'are' if n > 1 else 'is'} being compiled in the background (about 10 s "
-              f"each); later runs of this problem load them from {cache_dir()} and solve "
-              "faster", file=sys.stderr)
+        print(f"note: {n} of this run's programs (keyframe programs and the bound's "
+              "closures) will be compiled in the background once it has ended (seconds to "
+              f"half a minute each); later runs of this problem load them from {cache_dir()} "
+              "and solve faster", file=sys.stderr)
 
 
 #: Commands that end without tearing the interpreter down (:func:`console`): they leave no

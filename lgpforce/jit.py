@@ -310,6 +310,10 @@ PROGRAM_FORMAT = ("lgpforce.jit program 2: nlp, nlp_f, nlp_g, nlp_grad_f, nlp_ja
 KINDS = ("lagrangian", "nlpsol", "added")
 #: The one process per cache that compiles requested programs, one after another.
 PROGRAM_LOCK = "jitnlp.lock"
+#: The compiling process starts once the process that requested its first program has
+#: exited, or after this long [s] at most: on two cores, compiling beside the search that asked
+#: (and its path worker) slowed a one-arm bottle search 0.78 -> 1.04 s.
+PROGRAM_COMPILE_DELAY = 60.0
 
 #: Names of the programs this process built in the VM because their library was not (yet)
 #: in the cache: :func:`pending_programs`.
@@ -409,22 +413,25 @@ def _library(fn: Any, kind: str) -> Path | None:
 
 
 def _start_program_compiler(cc: str, directory: Path) -> None:
-    """Start the cache's compiling process unless one is running (it takes every request)."""
+    """Start the cache's compiling process unless one is running (it takes every request,
+    once this process has exited: :data:`PROGRAM_COMPILE_DELAY`)."""
     lock = directory / PROGRAM_LOCK
     if lock.exists() and not _stale(lock):
         return
     try:
-        subprocess.Popen([sys.executable, "-m", "lgpforce.jit", "programs", cc, str(directory)],
-                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
+        subprocess.Popen([sys.executable, "-m", "lgpforce.jit", "programs", cc, str(directory),
+                          str(os.getpid())], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
     except OSError:
         pass
 
 
-def compile_program_requests(cc: str, directory: Path) -> int:
+def compile_program_requests(cc: str, directory: Path, after: int | None = None) -> int:
     """Compile every program requested in ``directory``, oldest first, until none is left,
-    holding the cache's program lock (returns at once if another live process holds it); how
-    many were compiled."""
+    holding the cache's program lock (returns at once if another live process holds it), once
+    process ``after`` has exited (or :data:`PROGRAM_COMPILE_DELAY` has passed); how many were
+    compiled."""
     lock = directory / PROGRAM_LOCK
     if lock.exists() and _stale(lock):
         lock.unlink(missing_ok=True)
@@ -434,6 +441,8 @@ def compile_program_requests(cc: str, directory: Path) -> int:
         os.close(fd)
     except OSError:
         return 0
+    if after is not None:
+        wait_for_exit(after, PROGRAM_COMPILE_DELAY)
     _remove_leftovers(directory)
     done, tried = 0, set()
     try:
@@ -458,14 +467,26 @@ def _remove_leftovers(directory: Path) -> None:
             left.unlink(missing_ok=True)
 
 
+def wait_for_exit(pid: int, timeout: float) -> None:
+    """Return once process ``pid`` has exited, or after ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while _alive(pid) and time.monotonic() < end:
+        time.sleep(0.2)
+
+
 def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (an exited one not yet reaped by its parent does not)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except OSError:  # another user's
         return True
-    return True
+    try:  # (Linux) a zombie: exited
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _mtime(path: Path) -> float:
@@ -522,6 +543,7 @@ if __name__ == "__main__":  # a background compilation started by _start or a pr
     if hasattr(os, "nice"):
         os.nice(10)
     if sys.argv[1] == "programs":
-        compile_program_requests(sys.argv[2], Path(sys.argv[3]))
+        compile_program_requests(sys.argv[2], Path(sys.argv[3]),
+                                 int(sys.argv[4]) if len(sys.argv) > 4 else None)
         sys.exit(0)
     sys.exit(build(sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])))

@@ -278,9 +278,8 @@ def test_lgpforce_solve_says_when_it_ran_while_compiling(cache, monkeypatch, cap
         assert cli.main(["solve", "problems/nut_fingers.yaml", *flags]) == 0
         err = capsys.readouterr().err
         noted = compiling != "nothing" and not flags
-        assert ("being compiled in the background" in err) == noted
-        assert ("2 keyframe programs of this run are" in err) == (noted
-                                                                   and compiling == "programs")
+        assert ("compiled in the background" in err) == noted
+        assert ("2 of this run's programs" in err) == (noted and compiling == "programs")
         assert str(cache) in err or not noted
 
 
@@ -497,3 +496,20 @@ def test_what_a_program_adds_to_its_prefix_is_compiled_bit_for_bit(cache, monkey
                 assert np.array(u.nonzeros()).tobytes() == np.array(v.nonzeros()).tobytes()
     a, b = results
     assert a.success and b.success and a.x.tobytes() == b.x.tobytes()
+
+
+def test_the_program_compiler_waits_for_the_process_that_asked():
+    """The compiling process starts once the requesting process has exited (so that it does
+    not slow the search that asked), or after a delay at most."""
+    import subprocess
+
+    short = subprocess.Popen(["sleep", "0.5"])
+    jit.wait_for_exit(short.pid, 60.0)
+    assert short.poll() is not None or short.wait(timeout=1) == 0
+    long = subprocess.Popen(["sleep", "30"])
+    try:
+        jit.wait_for_exit(long.pid, 0.3)
+        assert long.poll() is None  # returned on the delay, the process still running
+    finally:
+        long.kill()
+        long.wait()
