@@ -374,6 +374,24 @@ def test_a_program_whose_compiled_functions_differ_is_not_installed(cache, monke
     assert not so.exists() and so.with_suffix(".failed").exists() and not request.exists()
 
 
+def _in_the_vm_then_compiled(monkeypatch, problem_file: str, skeleton: str, margin: float):
+    """The skeleton's compiler and program, built afresh with ``LGPFORCE_JIT=off``, then
+    again with ``wait`` (every library compiled first, then loaded)."""
+    from lgpforce import load_problem
+    from lgpforce.bench import _cold
+    from lgpforce.nlp import SolveOptions
+    from lgpforce.planner import _compiled
+    from lgpforce.skeleton import load_skeleton
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    problem = load_problem(os.path.join(root, "problems", problem_file))
+    sk = load_skeleton(os.path.join(root, "skeletons", skeleton))
+    for setting in ("off", "wait"):
+        monkeypatch.setenv("LGPFORCE_JIT", setting)
+        _cold()
+        yield _compiled(problem, sk, margin, SolveOptions())
+
+
 @pytest.mark.parametrize(("problem_file", "skeleton", "margin"), [
     ("cutting_knife_top_soft.yaml", "cutting_top.txt", 0.0),
     ("bottle_robust_surfaces.yaml", "bottle_red_mat_palm.txt", 0.3),  # robust: a parameter
@@ -383,20 +401,10 @@ def test_a_compiled_keyframe_program_solves_as_the_virtual_machine_bit_for_bit(
     """A skeleton's exact program from its compiled library: every function Ipopt calls
     gives the VM's values at random points, and the solve (warm start, elastic repairs,
     polish) ends at the same point bit for bit."""
-    from lgpforce import load_problem
-    from lgpforce.bench import _cold
-    from lgpforce.nlp import SolveOptions, solve_compiled
-    from lgpforce.planner import _compiled
-    from lgpforce.skeleton import load_skeleton
+    from lgpforce.nlp import solve_compiled
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    problem = load_problem(os.path.join(root, "problems", problem_file))
-    sk = load_skeleton(os.path.join(root, "skeletons", skeleton))
     results, solvers = [], []
-    for setting in ("off", "wait"):
-        monkeypatch.setenv("LGPFORCE_JIT", setting)
-        _cold()
-        c, program = _compiled(problem, sk, margin, SolveOptions())
+    for c, program in _in_the_vm_then_compiled(monkeypatch, problem_file, skeleton, margin):
         solvers.append(program.solver)
         results.append(solve_compiled(c, program=program, margin=margin))
     vm, fast = solvers
@@ -426,21 +434,10 @@ def test_compiled_stability_bound_closures_give_the_virtual_machines_verdict(
         cache, monkeypatch, problem_file, skeleton):
     """The stability bound's closures (nlpsol's own Hessian) from their compiled libraries:
     the same verdict, violated values and point bit for bit as in the VM."""
-    from lgpforce import load_problem
-    from lgpforce.bench import _cold
-    from lgpforce.nlp import SolveOptions
-    from lgpforce.planner import _compiled
     from lgpforce.relax import bound_verdict
-    from lgpforce.skeleton import load_skeleton
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    problem = load_problem(os.path.join(root, "problems", problem_file))
-    sk = load_skeleton(os.path.join(root, "skeletons", skeleton))
     verdicts, solvers = [], []
-    for setting in ("off", "wait"):
-        monkeypatch.setenv("LGPFORCE_JIT", setting)
-        _cold()
-        c, program = _compiled(problem, sk, 0.0, SolveOptions())
+    for c, program in _in_the_vm_then_compiled(monkeypatch, problem_file, skeleton, 0.0):
         violations, x, prefix, support = bound_verdict(c, program)
         verdicts.append(([(v.label, v.keyframe, float(v.value).hex(), v.limit) for v in violations],
                          None if x is None else x.tobytes(), prefix, support))
