@@ -412,12 +412,18 @@ def _library(fn: Any, kind: str) -> Path | None:
     return None
 
 
+#: The caches for which this process has started a compiling process (once: it takes every
+#: request there once this process has exited, later ones included).
+_COMPILERS_STARTED: set[Path] = set()
+
+
 def _start_program_compiler(cc: str, directory: Path) -> None:
-    """Start the cache's compiling process unless one is running (it takes every request,
-    once this process has exited: :data:`PROGRAM_COMPILE_DELAY`)."""
+    """Start the cache's compiling process unless one is running or this process started one
+    (it takes every request, once this process has exited: :data:`PROGRAM_COMPILE_DELAY`)."""
     lock = directory / PROGRAM_LOCK
-    if lock.exists() and not _stale(lock):
+    if directory in _COMPILERS_STARTED or (lock.exists() and not _stale(lock)):
         return
+    _COMPILERS_STARTED.add(directory)
     try:
         subprocess.Popen([sys.executable, "-m", "lgpforce.jit", "programs", cc, str(directory),
                           str(os.getpid())], stdin=subprocess.DEVNULL,

@@ -1613,7 +1613,8 @@ class _Hessian:
     def __init__(self, nlp: dict, options: SolveOptions, base: _BuiltPrefix | None = None):
         self.nlp, self.options, self.base = nlp, options, base
         self._fn: Any = None
-        self._added: dict[str, Any] = {}  # what it adds to its prefix's (:meth:`added`)
+        #: what it adds to its prefix's (:meth:`added`; None: not looked up yet)
+        self._added: dict[str, Any] | None = None
 
     @property
     def built(self) -> bool:
@@ -1664,17 +1665,18 @@ class _Hessian:
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
     def added(self, base: _BuiltPrefix, name: str) -> Any:
-        """``added_hessian`` or ``added_jac_g`` (:func:`added_functions`) of what this
-        program adds to ``base``: both from their compiled library where the cache holds it
-        (``lgpforce.jit.derivatives``, the same values bit for bit), else generated here (and
-        the library requested)."""
+        """``added_hessian`` or ``added_jac_g`` (:func:`added_hessian`,
+        :func:`added_jacobian`) of what this program adds to ``base``: both from their
+        compiled library where the cache holds it (``lgpforce.jit.derivatives``, the same
+        values bit for bit), else generated here (and the library requested)."""
         nlp = self.nlp
         p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
         g_rest = nlp["g"][base.rows:]
-        if not self._added and self.options.hessian == "exact":
+        if self._added is None:  # looked up once
             fn = ca.Function("added", [nlp["x"], p], [base.objective, g_rest], ["x", "p"],
                              ["f", "g"])
-            self._added = jit.derivatives(fn, "added", ("added_hessian", "added_jac_g")) or {}
+            self._added = (jit.derivatives(fn, "added", ("added_hessian", "added_jac_g"))
+                           if self.options.hessian == "exact" else None) or {}
         if name not in self._added:
             self._added[name] = (
                 added_hessian(nlp["x"], p, base.objective, g_rest) if name == "added_hessian"

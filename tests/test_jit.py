@@ -44,6 +44,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.delenv("LGPFORCE_JIT", raising=False)
     monkeypatch.setattr(jit, "_PENDING", [])
     monkeypatch.setattr(jit, "_PENDING_PROGRAMS", [])
+    monkeypatch.setattr(jit, "_COMPILERS_STARTED", set())
     if jit.compiler() is None:
         pytest.skip("no C compiler on this machine")
     return tmp_path
@@ -510,3 +511,17 @@ def test_the_program_compiler_waits_for_the_process_that_asked():
     finally:
         long.kill()
         long.wait()
+
+
+def test_a_process_starts_one_program_compiler_per_cache(cache, monkeypatch):
+    """Misses in a burst (a candidate's closures) start one compiling process, not one each
+    (it takes every request there once this process has exited); none while another lives."""
+    started = []
+    monkeypatch.setattr(jit.subprocess, "Popen", lambda args, **kw: started.append(args))
+    (cache / jit.PROGRAM_LOCK).write_text(str(os.getpid()))  # a live compiler
+    jit._start_program_compiler(jit.compiler(), cache)
+    assert started == []
+    (cache / jit.PROGRAM_LOCK).unlink()
+    for _ in range(3):
+        jit._start_program_compiler(jit.compiler(), cache)
+    assert len(started) == 1 and started[0][-1] == str(os.getpid())
