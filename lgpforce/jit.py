@@ -311,9 +311,11 @@ KINDS = ("lagrangian", "nlpsol", "added")
 #: The one process per cache that compiles requested programs, one after another.
 PROGRAM_LOCK = "jitnlp.lock"
 #: The compiling process starts once the process that requested its first program has
-#: exited, or after this long [s] at most: on two cores, compiling beside the search that asked
-#: (and its path worker) slowed a one-arm bottle search 0.78 -> 1.04 s.
-PROGRAM_COMPILE_DELAY = 60.0
+#: exited or sat idle for :data:`PROGRAM_IDLE` seconds (no CPU time; Linux), or after this
+#: long [s] at most: on two cores, compiling beside the search that asked (and its path
+#: worker) slowed a one-arm bottle search 0.78 -> 1.04 s.
+PROGRAM_COMPILE_DELAY = 600.0
+PROGRAM_IDLE = 2.0
 
 #: Names of the programs this process built in the VM because their library was not (yet)
 #: in the cache: :func:`pending_programs`.
@@ -436,7 +438,7 @@ def _start_program_compiler(cc: str, directory: Path) -> None:
 def compile_program_requests(cc: str, directory: Path, after: int | None = None) -> int:
     """Compile every program requested in ``directory``, oldest first, until none is left,
     holding the cache's program lock (returns at once if another live process holds it), once
-    process ``after`` has exited (or :data:`PROGRAM_COMPILE_DELAY` has passed); how many were
+    process ``after`` has exited or sits idle (:func:`wait_for_exit`); how many were
     compiled."""
     lock = directory / PROGRAM_LOCK
     if lock.exists() and _stale(lock):
@@ -473,11 +475,29 @@ def _remove_leftovers(directory: Path) -> None:
             left.unlink(missing_ok=True)
 
 
-def wait_for_exit(pid: int, timeout: float) -> None:
-    """Return once process ``pid`` has exited, or after ``timeout`` seconds."""
+def wait_for_exit(pid: int, timeout: float, idle: float = PROGRAM_IDLE) -> None:
+    """Return once process ``pid`` has exited or used no CPU time for ``idle`` seconds (where
+    ``/proc`` tells), or after ``timeout`` seconds."""
     end = time.monotonic() + timeout
+    ticks, since = _cpu_ticks(pid), time.monotonic()
     while _alive(pid) and time.monotonic() < end:
         time.sleep(0.2)
+        now = _cpu_ticks(pid)
+        if now is None or now != ticks:
+            ticks, since = now, time.monotonic()
+        elif time.monotonic() - since >= idle:
+            return
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    """The CPU time process ``pid`` has used (user + system, in clock ticks), None where
+    ``/proc`` does not tell."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            fields = stat.read().rsplit(")", 1)[-1].split()
+        return int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _alive(pid: int) -> bool:

@@ -497,20 +497,31 @@ def test_what_a_program_adds_to_its_prefix_is_compiled_bit_for_bit(cache, monkey
 
 
 def test_the_program_compiler_waits_for_the_process_that_asked():
-    """The compiling process starts once the requesting process has exited (so that it does
-    not slow the search that asked), or after a delay at most."""
+    """The compiling process starts once the requesting process has exited or sits idle (so
+    that it does not slow the search that asked), or after a delay at most."""
     import subprocess
+    import sys
 
-    short = subprocess.Popen(["sleep", "0.5"])
+    busy = [sys.executable, "-c", "import time\nend = time.time() + {}\n"
+            "while time.time() < end: pass"]
+    short = subprocess.Popen([*busy[:2], busy[2].format(0.6)])
     jit.wait_for_exit(short.pid, 60.0)
-    assert short.poll() is not None or short.wait(timeout=1) == 0
-    long = subprocess.Popen(["sleep", "30"])
+    assert short.poll() is not None or short.wait(timeout=1) == 0  # it ran to its end
+    long = subprocess.Popen([*busy[:2], busy[2].format(30)])
     try:
-        jit.wait_for_exit(long.pid, 0.3)
-        assert long.poll() is None  # returned on the delay, the process still running
+        jit.wait_for_exit(long.pid, 0.5)
+        assert long.poll() is None  # returned on the delay, the process still busy
     finally:
         long.kill()
         long.wait()
+    if jit._cpu_ticks(os.getpid()) is not None:  # idle: where /proc tells
+        sleeping = subprocess.Popen(["sleep", "30"])
+        try:
+            jit.wait_for_exit(sleeping.pid, 60.0, idle=0.5)
+            assert sleeping.poll() is None  # returned once it sat idle, long before the delay
+        finally:
+            sleeping.kill()
+            sleeping.wait()
 
 
 def test_a_process_starts_one_program_compiler_per_cache(cache, monkeypatch):
