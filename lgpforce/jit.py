@@ -227,9 +227,8 @@ def _start(fn: Any, so: Path, cc: str, print_: _Fingerprint) -> subprocess.Popen
             lock.unlink(missing_ok=True)
             for left in so.parent.glob(f"{stem}_*.c"):
                 left.unlink(missing_ok=True)  # the source a dead compilation left
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
+        if not _create_lock(lock):
+            return None
     except OSError:
         return None
     source = so.with_name(f"{stem}_{os.getpid()}.c")
@@ -284,16 +283,40 @@ def build(cc: str, source: Path, so: Path) -> int:
     that function again (delete the file to retry)."""
     tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
     try:
-        done = subprocess.run([cc, *FLAGS, str(source), "-o", str(tmp)],
-                              stdin=subprocess.DEVNULL, capture_output=True)
-        if done.returncode == 0:
+        code = _compile(cc, source, tmp, so.with_suffix(".failed"))
+        if code == 0:
             os.replace(tmp, so)
-        else:
-            write_atomically(so.with_suffix(".failed"), done.stderr[-4000:])
-        return done.returncode
+        return code
     finally:
         for left in (tmp, source, so.with_suffix(".lock")):
             left.unlink(missing_ok=True)
+
+
+def _compile(cc: str, source: Path, out: Path, failed: Path) -> int:
+    """Compile ``source`` into the library ``out``; the compiler's exit code, its messages
+    left in ``failed`` when it is not 0."""
+    done = subprocess.run([cc, *FLAGS, str(source), "-o", str(out)],
+                          stdin=subprocess.DEVNULL, capture_output=True)
+    if done.returncode != 0:
+        write_atomically(failed, done.stderr[-4000:])
+    return done.returncode
+
+
+def _create_lock(lock: Path) -> bool:
+    """Create ``lock`` holding this process's id, unless it exists (another process holds
+    it) or cannot be written: whether this process holds it now."""
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except OSError:
+        return False
+    try:
+        os.write(fd, str(os.getpid()).encode())
+    except OSError:
+        lock.unlink(missing_ok=True)
+        return False
+    finally:
+        os.close(fd)
+    return True
 
 
 # -- keyframe programs -----------------------------------------------------------------------
@@ -443,11 +466,7 @@ def compile_program_requests(cc: str, directory: Path, after: int | None = None)
     lock = directory / PROGRAM_LOCK
     if lock.exists() and _stale(lock):
         lock.unlink(missing_ok=True)
-    try:
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
-    except OSError:
+    if not _create_lock(lock):
         return 0
     if after is not None:
         wait_for_exit(after, PROGRAM_COMPILE_DELAY)
@@ -544,11 +563,9 @@ def compile_program_request(cc: str, request: Path) -> int:
         for fn in functions:
             generator.add(fn)
         generator.generate(str(source.parent) + os.sep)
-        done = subprocess.run([cc, *FLAGS, str(source), "-o", str(tmp)],
-                              stdin=subprocess.DEVNULL, capture_output=True)
-        if done.returncode != 0:
-            write_atomically(so.with_suffix(".failed"), done.stderr[-4000:])
-            return done.returncode
+        code = _compile(cc, source, tmp, so.with_suffix(".failed"))
+        if code != 0:
+            return code
         same = all(_Fingerprint.of(fn, sparsity=False).matches(ca.external(fn.name(), str(tmp)))
                    for fn in functions)
         if not same:
