@@ -1588,12 +1588,12 @@ class Program:
         if self._solver is None:
             self.cap = _IterationCap(self.nlp)
             hessian = self.lazy.hessian
-            jacobian = (None if hessian.base is None
-                        else hessian.base.jacobian(self.nlp, hessian))
-            # from its compiled library where one is cached (the same functions bit for bit)
-            self._solver = None if jacobian is not None else hessian.compiled(self.options,
-                                                                                self.cap)
+            # from its compiled library where one is cached (the same functions bit for bit;
+            # never for a program extending a built prefix, which takes the prefix's Jacobian)
+            self._solver = hessian.compiled(self.options, self.cap)
             if self._solver is None:
+                jacobian = (None if hessian.base is None
+                            else hessian.base.jacobian(self.nlp, hessian))
                 self._solver = _ipopt(self.lazy.nlp, self.options, callback=self.cap,
                                       hessian=hessian.exact(), jacobian=jacobian)
             # the derivatives hold the prefix's functions they call, not its program: let the
@@ -2112,10 +2112,16 @@ def library_functions(fn: Any, kind: str) -> list:
     (:func:`added_hessian`, :func:`added_jacobian`)."""
     if kind != "added":
         return program_functions(fn, kind)
-    x = ca.SX.sym("x", fn.nnz_in(0))
-    p = ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
+    x, p = _fresh_inputs(fn)
     objective, g_rest = fn(x, p)
     return [fn, added_hessian(x, p, objective, g_rest), added_jacobian(x, p, g_rest)]
+
+
+def _fresh_inputs(fn: Any) -> tuple[Any, Any]:
+    """New symbols for the inputs ``x, p`` of a :func:`program_function` (``p`` empty for a
+    nominal program)."""
+    x = ca.SX.sym("x", fn.nnz_in(0))
+    return x, ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
 
 
 def program_function(nlp: dict) -> Any:
@@ -2131,8 +2137,7 @@ def program_functions(fn: Any, hessian: str = "lagrangian") -> list:
     the Hessian ``nlp_hess_l``: :func:`lagrangian_hessian` for a keyframe program, nlpsol's
     own with ``hessian="nlpsol"``), led by ``fn``: what a compiled program library holds
     (``lgpforce.jit``)."""
-    x = ca.SX.sym("x", fn.nnz_in(0))
-    p = ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
+    x, p = _fresh_inputs(fn)
     f, g = fn(x, p)
     nlp = {"x": x, "f": f, "g": g} | ({"p": p} if fn.nnz_in(1) else {})
     own = hessian == "lagrangian"
