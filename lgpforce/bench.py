@@ -112,9 +112,7 @@ def compile_programs(runs: list[tuple[str, Any]], progress: bool = True) -> None
     nothing to do when it holds them), so that no timed run pays or misses a compilation."""
     import os
 
-    from lgpforce import jit
-
-    if jit.mode() == "off" or jit.compiler() is None:
+    if not _compiling():
         return
     before = os.environ.get("LGPFORCE_JIT")
     os.environ["LGPFORCE_JIT"] = "wait"
@@ -131,6 +129,14 @@ def compile_programs(runs: list[tuple[str, Any]], progress: bool = True) -> None
             os.environ.pop("LGPFORCE_JIT", None)
         else:
             os.environ["LGPFORCE_JIT"] = before
+
+
+def _compiling() -> bool:
+    """Whether programs are compiled here (``lgpforce.jit``: not switched off, a compiler
+    found): what the benchmarks' compile-first runs are for."""
+    from lgpforce import jit
+
+    return jit.mode() != "off" and jit.compiler() is not None
 
 
 def skeleton_text_len(path: str) -> int:
@@ -399,11 +405,12 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     for package in (against, here):
         byte_compile(package)
     compile_program()  # (a previous release without lgpforce.jit ignores the cache entry)
-    if progress:
-        print("compiling this version's keyframe programs where the cache lacks them "
-              "(once per machine)", flush=True)
-    for path in sorted((root / "problems").glob("*.yaml")):
-        _solve_in_process(here, path.resolve(), max_length, timeout, LGPFORCE_JIT="wait")
+    if _compiling():  # this version's programs compiled first where the cache lacks them
+        if progress:
+            print("compiling this version's keyframe programs where the cache lacks them "
+                  "(once per machine)", flush=True)
+        for path in sorted((root / "problems").glob("*.yaml")):
+            _solve_in_process(here, path.resolve(), max_length, timeout, LGPFORCE_JIT="wait")
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}
@@ -536,7 +543,8 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
         for package in (against, here):
             byte_compile(package)
         then = run(against)
-    run(here, 1, LGPFORCE_JIT="wait")  # its closures compiled first (lgpforce.jit)
+    if _compiling():
+        run(here, 1, LGPFORCE_JIT="wait")  # its closures compiled first (lgpforce.jit)
     now = run(here)
     return [BoundRow(p, sk, n["median"], n["reason"], t["median"] if then else None)
             for (p, sk), n, t in zip(BOUND_CASES, now, then or now, strict=True)]
