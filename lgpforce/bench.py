@@ -378,11 +378,13 @@ def _solve_in_process(package_root: Path, problem: Path, max_length: int,
     """``python -m lgpforce solve PROBLEM --json`` with ``package_root`` first on the path
     (``env_``: more environment): the JSON line it prints and its wall time."""
     import json
-    import os
     import subprocess
     import sys
 
-    env = dict(os.environ, PYTHONPATH=str(package_root)) | env_
+    from lgpforce.cli import started_environment
+
+    # as a user starts it: each checkout's command sets its own defaults
+    env = started_environment() | {"PYTHONPATH": str(package_root)} | env_
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "lgpforce", "solve", str(problem), "--json",
                            "--max-length", str(max_length)], env=env, capture_output=True,
@@ -521,14 +523,16 @@ def bench_bound(root: Path, repeat: int = 3, against: Path | None = None) -> lis
     """Every :data:`BOUND_CASES` skeleton solved cold (median of ``repeat``) by this checkout
     and, with ``against``, by that one, each in one fresh process."""
     import json
-    import os
     import subprocess
     import sys
+
+    from lgpforce.cli import started_environment
 
     def run(package: Path, repeat: int = repeat, **env_: str) -> list[dict]:
         proc = subprocess.run([sys.executable, "-c", _BOUND_LOOP, str(root.resolve()),
                                str(repeat), json.dumps(BOUND_CASES)], capture_output=True,
-                              text=True, env=dict(os.environ, PYTHONPATH=str(package)) | env_,
+                              text=True,
+                              env=started_environment() | {"PYTHONPATH": str(package)} | env_,
                               cwd=package, timeout=1800)
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
         if proc.returncode != 0 or len(lines) != len(BOUND_CASES):

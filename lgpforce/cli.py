@@ -698,19 +698,43 @@ def _note_compiling() -> None:
               "and solve faster", file=sys.stderr)
 
 
+#: The environment the ``lgpforce`` command sets for itself and the processes it starts where
+#: it is not set already (:func:`console`): one OpenBLAS thread. Its programs are small (tens
+#: to hundreds of variables); a second thread in numpy's and MUMPS's BLAS only competes with
+#: the path worker for the two cores (docs/benchmarks.md: 15 of 15 problems as fast or faster
+#: in fresh processes, nut_fingers 0.30 -> 0.26 s).
+DEFAULT_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1"}
+#: The names of :data:`DEFAULT_ENVIRONMENT` that :func:`console` set in this process (they were
+#: unset).
+_DEFAULTED: set[str] = set()
+
+
+def started_environment() -> dict[str, str]:
+    """This process's environment without the defaults :func:`console` set in it: what
+    ``lgpforce bench`` starts the ``lgpforce`` commands it compares with (each sets its own)."""
+    import os
+
+    return {name: value for name, value in os.environ.items()
+            if not (name in _DEFAULTED and value == DEFAULT_ENVIRONMENT[name])}
+
+
 #: Commands that end without tearing the interpreter down (:func:`console`): they leave no
 #: server, thread or cluster behind.
 QUICK_EXIT = frozenset({"check", "solve", "skeletons", "verify", "certify", "export"})
 
 
 def console() -> None:
-    """The ``lgpforce`` command: :func:`main`, then, after the commands of
-    :data:`QUICK_EXIT`, an exit that skips the interpreter's teardown. Freeing a run's
-    CasADi graphs, solvers and Pinocchio models one by one takes 0.1-0.13 s a command (a
-    fourteenth of a search's); by then the outputs are written and closed, and the path
+    """The ``lgpforce`` command: :data:`DEFAULT_ENVIRONMENT` where unset, :func:`main`, then,
+    after the commands of :data:`QUICK_EXIT`, an exit that skips the interpreter's teardown.
+    Freeing a run's CasADi graphs, solvers and Pinocchio models one by one takes 0.1-0.13 s a
+    command (a fourteenth of a search's); by then the outputs are written and closed, and the path
     worker is stopped here, as the exit handlers would."""
     import os
 
+    for name, value in DEFAULT_ENVIRONMENT.items():  # before numpy and CasADi load their BLAS
+        if name not in os.environ:
+            os.environ[name] = value
+            _DEFAULTED.add(name)
     argv = sys.argv[1:]
     code = main(argv)
     if argv and argv[0] in QUICK_EXIT:

@@ -381,6 +381,9 @@ def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypat
     monkeypatch.setitem(sys.modules, "lgpforce.viewer", viewer)
     monkeypatch.setattr(path_worker, "shutdown", lambda: calls.append("worker"))
     monkeypatch.setattr(cli, "main", lambda argv: 0)
+    monkeypatch.setattr(cli, "_DEFAULTED", set())  # what console() sets is undone after
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
 
     def exit_(code: int) -> None:
         raise SystemExit(("os._exit", code))
@@ -402,6 +405,33 @@ def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypat
     assert run(["verify", "plan.json"]) == ("os._exit", 120)
     calls.clear()
     assert run(["view", "plan.json"]) == 0 and calls == []  # a normal exit
+
+
+def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
+    """``cli.console`` sets ``OPENBLAS_NUM_THREADS=1`` where it is unset (before numpy and
+    CasADi load their BLAS; the processes it starts inherit it) and keeps a value the user set;
+    the environment ``lgpforce bench`` starts the commands it compares with leaves out only the
+    default it set (each command sets its own)."""
+    import os
+
+    from lgpforce import cli
+
+    seen: list[str | None] = []
+    monkeypatch.setattr(cli, "main", lambda argv: seen.append(
+        os.environ.get("OPENBLAS_NUM_THREADS")) or 0)
+    monkeypatch.setattr(cli, "_DEFAULTED", set())
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "")  # (so that the teardown restores it)
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    monkeypatch.setattr(sys, "argv", ["lgpforce", "view", "plan.json"])  # a normal exit
+    with pytest.raises(SystemExit):
+        cli.console()
+    assert seen == ["1"] and os.environ["OPENBLAS_NUM_THREADS"] == "1"
+    assert "OPENBLAS_NUM_THREADS" not in cli.started_environment()
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    cli._DEFAULTED.clear()
+    with pytest.raises(SystemExit):
+        cli.console()
+    assert seen == ["1", "3"] and cli.started_environment()["OPENBLAS_NUM_THREADS"] == "3"
 
 
 def test_two_objects_footprints_are_one_group_of_disc_pair_gaps() -> None:
