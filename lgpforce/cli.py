@@ -701,8 +701,8 @@ def _note_compiling() -> None:
 #: The environment the ``lgpforce`` command sets for itself and the processes it starts where
 #: it is not set already (:func:`console`): one OpenBLAS thread. Its programs are small (tens
 #: to hundreds of variables); a second thread in numpy's and MUMPS's BLAS only competes with
-#: the path worker for the two cores (docs/benchmarks.md: 15 of 15 problems as fast or faster
-#: in fresh processes, nut_fingers 0.30 -> 0.26 s).
+#: the path worker for the two cores (docs/benchmarks.md: in fresh processes nothing slower
+#: beyond the noise, nut_fingers 0.33 -> 0.26 s; the same answers bit for bit).
 DEFAULT_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1"}
 #: The names of :data:`DEFAULT_ENVIRONMENT` that :func:`console` set in this process (they were
 #: unset).
