@@ -704,6 +704,9 @@ def _note_compiling() -> None:
 #: the path worker for the two cores (docs/benchmarks.md: in fresh processes nothing slower
 #: beyond the noise, nut_fingers 0.33 -> 0.26 s; the same answers bit for bit).
 DEFAULT_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1"}
+#: Variables that, when set, say how many threads OpenBLAS runs (it reads them in this order):
+#: the user's choice, which the default does not override.
+_BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
 #: The names of :data:`DEFAULT_ENVIRONMENT` that :func:`console` set in this process (they were
 #: unset).
 _DEFAULTED: set[str] = set()
@@ -724,7 +727,8 @@ QUICK_EXIT = frozenset({"check", "solve", "skeletons", "verify", "certify", "exp
 
 
 def console() -> None:
-    """The ``lgpforce`` command: :data:`DEFAULT_ENVIRONMENT` where unset, :func:`main`, then,
+    """The ``lgpforce`` command: :data:`DEFAULT_ENVIRONMENT` where unset (OpenBLAS's thread
+    count where none of the variables it reads is set), :func:`main`, then,
     after the commands of :data:`QUICK_EXIT`, an exit that skips the interpreter's teardown.
     Freeing a run's CasADi graphs, solvers and Pinocchio models one by one takes 0.1-0.13 s a
     command (a fourteenth of a search's); by then the outputs are written and closed, and the path
@@ -732,7 +736,8 @@ def console() -> None:
     import os
 
     for name, value in DEFAULT_ENVIRONMENT.items():  # before numpy and CasADi load their BLAS
-        if name not in os.environ:
+        told = _BLAS_THREAD_VARIABLES if name in _BLAS_THREAD_VARIABLES else (name,)
+        if not any(variable in os.environ for variable in told):
             os.environ[name] = value
             _DEFAULTED.add(name)
     argv = sys.argv[1:]

@@ -409,9 +409,10 @@ def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypat
 
 def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
     """``cli.console`` sets ``OPENBLAS_NUM_THREADS=1`` where it is unset (before numpy and
-    CasADi load their BLAS; the processes it starts inherit it) and keeps a value the user set;
-    the environment ``lgpforce bench`` starts the commands it compares with leaves out only the
-    default it set (each command sets its own)."""
+    CasADi load their BLAS; the processes it starts inherit it) and keeps a value the user set,
+    also one given through ``OMP_NUM_THREADS`` (which OpenBLAS reads when its own variable is
+    unset); the environment ``lgpforce bench`` starts the commands it compares with leaves out
+    only the default it set (each command sets its own)."""
     import os
 
     from lgpforce import cli
@@ -420,8 +421,9 @@ def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
     monkeypatch.setattr(cli, "main", lambda argv: seen.append(
         os.environ.get("OPENBLAS_NUM_THREADS")) or 0)
     monkeypatch.setattr(cli, "_DEFAULTED", set())
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "")  # (so that the teardown restores it)
-    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
+        monkeypatch.setenv(name, "")  # (so that the teardown restores it)
+        monkeypatch.delenv(name)
     monkeypatch.setattr(sys, "argv", ["lgpforce", "view", "plan.json"])  # a normal exit
     with pytest.raises(SystemExit):
         cli.console()
@@ -432,6 +434,12 @@ def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
     with pytest.raises(SystemExit):
         cli.console()
     assert seen == ["1", "3"] and cli.started_environment()["OPENBLAS_NUM_THREADS"] == "3"
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")  # the user's choice for OpenBLAS too
+    cli._DEFAULTED.clear()
+    with pytest.raises(SystemExit):
+        cli.console()
+    assert seen == ["1", "3", None] and "OPENBLAS_NUM_THREADS" not in os.environ
 
 
 def test_two_objects_footprints_are_one_group_of_disc_pair_gaps() -> None:
