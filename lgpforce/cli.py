@@ -698,27 +698,27 @@ def _note_compiling() -> None:
               "and solve faster", file=sys.stderr)
 
 
-#: The environment the ``lgpforce`` command sets for itself and the processes it starts where
-#: it is not set already (:func:`console`): one OpenBLAS thread. Its programs are small (tens
-#: to hundreds of variables); a second thread in numpy's and MUMPS's BLAS only competes with
-#: the path worker for the two cores (docs/benchmarks.md: in fresh processes nothing slower
-#: beyond the noise, nut_fingers 0.33 -> 0.26 s; the same answers bit for bit).
-DEFAULT_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1"}
-#: Variables that, when set, say how many threads OpenBLAS runs (it reads them in this order):
-#: the user's choice, which the default does not override.
-_BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
-#: The names of :data:`DEFAULT_ENVIRONMENT` that :func:`console` set in this process (they were
-#: unset).
-_DEFAULTED: set[str] = set()
+#: OpenBLAS's thread count for the ``lgpforce`` command and the processes it starts, where the
+#: user set none of :data:`BLAS_THREAD_VARIABLES` (:func:`console`). Its programs are small
+#: (tens to hundreds of variables); a second thread in numpy's and MUMPS's BLAS only competes
+#: with the path worker for the two cores (docs/benchmarks.md: in fresh processes nothing
+#: slower beyond the noise, nut_fingers 0.33 -> 0.26 s; the same answers bit for bit).
+BLAS_THREADS = "1"
+#: The variables OpenBLAS reads its thread count from, in its order: the user's choice.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+#: Whether :func:`console` set ``OPENBLAS_NUM_THREADS`` in this process.
+_SET_BLAS_THREADS = False
 
 
 def started_environment() -> dict[str, str]:
-    """This process's environment without the defaults :func:`console` set in it: what
+    """This process's environment without the thread count :func:`console` set in it: what
     ``lgpforce bench`` starts the ``lgpforce`` commands it compares with (each sets its own)."""
     import os
 
-    return {name: value for name, value in os.environ.items()
-            if not (name in _DEFAULTED and value == DEFAULT_ENVIRONMENT[name])}
+    env = dict(os.environ)
+    if _SET_BLAS_THREADS and env.get("OPENBLAS_NUM_THREADS") == BLAS_THREADS:
+        del env["OPENBLAS_NUM_THREADS"]
+    return env
 
 
 #: Commands that end without tearing the interpreter down (:func:`console`): they leave no
@@ -727,19 +727,17 @@ QUICK_EXIT = frozenset({"check", "solve", "skeletons", "verify", "certify", "exp
 
 
 def console() -> None:
-    """The ``lgpforce`` command: :data:`DEFAULT_ENVIRONMENT` where unset (OpenBLAS's thread
-    count where none of the variables it reads is set), :func:`main`, then,
-    after the commands of :data:`QUICK_EXIT`, an exit that skips the interpreter's teardown.
-    Freeing a run's CasADi graphs, solvers and Pinocchio models one by one takes 0.1-0.13 s a
-    command (a fourteenth of a search's); by then the outputs are written and closed, and the path
-    worker is stopped here, as the exit handlers would."""
+    """The ``lgpforce`` command: :data:`BLAS_THREADS` unless the user chose, :func:`main`,
+    then, after the commands of :data:`QUICK_EXIT`, an exit that skips the interpreter's
+    teardown. Freeing a run's CasADi graphs, solvers and Pinocchio models one by one takes
+    0.1-0.13 s a command (a fourteenth of a search's); by then the outputs are written and
+    closed, and the path worker is stopped here, as the exit handlers would."""
     import os
 
-    for name, value in DEFAULT_ENVIRONMENT.items():  # before numpy and CasADi load their BLAS
-        told = _BLAS_THREAD_VARIABLES if name in _BLAS_THREAD_VARIABLES else (name,)
-        if not any(variable in os.environ for variable in told):
-            os.environ[name] = value
-            _DEFAULTED.add(name)
+    global _SET_BLAS_THREADS
+    if not any(name in os.environ for name in BLAS_THREAD_VARIABLES):
+        os.environ["OPENBLAS_NUM_THREADS"] = BLAS_THREADS  # before numpy and CasADi load BLAS
+        _SET_BLAS_THREADS = True
     argv = sys.argv[1:]
     code = main(argv)
     if argv and argv[0] in QUICK_EXIT:

@@ -381,7 +381,7 @@ def test_the_quick_exit_stops_a_live_viewer_and_reports_a_failed_flush(monkeypat
     monkeypatch.setitem(sys.modules, "lgpforce.viewer", viewer)
     monkeypatch.setattr(path_worker, "shutdown", lambda: calls.append("worker"))
     monkeypatch.setattr(cli, "main", lambda argv: 0)
-    monkeypatch.setattr(cli, "_DEFAULTED", set())  # what console() sets is undone after
+    monkeypatch.setattr(cli, "_SET_BLAS_THREADS", False)  # what console() sets is undone after
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "")
     monkeypatch.delenv("OPENBLAS_NUM_THREADS")
 
@@ -420,7 +420,7 @@ def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
     seen: list[str | None] = []
     monkeypatch.setattr(cli, "main", lambda argv: seen.append(
         os.environ.get("OPENBLAS_NUM_THREADS")) or 0)
-    monkeypatch.setattr(cli, "_DEFAULTED", set())
+    monkeypatch.setattr(cli, "_SET_BLAS_THREADS", False)
     for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
         monkeypatch.setenv(name, "")  # (so that the teardown restores it)
         monkeypatch.delenv(name)
@@ -430,13 +430,13 @@ def test_the_command_runs_one_blas_thread_unless_told(monkeypatch) -> None:
     assert seen == ["1"] and os.environ["OPENBLAS_NUM_THREADS"] == "1"
     assert "OPENBLAS_NUM_THREADS" not in cli.started_environment()
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
-    cli._DEFAULTED.clear()
+    cli._SET_BLAS_THREADS = False
     with pytest.raises(SystemExit):
         cli.console()
     assert seen == ["1", "3"] and cli.started_environment()["OPENBLAS_NUM_THREADS"] == "3"
     monkeypatch.delenv("OPENBLAS_NUM_THREADS")
     monkeypatch.setenv("OMP_NUM_THREADS", "4")  # the user's choice for OpenBLAS too
-    cli._DEFAULTED.clear()
+    cli._SET_BLAS_THREADS = False
     with pytest.raises(SystemExit):
         cli.console()
     assert seen == ["1", "3", None] and "OPENBLAS_NUM_THREADS" not in os.environ
