@@ -1628,8 +1628,7 @@ class _Hessian:
             self._fn = self._extended(self.base)
         if self._fn is None:
             nlp = self.nlp
-            self._fn = lagrangian_hessian(nlp["x"], nlp["p"] if "p" in nlp else ca.SX(0, 1),
-                                          nlp["f"], nlp["g"])
+            self._fn = lagrangian_hessian(nlp["x"], _parameters(nlp), nlp["f"], nlp["g"])
         return self._fn
 
     def compiled(self, options: SolveOptions, callback: ca.Callback) -> Any:
@@ -1655,7 +1654,7 @@ class _Hessian:
         x, g = nlp["x"], nlp["g"]
         nx, ng = x.shape[0], g.shape[0]
         n_p = base.variables
-        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        p = _parameters(nlp)
         rest = self.added(base, "added_hessian")
         X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
         LF, LG = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
@@ -1670,7 +1669,7 @@ class _Hessian:
         compiled library where the cache holds it (``lgpforce.jit.derivatives``, the same
         values bit for bit), else generated here (and the library requested)."""
         nlp = self.nlp
-        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        p = _parameters(nlp)
         g_rest = nlp["g"][base.rows:]
         if self._added is None:  # looked up once
             fn = ca.Function("added", [nlp["x"], p], [base.objective, g_rest], ["x", "p"],
@@ -1725,7 +1724,7 @@ class _BuiltPrefix:
             return None
         prefix = self.program._solver.get_function("nlp_jac_g")
         nx = nlp["x"].shape[0]
-        p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+        p = _parameters(nlp)
         rest = hessian.added(self, "added_jac_g")
         X, P = ca.MX.sym("x", nx), ca.MX.sym("p", p.shape[0])
         g_prefix, J_prefix = prefix(X[:self.variables], P)
@@ -2124,10 +2123,15 @@ def _fresh_inputs(fn: Any) -> tuple[Any, Any]:
     return x, ca.SX.sym("p", fn.nnz_in(1)) if fn.nnz_in(1) else ca.SX(0, 1)
 
 
+def _parameters(nlp: dict) -> Any:
+    """A program's parameters (a robust program's margin level), or none (an empty SX)."""
+    return nlp["p"] if "p" in nlp else ca.SX(0, 1)
+
+
 def program_function(nlp: dict) -> Any:
     """The keyframe program ``nlp`` as one SX function ``nlp: x, p -> f, g`` (``p`` empty
     for a nominal program): what ``lgpforce.jit`` compiles and keys a library by."""
-    p = nlp["p"] if "p" in nlp else ca.SX(0, 1)
+    p = _parameters(nlp)
     return ca.Function("nlp", [nlp["x"], p], [nlp["f"], nlp["g"]], ["x", "p"], ["f", "g"])
 
 
