@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from lgpforce.problem import Box, Cylinder, Object
+from lgpforce.tracing import traced
 
 PAD_MARGIN = 0.012  # m: the pad centre stays this far inside an edge or handle end
 TOP_DEPTH = 0.04  # m: a top grasp reaches at most this deep below the top face
@@ -59,6 +60,14 @@ class GraspFamily:
         corners = itertools.product(*zip(self.lower, self.upper, strict=True))
         return max(float(np.linalg.norm(self.pose(np.array(c, float))[1])) for c in corners)
 
+    @property
+    def trace_key(self) -> tuple:
+        """What :meth:`pose` depends on besides its parameters (its traces are keyed by it)."""
+        shape = self.shape
+        dims = (shape.radius, shape.height) if isinstance(shape, Cylinder) else tuple(shape.size)
+        return (self.family, type(shape).__name__, dims, len(self.names))
+
+    @traced
     def pose(self, params: Any) -> tuple[Any, Any]:
         """Pose (R, p) of the grasp frame in the object frame (numpy or CasADi)."""
         symbolic = isinstance(params, ca.SX | ca.MX)

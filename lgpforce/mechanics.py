@@ -49,6 +49,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lgpforce.tracing import traced
+
 __all__ = [
     "GRAVITY",
     "NORMAL_FROM_LOAD",
@@ -271,11 +273,13 @@ def inverse_transform_wrench(R: ArrayLike, p: ArrayLike, w_A: ArrayLike) -> np.n
     return _inverse_transform_wrench(_NumpyOps, _np(R), _np(p), _np(w_A))
 
 
+@traced
 def transform_wrench_ca(R: Any, p: Any, w_B: Any) -> CasadiExpr:
     """CasADi form of :func:`transform_wrench` (R 3x3, p 3, w 6; returns a 6x1 column)."""
     return _transform_wrench(_CasadiOps, _ca(R), _col(p), _col(w_B))
 
 
+@traced
 def inverse_transform_wrench_ca(R: Any, p: Any, w_A: Any) -> CasadiExpr:
     """CasADi form of :func:`inverse_transform_wrench`."""
     return _inverse_transform_wrench(_CasadiOps, _ca(R), _col(p), _col(w_A))
@@ -286,6 +290,7 @@ def point_force_wrench(point: ArrayLike, force: ArrayLike) -> np.ndarray:
     return _point_force_wrench(_NumpyOps, _np(point), _np(force))
 
 
+@traced
 def point_force_wrench_ca(point: Any, force: Any) -> CasadiExpr:
     """CasADi form of :func:`point_force_wrench`."""
     return _point_force_wrench(_CasadiOps, _col(point), _col(force))
@@ -298,6 +303,7 @@ def gravity_wrench(mass: ArrayLike, com_point: ArrayLike, g: float = GRAVITY) ->
     return point_force_wrench(com_point, force)
 
 
+@traced
 def gravity_wrench_ca(mass: Any, com_point: Any, g: float = GRAVITY) -> CasadiExpr:
     """CasADi form of :func:`gravity_wrench` (``mass`` may be symbolic)."""
     m = _ca(mass)
@@ -377,6 +383,7 @@ def limit_surface_residual(
     return load - cap**2
 
 
+@traced
 def limit_surface_residual_ca(w_contact: Any, mu: Any, N: Any, r: Any, pads: Any = 1) -> CasadiExpr:
     """Smooth NLP constraint ``fx^2 + fz^2 + (my/k)^2 - (n mu N)^2 <= 0`` (with ``N >= 0``).
 
@@ -387,6 +394,7 @@ def limit_surface_residual_ca(w_contact: Any, mu: Any, N: Any, r: Any, pads: Any
     return load - cap**2
 
 
+@traced
 def limit_surface_value_ca(w_contact: Any, mu: Any, N: Any, r: Any, pads: Any = 1) -> CasadiExpr:
     """Ratio form of the limit surface (for reporting); same edge cases as the numpy form."""
     fx, fz, my = _friction_components(_CasadiOps, _col(w_contact))
@@ -455,6 +463,7 @@ def joint_torques(J: ArrayLike, w: ArrayLike, g: ArrayLike) -> np.ndarray:
     return _joint_torques(_NumpyOps, _np(J), _np(w), _np(g))
 
 
+@traced
 def joint_torques_ca(J: Any, w: Any, g: Any) -> CasadiExpr:
     """CasADi form of :func:`joint_torques`."""
     return _joint_torques(_CasadiOps, _ca(J), _col(w), _col(g))
@@ -466,12 +475,14 @@ def torque_limit_value(J: ArrayLike, w: ArrayLike, g: ArrayLike, tau_lim: ArrayL
     return np.max(np.abs(tau) / _np(tau_lim), axis=-1)
 
 
+@traced
 def torque_limit_value_ca(J: Any, w: Any, g: Any, tau_lim: Any) -> CasadiExpr:
     """CasADi form of :func:`torque_limit_value` (for reporting; not smooth)."""
     tau = joint_torques_ca(J, w, g)
     return ca.mmax(ca.fabs(tau) / _col(tau_lim))
 
 
+@traced
 def torque_limit_residuals_ca(J: Any, w: Any, g: Any, tau_lim: Any) -> CasadiExpr:
     """NLP residuals ``[tau - tau_lim; -tau - tau_lim] <= 0`` (2n x 1)."""
     tau = joint_torques_ca(J, w, g)

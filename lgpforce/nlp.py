@@ -33,6 +33,7 @@ from lgpforce.robust import Perturbation, edge_distance
 from lgpforce.scene import GRASP_FRAME, HAND_FRAME, Scene, box_corners, footprint_discs, height
 from lgpforce.skeleton import Action, Skeleton
 from lgpforce.spatial import homogeneous, orientation_residual, rot_z
+from lgpforce.tracing import traced
 
 Pose = tuple[Any, Any]  # (R 3x3, p 3x1), CasADi SX or numpy
 
@@ -944,16 +945,11 @@ class Compiler:
         """Spheres (centres: the columns of ``C``, radii ``r``) stay off object ``obj``."""
         obj_info = self.scene.object(obj)
         R_o, p_o = self.pose(obj)
-        k = C.shape[1]
-        local = ca.SX(R_o).T @ (C - ca.repmat(ca.SX(p_o), 1, k))
         shape = obj_info.shape
-        if shape.type == "cylinder":
-            half = None
-            radial = ca.sqrt(local[0, :] ** 2 + local[1, :] ** 2 + 1e-12) - shape.radius
-        else:
-            half = (shape.size[0] / 2, shape.size[1] / 2)
-            radial = None
-        gap = _solid_gap(local, r, height(obj_info), half, radial)
+        cylinder = shape.type == "cylinder"
+        half = None if cylinder else (shape.size[0] / 2, shape.size[1] / 2)
+        gap = _gap_to_solid(ca.SX(R_o), ca.SX(p_o), C, r, height(obj_info), half,
+                            shape.radius if cylinder else None)
         self.add(label, gap.T, 0.0, np.inf, "geometry")
 
     def apart(self, obj: str, pose: Pose, ignore: set[str], label: str) -> None:
@@ -1414,12 +1410,14 @@ def _disc_centres(pose: Pose, discs: Any) -> Any:
     return _spheres_at(ca.SX(pose[0]), ca.SX(pose[1]).reshape((3, 1)), local)
 
 
+@traced
 def _spheres_at(R: Any, p: Any, centres: np.ndarray) -> Any:
     """World centres (3 x n, one column each) of spheres with ``centres`` (n x 3) in the
     frame at (``R``, ``p``): one matrix product for all."""
     return R @ ca.DM(np.asarray(centres, float).T) + ca.repmat(p, 1, len(centres))
 
 
+@traced
 def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,
                radial: Any) -> Any:
     """Separation of spheres (centres: the columns of ``local``, 3 x k, in a solid's
@@ -1440,6 +1438,18 @@ def _solid_gap(local: Any, r: Any, h: float, half: tuple[float, float] | None,
         side = radial - r
     out = fmax(side, fmax(above, below))
     return out.reshape(-1) if numeric else out
+
+
+@traced
+def _gap_to_solid(R_o: Any, p_o: Any, C: Any, r: Any, h: float,
+                  half: tuple[float, float] | None, radius: float | None) -> Any:
+    """:func:`_solid_gap` of spheres (world centres: the columns of ``C``, radii ``r``) from
+    an upright box (``half`` extents) or cylinder (``radius``) of height ``h`` whose bottom
+    centre is at (``R_o``, ``p_o``)."""
+    local = R_o.T @ (C - ca.repmat(p_o, 1, C.shape[1]))
+    radial = (None if radius is None
+              else ca.sqrt(local[0, :] ** 2 + local[1, :] ** 2 + 1e-12) - radius)
+    return _solid_gap(local, r, h, half, radial)
 
 
 # --- solving ------------------------------------------------------------------------------

@@ -11,6 +11,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from lgpforce.tracing import traced
+
 try:  # the kernel np.linalg.solve calls for a vector right-hand side
     from numpy.linalg import _umath_linalg
 except ImportError:  # pragma: no cover - a numpy without the private module
@@ -75,6 +77,7 @@ def compose_ca(Ra: Any, pa: Any, Rb: Any, pb: Any) -> tuple[Any, Any]:
     return Ra @ Rb, Ra @ pb + pa
 
 
+@traced
 def orientation_residual(R: Any, R_target: Any) -> Any:
     """Rotation-vector (log map) error of ``R`` relative to ``R_target``: zero iff equal.
 

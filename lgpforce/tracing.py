@@ -1,0 +1,133 @@
+"""Symbolic helpers evaluated through a CasADi function traced once per argument layout.
+
+Building an SX expression from Python costs 30-90 µs per CasADi call on this stack (CasADi
+3.8's overloaded SWIG dispatch, whatever the size of the operands), so a helper such as
+:func:`lgpforce.spatial.orientation_residual` pays for its ~35 calls every time a skeleton
+is compiled. :func:`traced` wraps such a helper: the first call with a given layout of
+arguments runs it once on SX placeholders and keeps the result as a ``casadi.Function``;
+later calls cost one function call, whose symbolic evaluation builds the helper's
+operations on the actual operands in C++, with CasADi's usual simplifications.
+
+The *layout* is, per argument: an SX that is not all constants is an input, keyed by its
+sparsity; anything else is baked into the trace as the helper would have used it, keyed by
+value (numbers, tuples, ``None``, numpy arrays, DMs and all-constant SX, an object's
+``trace_key``). Calls without a symbolic SX argument run the helper itself (numbers in,
+numbers out). A helper may return one expression or a tuple of them; one whose result reads
+symbols other than its arguments is not traced (it runs directly).
+
+What a trace cannot reproduce is a simplification CasADi makes while building because an
+operand is a constant: an input that mixes constants with expressions arrives as a
+placeholder, so the trace may keep an operation that building directly would fold or
+rewrite (the same values, another graph). The traced helpers are those for which the
+whole compiled programs come out the same, operation for operation: ``tests/test_tracing.py``
+compiles representative skeletons with tracing on and off (:data:`ENABLED`) and compares
+the serialised functions, so the derivatives, the compiled libraries' digests and every
+iterate stay what they were. (A :class:`lgpforce.nlp.Load`'s signed sum of wrenches is not
+traced for this reason: its terms mix constant entries with expressions.)
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import casadi as ca
+import numpy as np
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: Traced functions kept per helper: layouts beyond this (e.g. ever new numpy constants) run
+#: the helper directly rather than grow the cache without bound.
+MAX_LAYOUTS = 256
+#: Off: every helper runs directly (the tests compare the two).
+ENABLED = True
+_UNTRACED = object()
+
+
+def _static_key(value: Any) -> Any:
+    """A hashable stand-in for an argument baked into the trace: numeric matrices and arrays
+    by their values; an object with a ``trace_key`` (e.g. a grasp family) by that key."""
+    if isinstance(value, ca.SX | ca.DM):  # an SX of constants only, or a DM
+        m = ca.evalf(value) if isinstance(value, ca.SX) else value
+        sp = m.sparsity()
+        return (type(value).__name__, m.shape, tuple(sp.colind()), tuple(sp.row()),
+                np.asarray(m.nonzeros(), float).tobytes())
+    if isinstance(value, np.ndarray):
+        return ("ndarray", value.dtype.str, value.shape, value.tobytes())
+    if isinstance(value, float):  # -0.0 and 0.0 apart (they are equal as keys)
+        return ("float", value.hex())
+    if isinstance(value, list | tuple):
+        return (type(value).__name__, tuple(_static_key(v) for v in value))
+    key = getattr(value, "trace_key", None)
+    if key is not None:
+        return (type(value).__name__, key)
+    hash(value)  # a TypeError here means the helper takes an argument it cannot key
+    return value
+
+
+def _is_input(value: Any) -> bool:
+    """An SX argument that is not all constants: a placeholder in the trace."""
+    return isinstance(value, ca.SX) and not value.is_constant()
+
+
+def _input_key(m: ca.SX) -> tuple:
+    rows, cols = m.shape
+    if m.nnz() == rows * cols:  # dense: the shape says it all
+        return (rows, cols)
+    sp = m.sparsity()
+    return (rows, cols, tuple(sp.colind()), tuple(sp.row()))
+
+
+def traced(fn: F) -> F:
+    """``fn`` evaluated, for symbolic SX arguments, through a function traced once per
+    layout."""
+    cache: dict[tuple, tuple[ca.Function, bool] | None] = {}
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any) -> Any:
+        inputs = [_is_input(a) for a in args]
+        if not ENABLED or not any(inputs):
+            return fn(*args)
+        key = tuple(_input_key(a) if given else _static_key(a)
+                    for a, given in zip(args, inputs, strict=True))
+        entry = cache.get(key, _UNTRACED)
+        if entry is _UNTRACED:
+            if len(cache) >= MAX_LAYOUTS:
+                return fn(*args)
+            entry = cache[key] = _trace(fn, args, inputs)
+        if entry is None:
+            return fn(*args)
+        function, several = entry
+        out = function(*[a for a, given in zip(args, inputs, strict=True) if given])
+        if not several:
+            return out
+        return tuple(out) if isinstance(out, list | tuple) else (out,)
+
+    wrapper.traces = cache  # type: ignore[attr-defined]
+    return wrapper  # type: ignore[return-value]
+
+
+def _name(fn: Callable[..., Any]) -> str:
+    """A valid CasADi function name for ``fn``'s traces (no leading or repeated underscores)."""
+    return "traced_" + re.sub("_+", "_", fn.__name__).strip("_")
+
+
+def _trace(fn: Callable[..., Any], args: tuple, inputs: list[bool]
+           ) -> tuple[ca.Function, bool] | None:
+    """The function of ``fn`` at this layout (the symbolic arguments replaced by
+    placeholders of their sparsity, the others as given), and whether it returns a tuple;
+    None when ``fn``'s result is not a function of those arguments alone (it reads other
+    symbols)."""
+    placeholders = [ca.SX.sym(f"a{i}", a.sparsity()) if given else a
+                    for i, (a, given) in enumerate(zip(args, inputs, strict=True))]
+    out = fn(*placeholders)
+    several = isinstance(out, tuple)
+    outputs = [ca.SX(o) for o in (out if several else (out,))]
+    symbols = [p for p, given in zip(placeholders, inputs, strict=True) if given]
+    try:
+        function = ca.Function(_name(fn), symbols, outputs)
+    except RuntimeError:  # free symbols: the helper closes over expressions of its own
+        return None
+    return function, several
