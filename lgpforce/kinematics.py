@@ -450,7 +450,7 @@ class ArmKinematics:
                 raise KinematicsError(
                     f"q has shape {q.shape}: expected a vector of length nq={self._nq}"
                 )
-            return cs.reshape(q, self._nq, 1)
+            return q if q.size2() == 1 else cs.reshape(q, self._nq, 1)
         arr = np.asarray(q, dtype=float)
         if arr.size != self._nq or arr.ndim > 2 or (arr.ndim == 2 and min(arr.shape) != 1):
             raise KinematicsError(

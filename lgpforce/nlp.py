@@ -368,8 +368,10 @@ class Compiler:
             value: Any = None, limit: float = 0.0) -> None:
         """Constraint ``lb <= expr <= ub``; ``value <= limit`` is what a report shows (by
         default the rows' worst excess over their bounds, and ``limit`` 0)."""
-        expr = ca.vec(ca.SX(expr))
-        n = expr.shape[0]
+        expr = ca.SX(expr)  # a copy: the group's rows stay what they were added as
+        if expr.size2() != 1:  # (a column is its own vec)
+            expr = ca.vec(expr)
+        n = expr.size1()
         lb = np.broadcast_to(np.asarray(lb, float).reshape(-1), (n,)).copy()
         ub = np.broadcast_to(np.asarray(ub, float).reshape(-1), (n,)).copy()
         if value is None:
