@@ -6,7 +6,10 @@ Building an SX expression from Python costs 30-90 µs per CasADi call on this st
 is compiled. :func:`traced` wraps such a helper: the first call with a given layout of
 arguments runs it once on SX placeholders and keeps the result as a ``casadi.Function``;
 later calls cost one function call, whose symbolic evaluation builds the helper's
-operations on the actual operands in C++, with CasADi's usual simplifications.
+operations on the actual operands in C++, with CasADi's usual simplifications. Each trace is
+also stored in the on-disk cache (``trace-*.casadi``, named by lgpforce's source digest, the
+CasADi version, the helper and the layout), so a later process reads it (about 0.3 ms)
+instead of tracing again (about 1 ms).
 
 The *layout* is, per argument: an SX that is not all constants is an input, keyed by its
 sparsity; anything else is baked into the trace as the helper would have used it, keyed by
@@ -29,12 +32,15 @@ traced for this reason: its terms mix constant entries with expressions.)
 from __future__ import annotations
 
 import functools
+import pathlib
 import re
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
+
+from lgpforce.cache import cache_file, source_digest, write_atomically
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -44,6 +50,9 @@ MAX_LAYOUTS = 256
 #: Off: every helper runs directly (the tests compare the two).
 ENABLED = True
 _UNTRACED = object()
+#: Whether lgpforce's source files are still those this process imported (checked once,
+#: before the first trace is stored).
+_SOURCE_UNCHANGED: bool | None = None
 
 
 def _static_key(value: Any) -> Any:
@@ -96,7 +105,12 @@ def traced(fn: F) -> F:
         if entry is _UNTRACED:
             if len(cache) >= MAX_LAYOUTS:
                 return fn(*args)
-            entry = cache[key] = _trace(fn, args, inputs)
+            stored = _stored(fn, key)
+            entry = _load(stored)
+            if entry is None:
+                entry = _trace(fn, args, inputs)
+                _save(stored, entry)
+            cache[key] = entry
         if entry is None:
             return fn(*args)
         function, several = entry
@@ -107,6 +121,43 @@ def traced(fn: F) -> F:
 
     wrapper.traces = cache  # type: ignore[attr-defined]
     return wrapper  # type: ignore[return-value]
+
+
+def _stored(fn: Callable[..., Any], key: tuple) -> pathlib.Path | None:
+    """Where the on-disk cache keeps ``fn``'s trace for ``key``: named by lgpforce's source
+    as this process imported it and the CasADi version too, so changed code is a miss."""
+    import lgpforce
+
+    return cache_file("trace", repr((lgpforce.SOURCE_DIGEST, ca.__version__, fn.__module__,
+                                     fn.__qualname__, key)), ".casadi")
+
+
+def _load(path: pathlib.Path | None) -> tuple[ca.Function, bool] | None:
+    """A stored trace (None if there is none, or it does not read back)."""
+    if path is None:
+        return None
+    try:
+        data = path.read_bytes()
+        several, _, text = data.partition(b"\n")
+        return ca.Function.deserialize(text.decode()), several == b"tuple"
+    except (OSError, RuntimeError, UnicodeDecodeError):
+        return None
+
+
+def _save(path: pathlib.Path | None, entry: tuple[ca.Function, bool] | None) -> None:
+    """Store a new trace, unless lgpforce's source files changed since this process imported
+    them (its helpers may not be what the files now say)."""
+    global _SOURCE_UNCHANGED
+    if path is None or entry is None:
+        return
+    if _SOURCE_UNCHANGED is None:
+        import lgpforce
+
+        _SOURCE_UNCHANGED = source_digest() == lgpforce.SOURCE_DIGEST
+    if _SOURCE_UNCHANGED:
+        function, several = entry
+        write_atomically(path, (b"tuple" if several else b"one") + b"\n"
+                         + function.serialize().encode())
 
 
 def _name(fn: Callable[..., Any]) -> str:

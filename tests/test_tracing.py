@@ -125,3 +125,40 @@ def test_layouts_beyond_the_cap_run_the_helper_directly(monkeypatch: pytest.Monk
     for k in (1.0, 2.0, 3.0, 4.0):
         assert str(offset(x, k)) == f"(x+{k:g})"
     assert len(offset.traces) == 2
+
+
+@traced
+def _twice_plus(a, k: float):
+    return 2 * a + k
+
+
+def test_a_trace_is_stored_and_read_back_by_the_next_process(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+    monkeypatch.setattr(tracing, "_SOURCE_UNCHANGED", True)
+    x = ca.SX.sym("x", 2)
+    first = str(_twice_plus(x, 1.5))
+    assert len(list(tmp_path.glob("trace-*.casadi"))) == 1
+    # a new process: nothing in memory, the stored trace read instead of traced again
+    _twice_plus.traces.clear()
+
+    def no_trace(*_args):
+        raise AssertionError("traced again")
+
+    monkeypatch.setattr(tracing, "_trace", no_trace)
+    assert str(_twice_plus(x, 1.5)) == first == str(_twice_plus.__wrapped__(x, 1.5))
+    # other lgpforce sources: another name, so a miss (traced, not read)
+    _twice_plus.traces.clear()
+    monkeypatch.setattr("lgpforce.SOURCE_DIGEST", "changed")
+    with pytest.raises(AssertionError, match="traced again"):
+        _twice_plus(x, 1.5)
+
+
+def test_no_trace_is_stored_once_the_source_files_changed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+    monkeypatch.setattr(tracing, "_SOURCE_UNCHANGED", False)
+    _twice_plus.traces.clear()
+    out = _twice_plus(ca.SX.sym("y", 3), 0.5)
+    assert str(out) == str(_twice_plus.__wrapped__(ca.SX.sym("y", 3), 0.5))
+    assert not list(tmp_path.glob("trace-*"))
