@@ -1072,6 +1072,7 @@ def patch_generator_matrix_ca(
     return ca.horzcat(*cols)
 
 
+@traced
 def patch_equilibrium_residual_ca(
     points: Any,
     normals: Any,
