@@ -104,7 +104,7 @@ class DeferredGuess:
     Shared by the compilers forked from the one that asked, which have the same guesses."""
 
     __slots__ = ("robot", "target", "frame", "offset", "axis_only", "seed", "start", "value",
-                 "at")
+                 "at", "_joined")
 
     def __init__(self, robot: str, target: Pose, frame: str, offset: Any, axis_only: bool,
                  seed: int, start: np.ndarray | DeferredGuess, at: np.ndarray | None = None):
@@ -114,11 +114,15 @@ class DeferredGuess:
         #: being guessed); else taken when solved
         self.at = at
         self.value: np.ndarray | None = None
+        self._joined: Any = None  # the target as one column (built on first need)
 
     def depends_on(self, x: Any) -> bool:
         """Whether the target's value still to be taken depends on variable block ``x``."""
-        return self.at is None and bool(
-            ca.depends_on(ca.vertcat(ca.vec(self.target[0]), self.target[1]), x))
+        if self.at is not None:
+            return False
+        if self._joined is None:
+            self._joined = ca.vertcat(ca.vec(self.target[0]), self.target[1])
+        return bool(ca.depends_on(self._joined, x))
 
     def resolve(self, c: Compiler) -> np.ndarray:
         """The configuration (solved on first use; ``c``: a compiler holding the blocks the
@@ -386,7 +390,8 @@ class Compiler:
         if self._x_joined[0] != len(self._x):  # blocks are only ever appended
             self._x_joined = (len(self._x), ca.vertcat(*self._x))
         x = self._x_joined[1]
-        expr = ca.SX(expr)
+        if not isinstance(expr, ca.SX):
+            expr = ca.SX(expr)
         f = ca.Function("guess", [x], [expr], {"allow_free": True})
         return np.array(f(self._initial(expr)))
 
