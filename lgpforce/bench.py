@@ -214,8 +214,9 @@ class SearchRow:
 def calibration_seconds() -> float:
     """Wall time of 10^7 pure-Python additions at module level (the same loop as
     ``python -c 'exec("s=0\\nfor i in range(10**7): s+=i")'``): how fast this machine runs
-    right now (about 0.5 s on this project's machine when idle; a shared machine is often
-    several times slower), so that tables measured at different times can be compared."""
+    right now (1.9-2.0 s on this project's machine with nothing else running, 2026-12-15; a
+    shared machine slows it further), so that tables measured at different times can be
+    compared."""
     start = time.perf_counter()
     exec("s = 0\nfor i in range(10**7): s += i", {})  # globals, as the documented command
     return time.perf_counter() - start
@@ -227,7 +228,8 @@ def _machine(calibration: tuple[float, float] | None) -> str:
         return ""
     return (f" The calibration loop (10^7 pure-Python additions, "
             f"`lgpforce.bench.calibration_seconds`) took {calibration[0]:.2f} s before and "
-            f"{calibration[1]:.2f} s after the runs (about 0.5 s when this machine is idle).")
+            f"{calibration[1]:.2f} s after the runs (lower is faster: compare tables taken "
+            f"at similar values).")
 
 
 def bench_search(root: Path, repeat: int = 5, max_length: int = 7,
