@@ -14,9 +14,10 @@ instead of tracing again (about 1 ms).
 The *layout* is, per argument: an SX that is not all constants is an input, keyed by its
 sparsity; anything else is baked into the trace as the helper would have used it, keyed by
 value (numbers, tuples, ``None``, numpy arrays, DMs and all-constant SX, an object's
-``trace_key``). Calls without a symbolic SX argument run the helper itself (numbers in,
-numbers out). A helper may return one expression or a tuple of them; one whose result reads
-symbols other than its arguments is not traced (it runs directly).
+``trace_key``). Calls without a symbolic SX argument, with keyword arguments or with an
+argument that has no value to key it by run the helper itself (numbers in, numbers out). A
+helper may return one expression or a tuple of them; one whose result reads symbols other
+than its arguments, or that fails on placeholders, is not traced (it runs directly).
 
 What a trace cannot reproduce is a simplification CasADi makes while building because an
 operand is a constant: an input that mixes constants with expressions arrives as a
@@ -95,12 +96,15 @@ def traced(fn: F) -> F:
     cache: dict[tuple, tuple[ca.Function, bool] | None] = {}
 
     @functools.wraps(fn)
-    def wrapper(*args: Any) -> Any:
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
         inputs = [_is_input(a) for a in args]
-        if not ENABLED or not any(inputs):
+        if not ENABLED or kwargs or not any(inputs):  # (keywords: the helper itself)
+            return fn(*args, **kwargs)
+        try:
+            key = tuple(_input_key(a) if given else _static_key(a)
+                        for a, given in zip(args, inputs, strict=True))
+        except TypeError:  # an argument with no value to key it by: the helper itself
             return fn(*args)
-        key = tuple(_input_key(a) if given else _static_key(a)
-                    for a, given in zip(args, inputs, strict=True))
         entry = cache.get(key, _UNTRACED)
         if entry is _UNTRACED:
             if len(cache) >= MAX_LAYOUTS:
@@ -170,15 +174,15 @@ def _trace(fn: Callable[..., Any], args: tuple, inputs: list[bool]
     """The function of ``fn`` at this layout (the symbolic arguments replaced by
     placeholders of their sparsity, the others as given), and whether it returns a tuple;
     None when ``fn``'s result is not a function of those arguments alone (it reads other
-    symbols)."""
+    symbols) or the helper does not take placeholders."""
     placeholders = [ca.SX.sym(f"a{i}", a.sparsity()) if given else a
                     for i, (a, given) in enumerate(zip(args, inputs, strict=True))]
-    out = fn(*placeholders)
-    several = isinstance(out, tuple)
-    outputs = [ca.SX(o) for o in (out if several else (out,))]
-    symbols = [p for p, given in zip(placeholders, inputs, strict=True) if given]
-    try:
-        function = ca.Function(_name(fn), symbols, outputs)
-    except RuntimeError:  # free symbols: the helper closes over expressions of its own
+    try:  # a helper that cannot take placeholders (it reads their values) runs directly
+        out = fn(*placeholders)
+        several = isinstance(out, tuple)
+        outputs = [ca.SX(o) for o in (out if several else (out,))]
+        symbols = [p for p, given in zip(placeholders, inputs, strict=True) if given]
+        # (free symbols: the helper closes over expressions of its own)
+        return ca.Function(_name(fn), symbols, outputs), several
+    except (RuntimeError, TypeError, ValueError, NotImplementedError):
         return None
-    return function, several

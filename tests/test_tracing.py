@@ -162,3 +162,25 @@ def test_no_trace_is_stored_once_the_source_files_changed(
     out = _twice_plus(ca.SX.sym("y", 3), 0.5)
     assert str(out) == str(_twice_plus.__wrapped__(ca.SX.sym("y", 3), 0.5))
     assert not list(tmp_path.glob("trace-*"))
+
+
+def test_keywords_unkeyable_arguments_and_value_readers_run_the_helper_itself() -> None:
+    @traced
+    def scaled(a, k=2.0, table=None):
+        return k * a + (table["shift"] if table else 0.0)
+
+    x = ca.SX.sym("x")
+    assert str(scaled(x, k=3.0)) == "(3*x)"  # a keyword: no trace
+    assert str(scaled(x, 3.0, {"shift": 1.0})) == "((3*x)+1)"  # a dict: no key
+    assert not scaled.traces
+
+    @traced
+    def clipped(a):
+        return a if float(ca.evalf(a[0])) > 0 else -a  # reads a value: fails on a symbol
+
+    y = ca.vertcat(ca.SX.sym("y"), ca.SX(2.0))
+    with pytest.raises(RuntimeError):
+        clipped.__wrapped__(y)  # directly, too: the helper's own error, not the trace's
+    with pytest.raises(RuntimeError):
+        clipped(y)
+    assert list(clipped.traces.values()) == [None]
