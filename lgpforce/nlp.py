@@ -1707,7 +1707,7 @@ class _Hessian:
         if exact is None:
             return None
         nx, ng = self.nlp["x"].shape[0], self.nlp["g"].shape[0]
-        npar = self.nlp["p"].shape[0] if "p" in self.nlp else 0
+        npar = _parameters(self.nlp).shape[0]
         x, p = ca.MX.sym("x", nx + n_slack), ca.MX.sym("p", npar)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", len(rows))
         fold = ca.DM(ca.Sparsity.triplet(ng, len(rows), [int(r) for r in rows],
@@ -1760,7 +1760,7 @@ class _IterationCap(ca.Callback):
         ca.Callback.__init__(self)
         self.sizes = {"x": nlp["x"].shape[0], "lam_x": nlp["x"].shape[0],
                       "g": nlp["g"].shape[0], "lam_g": nlp["g"].shape[0], "f": 1,
-                      "lam_p": nlp["p"].shape[0] if "p" in nlp else 0}
+                      "lam_p": _parameters(nlp).shape[0]}
         self.limit: int | None = None
         self.count = 0
         self.construct("iteration_cap", {})
