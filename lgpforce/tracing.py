@@ -61,9 +61,7 @@ def _static_key(value: Any) -> Any:
     by their values; an object with a ``trace_key`` (e.g. a grasp family) by that key."""
     if isinstance(value, ca.SX | ca.DM):  # an SX of constants only, or a DM
         m = ca.evalf(value) if isinstance(value, ca.SX) else value
-        sp = m.sparsity()
-        return (type(value).__name__, m.shape, tuple(sp.colind()), tuple(sp.row()),
-                np.asarray(m.nonzeros(), float).tobytes())
+        return (type(value).__name__, _pattern(m), np.asarray(m.nonzeros(), float).tobytes())
     if isinstance(value, np.ndarray):
         return ("ndarray", value.dtype.str, value.shape, value.tobytes())
     if isinstance(value, float):  # -0.0 and 0.0 apart (they are equal as keys)
@@ -82,7 +80,9 @@ def _is_input(value: Any) -> bool:
     return isinstance(value, ca.SX) and not value.is_constant()
 
 
-def _input_key(m: ca.SX) -> tuple:
+def _pattern(m: ca.SX | ca.DM) -> tuple:
+    """A matrix's sparsity pattern as a key: its shape, and where it is not dense its
+    column starts and rows."""
     rows, cols = m.shape
     if m.nnz() == rows * cols:  # dense: the shape says it all
         return (rows, cols)
@@ -101,7 +101,7 @@ def traced(fn: F) -> F:
         if not ENABLED or kwargs or not any(inputs):  # (keywords: the helper itself)
             return fn(*args, **kwargs)
         try:
-            key = tuple(_input_key(a) if given else _static_key(a)
+            key = tuple(_pattern(a) if given else _static_key(a)
                         for a, given in zip(args, inputs, strict=True))
         except TypeError:  # an argument with no value to key it by: the helper itself
             return fn(*args)
