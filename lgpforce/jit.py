@@ -508,14 +508,23 @@ def wait_for_exit(pid: int, timeout: float, idle: float = PROGRAM_IDLE) -> None:
             return
 
 
+def _stat_fields(pid: int) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first), None where
+    ``/proc`` does not tell (not Linux, or no such process)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[-1].split()
+    except OSError:
+        return None
+
+
 def _cpu_ticks(pid: int) -> int | None:
     """The CPU time process ``pid`` has used (user + system, in clock ticks), None where
     ``/proc`` does not tell."""
+    fields = _stat_fields(pid)
     try:
-        with open(f"/proc/{pid}/stat") as stat:
-            fields = stat.read().rsplit(")", 1)[-1].split()
-        return int(fields[11]) + int(fields[12])
-    except (OSError, IndexError, ValueError):
+        return None if fields is None else int(fields[11]) + int(fields[12])
+    except (IndexError, ValueError):
         return None
 
 
@@ -527,11 +536,8 @@ def _alive(pid: int) -> bool:
         return False
     except OSError:  # another user's
         return True
-    try:  # (Linux) a zombie: exited
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().rsplit(")", 1)[-1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
+    fields = _stat_fields(pid)  # (Linux) a zombie: exited
+    return not fields or fields[0] != "Z"
 
 
 def _mtime(path: Path) -> float:
