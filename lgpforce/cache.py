@@ -27,6 +27,14 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+def source_unchanged() -> bool:
+    """Whether lgpforce's source files are still those this process imported: a result
+    stored under ``lgpforce.SOURCE_DIGEST`` is then what the files on disk compute."""
+    import lgpforce
+
+    return source_digest() == lgpforce.SOURCE_DIGEST
+
+
 def cache_file(kind: str, key: str, suffix: str) -> pathlib.Path | None:
     """The entry of ``kind`` for ``key`` (a text naming every input), or None."""
     root = cache_dir()

@@ -499,13 +499,12 @@ def _stamp(key: str, functions: tuple[Any, ...], s: int, radii: np.ndarray, nq: 
     is named as it was then), with what a program needs besides them, so that later
     processes skip the SX. Nothing is recorded when a source file has changed since this
     process imported lgpforce: its functions may not be what the files now say."""
-    import lgpforce
-    from lgpforce.cache import cache_file, source_digest, write_atomically
+    from lgpforce.cache import cache_file, source_unchanged, write_atomically
 
     libraries = [jit.loaded_from(f) for f in functions]
     path = cache_file("path-functions", key, ".json")
     if (path is None or None in libraries or jit.mode() == "off"
-            or source_digest() != lgpforce.SOURCE_DIGEST):
+            or not source_unchanged()):
         return
     stamp = {"libraries": [[str(so), size, mtime] for so, size, mtime in libraries],
              "s": s, "radii": radii.tolist(), "nq": nq, "block": block.serialize()}

@@ -41,7 +41,7 @@ from typing import Any, TypeVar
 import casadi as ca
 import numpy as np
 
-from lgpforce.cache import cache_file, source_digest, write_atomically
+from lgpforce.cache import cache_file, source_unchanged, write_atomically
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -155,9 +155,7 @@ def _save(path: pathlib.Path | None, entry: tuple[ca.Function, bool] | None) -> 
     if path is None or entry is None:
         return
     if _SOURCE_UNCHANGED is None:
-        import lgpforce
-
-        _SOURCE_UNCHANGED = source_digest() == lgpforce.SOURCE_DIGEST
+        _SOURCE_UNCHANGED = source_unchanged()
     if _SOURCE_UNCHANGED:
         function, several = entry
         write_atomically(path, (b"tuple" if several else b"one") + b"\n"
