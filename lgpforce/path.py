@@ -1228,17 +1228,18 @@ class _PathPlanner:
 
     # --- one segment -------------------------------------------------------------------
 
-    def run(self, key: str | None = None) -> PathResult:
+    def run(self, key: str | None = None, lender: _Lender | None = None) -> PathResult:
         """Every segment in plan order. The forceful operations are planned first (each
         starts where the transits before it end: at their keyframes), then the transits, in
         two processes when a path worker is ready (:class:`_Lender`; ``key`` names the plan
-        there: a transit is lent while the operations are planned too); the segments are
-        assembled in order either way."""
+        there: a transit is lent while the operations are planned too, and ``lender`` may
+        hold transits lent before, by :func:`start_early`); the segments are assembled in
+        order either way."""
         start = time.perf_counter()
         current = {r: np.asarray(q, float) for r, q in self.plan["keyframes"][0]["q"].items()}
         segs: list[_Segment] = []
-        done: dict[int, tuple[dict[str, Any], dict[str, np.ndarray]]] = {}
-        lender = _Lender(self, key, done)
+        lender = lender or _Lender(self, key, {})
+        done = lender.done
         try:
             self._plan_segments(segs, done, lender, current)
             lender.transits([s for s in segs if s.index not in done])
@@ -1274,21 +1275,15 @@ class _PathPlanner:
         (a transit lent to the worker meanwhile); the transits' starts predicted."""
         o = self.options
         for k in range(1, len(self.plan["keyframes"])):
-            kf = self.plan["keyframes"][k]
-            target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
-            moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
-            segs.append(_Segment(len(segs), "transit", k, kf["action"], dict(current), target,
-                                 moving, k - 1))
-            # a transit ends exactly at its keyframe (the robots that move) or where it began
-            current = {r: (target[r] if r in moving else current[r]).copy() for r in self.arms}
-            ops = [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
-                   if op["keyframe"] == k]
+            current = self._transit(segs, k, current)
+            ops = self._operations(k)
             acting = _robot_args(self.problem, self.plan["skeleton"][k - 1])
             for i, op in ops:
                 robot = acting[0] if acting else None
                 motion = _motion(op, o) if robot is not None else None
-                seg = _Segment(len(segs), "operation", k, kf["action"], dict(current), None,
-                               [robot] if motion is not None else [], k, op, i, motion)
+                seg = _Segment(len(segs), "operation", k, self.plan["keyframes"][k]["action"],
+                               dict(current), None, [robot] if motion is not None else [], k,
+                               op, i, motion)
                 segs.append(seg)
                 # one transit for the worker while this process plans the operation (the
                 # transit after the operation starts where its motion ends: it is known, and
@@ -1299,6 +1294,35 @@ class _PathPlanner:
                 lender.collect(wait=False)
                 current = {r: (np.asarray(path[r][-1], float) if r in path else current[r]).copy()
                            for r in self.arms}
+
+    def _transit(self, segs: list[_Segment], k: int, current: dict[str, np.ndarray]
+                 ) -> dict[str, np.ndarray]:
+        """Append transit ``k`` (from ``current`` to keyframe ``k``) to ``segs``; where the
+        robots are after it."""
+        kf = self.plan["keyframes"][k]
+        target = {r: np.asarray(q, float) for r, q in kf["q"].items()}
+        moving = [r for r in self.arms if np.linalg.norm(target[r] - current[r]) > STILL]
+        segs.append(_Segment(len(segs), "transit", k, kf["action"], dict(current), target,
+                             moving, k - 1))
+        # a transit ends exactly at its keyframe (the robots that move) or where it began
+        return {r: (target[r] if r in moving else current[r]).copy() for r in self.arms}
+
+    def _operations(self, k: int) -> list[tuple[int, dict[str, Any]]]:
+        """The forceful operations of keyframe ``k`` with their certificate indices."""
+        return [(i, op) for i, op in enumerate(self.plan.get("forceful_operations", []))
+                if op["keyframe"] == k]
+
+    def leading_transits(self) -> list[_Segment]:
+        """The transits up to the first keyframe with a forceful operation (its own
+        included): the segments whose starts are known before any operation is planned, as
+        :meth:`_plan_segments` numbers them."""
+        current = {r: np.asarray(q, float) for r, q in self.plan["keyframes"][0]["q"].items()}
+        segs: list[_Segment] = []
+        for k in range(1, len(self.plan["keyframes"])):
+            current = self._transit(segs, k, current)
+            if self._operations(k):
+                break
+        return segs
 
     def _result(self, timeline: dict[str, list[np.ndarray]], segments: list[dict[str, Any]],
                 reasons: list[str], keyframe_samples: list[int], seconds: float) -> PathResult:
@@ -1881,6 +1905,11 @@ class _Lender:
         self.lent: list[_Segment] = []  # in the order sent (the worker answers in it)
         self.worker: Any = None
         self.longest = 0.0
+        self.early_seconds = 0.0  # building it and lending, by :func:`start_early`
+
+    def holds(self, seg: _Segment) -> bool:
+        """Whether ``seg`` (by its index in the plan) is lent."""
+        return any(seg.index == lent.index for lent in self.lent)
 
     def timed(self, seg: _Segment) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """Plan ``seg`` here."""
@@ -1889,21 +1918,24 @@ class _Lender:
         self.longest = max(self.longest, time.perf_counter() - t0)
         return out
 
-    def offer(self, waiting: list[_Segment], at_least: int = 2, depth: int | None = None
-              ) -> None:
+    def offer(self, waiting: list[_Segment], at_least: int = 2, depth: int | None = None,
+              balanced: bool = False) -> None:
         """Lend the last of ``waiting`` not yet lent while the worker takes tasks, fewer than
         ``depth`` are lent (default ``path_worker.DEPTH``) and at least ``at_least`` of them
-        wait (one stays for this process)."""
+        wait (one stays for this process); ``balanced``: only while this process keeps at
+        least as many as the worker then holds (it plans them in turn, so a longer queue
+        there would leave this process waiting at the end)."""
         from lgpforce import path_worker
 
         if self.key is None:
             return
         p = self.planner
         while len(self.lent) < (path_worker.DEPTH if depth is None else depth):
-            free = [s for s in waiting if not any(s is lent for lent in self.lent)]
+            free = [s for s in waiting if not self.holds(s)]
             # a transit in which no robot moves is planned here at once: not worth a trip
             moving = [s for s in free if s.moving]
-            if len(free) < at_least or not moving:
+            if len(free) < at_least or not moving or \
+                    (balanced and len(free) - 1 < len(self.lent) + 1):
                 return
             worker = path_worker.ready_worker()
             if worker is None or (self.lent and worker is not self.worker):
@@ -1938,11 +1970,11 @@ class _Lender:
         worker those lent to it (which leave the queue: planned here only if the worker fails
         or is too slow, in :meth:`collect`)."""
         while True:
-            queue = [s for s in queue if not any(s is lent for lent in self.lent)]
+            queue = [s for s in queue if not self.holds(s)]
             if not (queue or self.lent):
                 return
-            self.offer(queue)
-            queue = [s for s in queue if not any(s is lent for lent in self.lent)]
+            self.offer(queue, balanced=True)
+            queue = [s for s in queue if not self.holds(s)]
             if self.lent and (not queue or self.worker.finished()):
                 self.collect(wait=True)
                 continue
@@ -2052,20 +2084,60 @@ def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
     if problem is None:
         problem = load_problem(plan["problem"]["file"])
     key = _plan_key(plan, problem, options)
+    early = _EARLY.pop(key, None)
+    cancel_early()  # another plan's
     if key in _PLANNED:
         _PLANNED.move_to_end(key)
         result = copy.deepcopy(_PLANNED[key])
         result.trajectory["reused"] = True
+    elif early is not None:
+        result = early.planner.run(key, early)
     else:
         result = _PathPlanner(plan, problem, options).run(key)
         _PLANNED[key] = copy.deepcopy(result)
         while len(_PLANNED) > PLANNED_CACHE:
             _PLANNED.popitem(last=False)
-    result.seconds = time.perf_counter() - start
+    result.seconds = time.perf_counter() - start + (early.early_seconds if early else 0.0)
     result.trajectory["seconds"] = result.seconds
     result.timing["total"] = result.seconds
     return result
 
+
+def start_early(plan: dict[str, Any], problem: Problem, options: PathOptions | None = None
+                ) -> None:
+    """Lend the path worker the transits of a solved ``plan`` whose starts are known (up to
+    its first forceful operation) while this process still verifies and certifies it:
+    :func:`plan_paths` of the same plan (and problem and options) takes them up, with the
+    planner built here; any other plan's :func:`plan_paths` or :func:`cancel_early` drops
+    them. Without a ready worker, or for a plan planned before, nothing is done. The same
+    segments, the same trajectories: only where and when they are planned changes."""
+    from lgpforce import path_worker
+
+    cancel_early()
+    options = options or PathOptions()
+    if plan.get("status") != "solved" or len(plan.get("keyframes") or []) < 2 \
+            or path_worker.ready_worker() is None:
+        return
+    key = _plan_key(plan, problem, options)
+    if key in _PLANNED:
+        return
+    start = time.perf_counter()
+    lender = _Lender(_PathPlanner(plan, problem, options), key, {})
+    lender.offer(lender.planner.leading_transits(), at_least=1, depth=1)
+    lender.early_seconds = time.perf_counter() - start
+    if lender.lent:
+        _EARLY[key] = lender
+
+
+def cancel_early() -> None:
+    """Drop the transits :func:`start_early` lent (their answers are read and dropped)."""
+    for lender in _EARLY.values():
+        lender.abandon()
+    _EARLY.clear()
+
+
+#: The plan whose transits :func:`start_early` lent, by its :func:`_plan_key` (at most one).
+_EARLY: dict[str, _Lender] = {}
 
 #: Path results by everything the path level reads (the same plan again, e.g. from another
 #: seed of a sweep whose NLP converged to the same keyframes, is not planned twice).

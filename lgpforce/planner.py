@@ -405,7 +405,8 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                          f"(0: nominal), got {margin!r}")
     sk = check(problem, skeleton)
     options = options or SolveOptions()
-    if require_goal if paths is None else paths:
+    paths = require_goal if paths is None else paths
+    if paths:
         path_worker.prepare(problem)  # warm while the keyframes are solved (docs/path.md)
     phases: dict[str, float] = {}
     try:
@@ -451,21 +452,32 @@ def solve_skeleton(problem: Problem, skeleton: Skeleton | str,
                           [str(v) for v in result.violations[:8]], result, seconds=elapsed,
                           phases=phases)
     plan = certified()
-    with _phase(phases, "verify"):
-        report = verify(plan, problem, collisions=check_collisions)
-    if not report.ok:
-        plan["status"] = "infeasible"
-        plan["violations"] = [f"verification: {f}" for f in report.failures]
-        return PlanResult(False, plan, plan["violations"][:8], result, report,
-                          seconds=time.perf_counter() - start, phases=phases)
-    plan["verification"] = {"checks": report.checks, "passed": True}
-    with _phase(phases, "monte_carlo"):
-        estimate = certify(plan, problem, seed=options.seed)
-    attach(plan, estimate, margin)
-    plan["timing"]["total_seconds"] = time.perf_counter() - start
-    out = PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
-                     estimate=estimate, phases=phases)
-    return add_paths(out, problem) if (require_goal if paths is None else paths) else out
+    if paths:
+        from lgpforce.path import cancel_early, start_early
+
+        with _phase(phases, "paths"):
+            # the path worker plans the first transits while this process verifies and
+            # certifies the plan (the same trajectories; docs/path.md, *Two processes*)
+            start_early(plan, problem)
+    try:
+        with _phase(phases, "verify"):
+            report = verify(plan, problem, collisions=check_collisions)
+        if not report.ok:
+            plan["status"] = "infeasible"
+            plan["violations"] = [f"verification: {f}" for f in report.failures]
+            return PlanResult(False, plan, plan["violations"][:8], result, report,
+                              seconds=time.perf_counter() - start, phases=phases)
+        plan["verification"] = {"checks": report.checks, "passed": True}
+        with _phase(phases, "monte_carlo"):
+            estimate = certify(plan, problem, seed=options.seed)
+        attach(plan, estimate, margin)
+        plan["timing"]["total_seconds"] = time.perf_counter() - start
+        out = PlanResult(True, plan, [], result, report, seconds=time.perf_counter() - start,
+                         estimate=estimate, phases=phases)
+        return add_paths(out, problem) if paths else out
+    finally:
+        if paths:
+            cancel_early()  # lent and not taken up: the plan failed on the way
 
 
 def add_paths(result: PlanResult, problem: Problem) -> PlanResult:
@@ -480,7 +492,8 @@ def add_paths(result: PlanResult, problem: Problem) -> PlanResult:
     t0 = time.perf_counter()
     paths = plan_paths(plan, problem)
     plan["trajectory"] = paths.trajectory
-    result.phases["paths"] = time.perf_counter() - t0
+    # (plus what lending the first transits early took, :func:`lgpforce.path.start_early`)
+    result.phases["paths"] = result.phases.get("paths", 0.0) + time.perf_counter() - t0
     plan["timing"].setdefault("phases", {})["paths"] = result.phases["paths"]
     plan["timing"]["total_seconds"] = plan["timing"].get("total_seconds", 0.0) + paths.seconds
     result.seconds += time.perf_counter() - t0

@@ -62,14 +62,17 @@ def _ready_worker(monkeypatch) -> path_worker.PathWorker:
 
 def test_two_processes_plan_the_serial_trajectory(plan_and_problem, monkeypatch) -> None:
     """The worker holds up to two segments at once (the second queued behind the first) and
-    answers them in turn: the trajectory is the serial one."""
+    answers them in turn: the trajectory is the serial one. (Lent without the balance, which
+    on this plan's three transits would lend one at a time.)"""
     plan, problem = plan_and_problem
     monkeypatch.setattr(path_worker, "_DISABLED", [True])
     serial = _plan(plan, problem)
     assert serial.ok and serial.timing["worker_segments"] == 0
     worker = _ready_worker(monkeypatch)
     held: list[int] = []
-    submit = path_worker.PathWorker.submit
+    submit, offer = path_worker.PathWorker.submit, P._Lender.offer
+    monkeypatch.setattr(P._Lender, "offer", lambda self, waiting, at_least=2, depth=None,
+                        balanced=False: offer(self, waiting, at_least, depth))
 
     def submit_counted(self, *args):
         sent = submit(self, *args)
@@ -342,3 +345,105 @@ def test_the_worker_is_lent_the_last_moving_transits(monkeypatch) -> None:
     lender.lent.clear()
     lender.offer([segs[0]])
     assert fake.inflight == []  # the last one stays here
+
+
+def test_the_balanced_lender_keeps_as_many_transits_here(monkeypatch) -> None:
+    """Once the operations are planned the lender lends only while this process keeps at
+    least as many of the waiting transits as the worker then holds (it plans its own in turn:
+    a longer queue there would leave this process waiting at the end)."""
+    from types import SimpleNamespace
+
+    inflight: list[int] = []
+    fake = SimpleNamespace(
+        accepts=lambda: len(inflight) < path_worker.DEPTH,
+        submit=lambda key, plan, problem, options, segment: inflight.append(segment.index)
+        or True)
+    monkeypatch.setattr(path_worker, "ready_worker", lambda: fake if fake.accepts() else None)
+    planner = SimpleNamespace(plan={}, problem=None, options=None)
+    segs = [SimpleNamespace(index=i, moving=["left"]) for i in range(5)]
+    lender = P._Lender(planner, "plan", {})
+    lender.offer(segs[:3], balanced=True)
+    assert inflight == [2]  # two stay here: lending the second would leave one against two
+    lender.offer(segs[:2], balanced=True)
+    assert inflight == [2]  # one held there: lending another would leave one here for two
+    inflight.clear()
+    lender.lent.clear()
+    lender.offer(segs[:4], balanced=True)
+    assert inflight == [3, 2]  # four waiting: two each
+    inflight.clear()
+    lender.lent.clear()
+    lender.offer(segs[:3])
+    assert inflight == [2, 1]  # unbalanced (while operations are planned): only one stays
+
+
+def test_transits_lent_early_give_the_serial_trajectory(plan_and_problem, monkeypatch) -> None:
+    """``start_early`` lends the worker a transit whose start is known (before the plan's
+    first forceful operation) while this process still verifies the plan; ``plan_paths`` of
+    the same plan takes its answer up: the serial trajectory, bit for bit. A plan that is
+    dropped instead (``cancel_early``, or another plan planned) leaves the worker's answer
+    read and dropped and the next trajectory serial too."""
+    plan, problem = plan_and_problem
+    monkeypatch.setattr(path_worker, "_DISABLED", [True])
+    serial = _plan(plan, problem)
+    worker = _ready_worker(monkeypatch)
+    sent: list[int] = []
+    submit = path_worker.PathWorker.submit
+
+    def submit_counted(self, *args):
+        sent.append(args[-1].index)
+        return submit(self, *args)
+
+    monkeypatch.setattr(path_worker.PathWorker, "submit", submit_counted)
+    P._PLANNED.clear()
+    P.start_early(plan, problem)
+    leading = P._PathPlanner(plan, problem, P.PathOptions()).leading_transits()
+    assert len(leading) >= 1 and sent == [leading[-1].index]  # lent before any operation
+    assert list(P._EARLY) == [P._plan_key(plan, problem, P.PathOptions())]
+    early = P.plan_paths(plan, problem)
+    assert not P._EARLY and sent[0] == leading[-1].index and len(set(sent)) == len(sent)
+    assert early.timing["worker_segments"] == len(sent)
+    assert _without_times(early.trajectory) == _without_times(serial.trajectory)
+
+    P._PLANNED.clear()
+    P.start_early(plan, problem)
+    assert P._EARLY and worker.busy
+    P.cancel_early()  # e.g. the plan failed its verification
+    assert not P._EARLY and worker.abandoned
+    assert _without_times(_plan(plan, problem).trajectory) == \
+        _without_times(serial.trajectory)
+
+    P._PLANNED.clear()
+    P.start_early(plan, problem)
+    other = copy.deepcopy(plan)
+    other["keyframes"][-1]["q"] = {r: [v + 1e-3 for v in q]
+                                   for r, q in other["keyframes"][-1]["q"].items()}
+    P.plan_paths(other, problem)  # another plan: the early one is dropped
+    assert not P._EARLY and not worker.dead
+    assert _without_times(_plan(plan, problem).trajectory) == \
+        _without_times(serial.trajectory)
+    worker.close()
+
+
+def test_a_plan_that_fails_verification_leaves_nothing_lent(monkeypatch) -> None:
+    """``solve_skeleton`` lends the first transits before it verifies the plan; when the
+    verification fails, they are dropped (no plan waits for them)."""
+    from lgpforce import planner
+    from lgpforce.verify import VerifyReport
+
+    problem = load_problem(ROOT / "problems" / "cutting_knife_top_soft.yaml")
+    _ready_worker(monkeypatch)
+    lent: list[int] = []
+    start_early = P.start_early
+
+    def start_counted(plan, problem_, options=None):
+        start_early(plan, problem_, options)
+        lent.extend(P._EARLY)
+
+    monkeypatch.setattr(P, "start_early", start_counted)
+    monkeypatch.setattr(planner, "verify", lambda plan, problem_, collisions=True:
+                        VerifyReport(failures=["made to fail"]))
+    P._PLANNED.clear()
+    result = planner.solve_skeleton(problem, str(ROOT / "skeletons" / "cutting_top.txt"))
+    assert not result.solved and result.reasons == ["verification: made to fail"]
+    assert lent and not P._EARLY
+    path_worker._WORKER[0].close()
