@@ -2087,13 +2087,14 @@ def plan_paths(plan: dict[str, Any], problem: Problem | None = None,
     early = _EARLY.pop(key, None)
     cancel_early()  # another plan's
     if key in _PLANNED:
+        if early is not None:
+            early.abandon()
         _PLANNED.move_to_end(key)
         result = copy.deepcopy(_PLANNED[key])
         result.trajectory["reused"] = True
-    elif early is not None:
-        result = early.planner.run(key, early)
     else:
-        result = _PathPlanner(plan, problem, options).run(key)
+        planner = early.planner if early is not None else _PathPlanner(plan, problem, options)
+        result = planner.run(key, early)
         _PLANNED[key] = copy.deepcopy(result)
         while len(_PLANNED) > PLANNED_CACHE:
             _PLANNED.popitem(last=False)

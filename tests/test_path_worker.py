@@ -403,6 +403,11 @@ def test_transits_lent_early_give_the_serial_trajectory(plan_and_problem, monkey
     assert not P._EARLY and sent[0] == leading[-1].index and len(set(sent)) == len(sent)
     assert early.timing["worker_segments"] == len(sent)
     assert _without_times(early.trajectory) == _without_times(serial.trajectory)
+    P.start_early(plan, problem)  # planned already: nothing is lent, the result is reused
+    assert not P._EARLY and len(sent) == early.timing["worker_segments"]
+    again = P.plan_paths(plan, problem)
+    assert again.trajectory.get("reused") is True
+    assert _without_times(again.trajectory) == _without_times(serial.trajectory)
 
     P._PLANNED.clear()
     P.start_early(plan, problem)
