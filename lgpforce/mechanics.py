@@ -612,8 +612,9 @@ def _nnls() -> Callable[..., tuple[np.ndarray, float]]:
 
 
 def _load_nnls_core() -> Any:
-    """``scipy.optimize._slsqplib`` loaded without running ``scipy/optimize/__init__``
-    (registered under its own name, so a later import of the package reuses it), or None
+    """``scipy.optimize._slsqplib`` loaded without running ``scipy/optimize/__init__`` or
+    even ``scipy/__init__`` (20-25 ms in a fresh process; the package is only looked up),
+    registered under its own name so that a later import of the package reuses it; None
     when this scipy has no such module or its ``nnls`` is not the one expected."""
     import importlib.machinery
     import importlib.util
@@ -621,10 +622,12 @@ def _load_nnls_core() -> Any:
     try:
         module = sys.modules.get(_NNLS_CORE)
         if module is None:
-            import scipy
-
+            package = importlib.util.find_spec("scipy")
+            if package is None or not package.submodule_search_locations:
+                return None
             found = importlib.machinery.PathFinder.find_spec(
-                _NNLS_CORE.rpartition(".")[2], [f"{path}/optimize" for path in scipy.__path__])
+                _NNLS_CORE.rpartition(".")[2],
+                [f"{path}/optimize" for path in package.submodule_search_locations])
             if found is None or not isinstance(found.loader,
                                                importlib.machinery.ExtensionFileLoader):
                 return None

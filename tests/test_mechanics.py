@@ -625,8 +625,9 @@ def test_torque_limits() -> None:
 
 def test_patch_checks_use_scipys_nnls_core_without_importing_scipy_optimize() -> None:
     """A solve with a patch joint verifies and certifies with scipy's compiled NNLS but never
-    imports the ``scipy.optimize`` package (0.4-0.6 s); once the package is imported it
-    reuses the same core, and both functions give the same numbers bit for bit."""
+    imports the ``scipy.optimize`` package (0.4-0.6 s), nor ``scipy`` itself (20-25 ms); once
+    the package is imported it reuses the same core, and both functions give the same
+    numbers bit for bit."""
     import subprocess
     import sys
     from pathlib import Path
@@ -640,7 +641,7 @@ def test_patch_checks_use_scipys_nnls_core_without_importing_scipy_optimize() ->
         "problem = load_problem('problems/nut_fingers.yaml')\n"
         "result = planner.solve_skeleton(problem, 'hand_twist left nut bolt top', paths=False)\n"
         "assert result.solved, result.reasons\n"
-        "assert 'scipy.optimize' not in sys.modules\n"
+        "assert 'scipy.optimize' not in sys.modules and 'scipy' not in sys.modules\n"
         "core = sys.modules['scipy.optimize._slsqplib']\n"
         "import scipy.optimize\n"
         "assert scipy.optimize._nnls._nnls is core.nnls\n"
