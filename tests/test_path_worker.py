@@ -437,7 +437,7 @@ def test_a_plan_that_fails_verification_leaves_nothing_lent(monkeypatch) -> None
 
     problem = load_problem(ROOT / "problems" / "cutting_knife_top_soft.yaml")
     _ready_worker(monkeypatch)
-    lent: list[int] = []
+    lent: list[str] = []  # the keys of the plans lent early
     start_early = P.start_early
 
     def start_counted(plan, problem_, options=None):
