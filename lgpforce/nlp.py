@@ -24,7 +24,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lgpforce import jit
+from lgpforce import jit, linsolve
 from lgpforce import mechanics as mech
 from lgpforce.arguments import is_count, is_number
 from lgpforce.grasps import GraspFamily, grasp_family
@@ -2091,7 +2091,7 @@ def _ipopt_options(options: SolveOptions, max_iter: int | None = None,
     ipopt = {"print_level": 0, "max_iter": max_iter or options.max_iter,
              "tol": options.tol, "constr_viol_tol": 1e-7, "mu_strategy": "adaptive",
              "fixed_mu_oracle": FIXED_MU_ORACLE, "sb": "yes",
-             "hessian_approximation": options.hessian}
+             "hessian_approximation": options.hessian} | linsolve.ipopt_options()
     extra = {"iteration_callback": callback} if callback is not None else {}
     return {"ipopt": ipopt, "print_time": False, "error_on_fail": False} | \
         NO_MULTIPLIER_GRADIENT | extra

@@ -80,7 +80,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from lgpforce import jit
+from lgpforce import jit, linsolve
 from lgpforce.collision import NEUTRAL_Q, checker_for, jaw_width, vise_boxes
 from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_gravity
 from lgpforce.nlp import TWIST_ANGLE
@@ -617,7 +617,7 @@ class _Solver:
                                [ca.triu(lam_f * ca.hessian(smooth, xs)[0])],
                                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
             ipopt = {"print_level": _IPOPT_PRINT_LEVEL, "sb": "yes",
-                     "max_iter": options.max_iter} | IPOPT_OPTIONS
+                     "max_iter": options.max_iter} | IPOPT_OPTIONS | linsolve.ipopt_options()
             solver = ca.nlpsol("path", "ipopt", {"x": x, "p": p, "f": f, "g": g_fn(x, p)},
                                {"ipopt": ipopt, "print_time": False, "error_on_fail": False,
                                 "hess_lag": hess, "calc_lam_p": False})

@@ -38,7 +38,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from lgpforce import jit
+from lgpforce import jit, linsolve
 from lgpforce.nlp import (
     NO_MULTIPLIER_GRADIENT,
     TOLERANCE,
@@ -169,7 +169,7 @@ class _ElasticSolver:
     def __call__(self, **kw: Any) -> dict:
         if self._solver is None:
             options = {"ipopt": {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-9,
-                                 "mu_strategy": "adaptive"},
+                                 "mu_strategy": "adaptive"} | linsolve.ipopt_options(),
                        "print_time": False, "error_on_fail": False} | NO_MULTIPLIER_GRADIENT
             # from its compiled library where one is cached (the same functions bit for bit)
             self._solver = jit.program(program_function(self.problem), options, "nlpsol",

@@ -1,0 +1,109 @@
+"""Ipopt's linear solver: lgpforce's own factorisation of its small KKT systems.
+
+Every Ipopt iteration solves the augmented (KKT) system once or more, and on these programs
+(tens of variables, hundreds of inequality rows) MUMPS, the solver CasADi's Ipopt ships,
+spends most of an iteration on it: a nut program's 977-row system took about 2 ms a
+factorisation. ``kkt.c`` eliminates the inequalities' slacks and multipliers with threshold
+pivots and factorises the remaining rows densely (LAPACK's Bunch-Kaufman, from the BLAS
+CasADi ships), behind the interface of HSL's MA27, which Ipopt loads from any library named
+by its ``hsllib`` option. :func:`library` compiles it once per machine into the cache
+(``kkt-<digest>.so``); :func:`ipopt_options` are the options that select it, given to the
+keyframe programs, the stability bound's closures and the path program alike.
+
+``LGPFORCE_LINEAR_SOLVER=mumps`` keeps MUMPS (as does a machine without a C compiler or
+without CasADi's bundled BLAS, with a warning): the same programs, other rounding, so the
+nonconvex nut programs can end at other local optima (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+from lgpforce.cache import cache_dir
+
+#: The C source of the solver.
+SOURCE = Path(__file__).with_name("kkt.c")
+#: Compiler flags (no fast-math: IEEE arithmetic as written).
+FLAGS = ("-O2", "-fPIC", "-shared")
+#: The pivot threshold u of the sparse eliminations (Ipopt's ``ma27_pivtol``), and the
+#: largest Ipopt may raise it to when a solve is not accurate enough (``ma27_pivtolmax``).
+PIVTOL, PIVTOLMAX = 1e-4, 0.1
+#: CasADi's bundled OpenBLAS, which provides LAPACK's dsytrf/dsytrs.
+BLAS_NAME = "libcasadi-tp-openblas.so.0"
+
+_LIBRARY: list[Path | None] = []  # memo: [] until resolved
+
+
+def choice() -> str:
+    """``"mumps"`` when ``LGPFORCE_LINEAR_SOLVER`` asks for it, else ``"kkt"``."""
+    value = os.environ.get("LGPFORCE_LINEAR_SOLVER", "kkt").strip().lower()
+    if value not in ("kkt", "mumps"):
+        raise ValueError(f"LGPFORCE_LINEAR_SOLVER={value!r}: expected 'kkt' or 'mumps'")
+    return value
+
+
+def _blas() -> Path | None:
+    import casadi
+
+    found = Path(casadi.__file__).parent / BLAS_NAME
+    return found if found.exists() else None
+
+
+def library() -> Path | None:
+    """The compiled solver (built on first use, then read from the cache), or None when
+    MUMPS is to be used: asked for, or the library cannot be built here."""
+    if _LIBRARY:
+        return _LIBRARY[0]
+    found = None if choice() == "mumps" else _build()
+    _LIBRARY.append(found)
+    return found
+
+
+def _build() -> Path | None:
+    from lgpforce.jit import compiler
+
+    cc, blas = compiler(), _blas()
+    if cc is None or blas is None:
+        warnings.warn("lgpforce's KKT solver needs a C compiler and CasADi's bundled BLAS "
+                      f"({'no compiler' if cc is None else 'no ' + BLAS_NAME}): Ipopt uses "
+                      "MUMPS", RuntimeWarning, stacklevel=3)
+        return None
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, cc.encode(), " ".join(FLAGS).encode(),
+                                     str(blas).encode()])).hexdigest()[:24]
+    root = cache_dir() or Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}"
+    so = root / f"kkt-{key}.so"
+    if so.exists():
+        return so
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
+    done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(tmp), f"-L{blas.parent}",
+                           f"-l:{BLAS_NAME}", f"-Wl,-rpath,{blas.parent}", "-lm"],
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True)
+    if done.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        warnings.warn(f"lgpforce's KKT solver did not compile ({done.stderr[-500:]}): Ipopt "
+                      "uses MUMPS", RuntimeWarning, stacklevel=3)
+        return None
+    os.replace(tmp, so)  # atomic: a process never loads half a library
+    return so
+
+
+def ipopt_options() -> dict[str, Any]:
+    """Ipopt's options that select the solver (none: MUMPS, Ipopt's default)."""
+    found = library()
+    if found is None:
+        return {}
+    return {"linear_solver": "ma27", "hsllib": str(found), "linear_system_scaling": "none",
+            "ma27_pivtol": PIVTOL, "ma27_pivtolmax": PIVTOLMAX}
+
+
+def name() -> str:
+    """The linear solver Ipopt uses in this process, as reports name it."""
+    return "lgpforce kkt" if library() is not None else "mumps"
