@@ -26,24 +26,27 @@ enum { DENSE = 0, SPARSE = 1 };
 enum { PIV1 = 1, PIV2 = 2 };
 enum { H_N, H_M, H_NPIV, H_NZ, HEADER };
 #define LWORK_PER_ROW 32
+/* a pivot of the equilibrated dense part at most this large is taken as zero: singular */
+#define NULL_PIVOT 1e-14
 
 /* The integer workspace IW:
  *   header | ptr (n+1) | idx (2 nz) | step (n) | order (2 n) | pos (n) | ipiv (n)
  *   | where (2 nz) | scratch (5 n + 2 nz + 1)
  * The real workspace A, after the nz matrix values Ipopt writes there:
- *   val (2 nz) | diag (n) | inv (3 n) | gather (n) | dense (m m) | work (32 (m+1)) */
+ *   val (2 nz) | diag (n) | inv (3 n) | gather (n) | scale (n) | dense (m m)
+ *   | work (32 (m+1)) */
 
 static long int_need(int nz, int n) {
   return HEADER + (n + 1) + 2L * nz + n + 2L * n + n + n + 2L * nz + (5L * n + 2L * nz + 1);
 }
 
 static long real_need(int nz, int n, int m) {
-  return (long)nz + 2L * nz + n + 3L * n + n + (long)m * m + (long)LWORK_PER_ROW * (m + 1);
+  return (long)nz + 2L * nz + n + 3L * n + 2L * n + (long)m * m + (long)LWORK_PER_ROW * (m + 1);
 }
 
 struct layout {
   int *ptr, *idx, *step, *order, *pos, *ipiv, *where, *scratch;
-  double *val, *diag, *inv, *gather, *dense, *work;
+  double *val, *diag, *inv, *gather, *scale, *dense, *work;
 };
 
 static struct layout lay_out(int n, int nz, int m, int *iw, double *a) {
@@ -60,7 +63,8 @@ static struct layout lay_out(int n, int nz, int m, int *iw, double *a) {
   l.diag = l.val + 2 * (long)nz;
   l.inv = l.diag + n;
   l.gather = l.inv + 3 * (long)n;
-  l.dense = l.gather + n;
+  l.scale = l.gather + n;
+  l.dense = l.scale + n;
   l.work = l.dense + (long)m * m;
   return l;
 }
@@ -274,16 +278,35 @@ void ma27bd_(int *N, int *NZ, const int *IRN, const int *ICN, double *A, int *LA
     }
   }
   if (m > 0) {
+    /* equilibrate (each row and column by the root of its largest entry: a congruence,
+     * so the same inertia), so that a pivot can be judged against 1 */
+    double *sc = l.scale;
+    for (int i = 0; i < m; ++i) sc[i] = 0.0;
+    for (int j = 0; j < m; ++j)
+      for (int i = j; i < m; ++i) {
+        double v = fabs(S[(long)j * m + i]);
+        if (v > sc[i]) sc[i] = v;
+        if (v > sc[j]) sc[j] = v;
+      }
+    for (int i = 0; i < m; ++i) sc[i] = sc[i] > 0.0 ? 1.0 / sqrt(sc[i]) : 1.0;
+    for (int j = 0; j < m; ++j)
+      for (int i = j; i < m; ++i) S[(long)j * m + i] *= sc[i] * sc[j];
     int info = 0, lwork = LWORK_PER_ROW * (m + 1);
     dsytrf_("L", &m, S, &m, l.ipiv, l.work, &lwork, &info);
     if (info > 0) { INFO[0] = -5; INFO[1] = info; return; }  /* singular */
     if (info < 0) { INFO[0] = -1; INFO[1] = info; return; }
     for (int k = 0; k < m;) {
       if (l.ipiv[k] > 0) {
-        if (S[(long)k * m + k] < 0.0) neg++;
+        double d = S[(long)k * m + k];
+        if (fabs(d) <= NULL_PIVOT) { INFO[0] = -5; INFO[1] = k + 1; return; }
+        if (d < 0.0) neg++;
         k += 1;
       } else {
-        count_block(S[(long)k * m + k], S[(long)k * m + k + 1], S[(long)(k + 1) * m + k + 1], &neg);
+        double a = S[(long)k * m + k], b = S[(long)k * m + k + 1];
+        double d = S[(long)(k + 1) * m + k + 1];
+        double half = 0.5 * (a - d), big = fabs(0.5 * (a + d)) + sqrt(half * half + b * b);
+        if (fabs(a * d - b * b) <= NULL_PIVOT * big) { INFO[0] = -5; INFO[1] = k + 1; return; }
+        count_block(a, b, d, &neg);
         k += 2;
       }
     }
@@ -320,10 +343,12 @@ void ma27cd_(int *N, double *A, int *LA, int *IW, int *LIW, double *W, int *MAXF
     }
   }
   if (m > 0) {
-    for (int i = 0; i < n; ++i) if (l.pos[i] >= 0) l.gather[l.pos[i]] = x[i];
+    for (int i = 0; i < n; ++i)
+      if (l.pos[i] >= 0) l.gather[l.pos[i]] = x[i] * l.scale[l.pos[i]];
     int one = 1, info = 0;
     dsytrs_("L", &m, &one, l.dense, &m, l.ipiv, l.gather, &m, &info);
-    for (int i = 0; i < n; ++i) if (l.pos[i] >= 0) x[i] = l.gather[l.pos[i]];
+    for (int i = 0; i < n; ++i)
+      if (l.pos[i] >= 0) x[i] = l.gather[l.pos[i]] * l.scale[l.pos[i]];
   }
   for (int s = npiv - 1; s >= 0; --s) {  /* backward: L^T x = y */
     int kind = l.order[2 * s], v = l.order[2 * s + 1];

@@ -146,13 +146,18 @@ def test_solves_kkt_systems_to_rounding(lib):
         K = kkt(rng, nx, int(rng.integers(0, nx)), int(rng.integers(0, 60)),
                 float(rng.choice([0.0, 4.0, 10.0])), float(rng.choice([0.0, 1e-8])))
         f = Factor(lib, *triplets(K, rng), K.shape[0])
-        assert f.factorise() == 0
+        flag = f.factorise()
+        if flag == -5:  # singular: only where the matrix is, to rounding
+            eig = np.abs(np.linalg.eigvalsh(K))
+            assert eig.min() < 1e-13 * eig.max()
+            continue
+        assert flag == 0
         b = rng.normal(size=K.shape[0])
         x = f.solve(b)
         errors.append(np.linalg.norm(K @ x - b) /
                       (np.linalg.norm(K, np.inf) * np.linalg.norm(x) + np.linalg.norm(b)))
         dense.append(f.dense_rows / K.shape[0])
-    assert max(errors) < 1e-13
+    assert len(errors) > 110 and max(errors) < 1e-13
     assert np.median(dense) < 0.6  # the slacks' rows are eliminated, not factorised densely
 
 
@@ -197,6 +202,10 @@ def test_singular_and_short_workspace_are_reported_as_ma27_does(lib):
     rows, cols = list(rows) + [9], list(cols) + [9]  # the row is there, all zero
     f = Factor(lib, rows, cols, list(K[rows[:-1], cols[:-1]]) + [0.0], K.shape[0])
     assert f.factorise() == -5
+    K = kkt(rng, 6, 3, 5, 1.0)  # two equalities' rows equal to 1e-17 (dependent): singular
+    K[6 + 5 + 1, :6] = K[6 + 5, :6] * (1 + 1e-17)
+    K[:6, 6 + 5 + 1] = K[6 + 5 + 1, :6]
+    assert Factor(lib, *triplets(K, rng), K.shape[0]).factorise() == -5
     K = kkt(rng, 8, 3, 6, 1.0)
     rows, cols, values = triplets(K, rng)
     small = Factor(lib, rows, cols, values, K.shape[0], la=len(values) + 10)
