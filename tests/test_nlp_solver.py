@@ -354,15 +354,24 @@ def test_a_groups_default_report_is_its_rows_worst_excess_over_their_bounds() ->
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
+def _with_mumps(monkeypatch) -> None:
+    """Ipopt with MUMPS, the linear solver these tests' iterates were found with (lgpforce's
+    own rounds differently, and its stages take other paths: tests/test_linsolve.py)."""
+    from lgpforce import linsolve
+
+    monkeypatch.setattr(linsolve, "_LIBRARY", [None])
+
+
 def test_a_stage_stopped_at_the_cap_is_repaired_from_where_it_stopped(monkeypatch,
                                                                        capsys) -> None:
     """Keyframe 3 of the weight-and-spanner nut (the left hand's top grasp on the spanner)
-    converges in 28 staged iterations; with the cap lowered to 20 the stage is stopped. Its
-    elastic repair then starts where the stage stopped, converges, and the skeleton solves.
-    (Repaired from where the stage began, as before, it ended Infeasible_Problem_Detected
-    and the skeleton failed on that grasp's orientation.)"""
+    converges in 28 staged iterations with MUMPS; with the cap lowered to 20 the stage is
+    stopped. Its elastic repair then starts where the stage stopped, converges, and the
+    skeleton solves. (Repaired from where the stage began, as before, it ended
+    Infeasible_Problem_Detected and the skeleton failed on that grasp's orientation.)"""
     from lgpforce import bench, nlp, solve_skeleton
 
+    _with_mumps(monkeypatch)
     bench._cold()  # no kept optimum: solve it here
     monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", 0)  # straight to the warm start
     monkeypatch.setattr(nlp, "STAGE_MAX_ITER", 20)
@@ -386,16 +395,17 @@ def test_a_failed_stage_frees_the_earlier_keyframes_before_the_elastic_repair(
     chosen at the pick, is what has to move. Solving keyframes 1-2 together with the exact
     program finds it, and the elastic twin is never built; without that step the elastic
     program repairs the stage (and is built). (The whole program's first try, which
-    converges here, is switched off to reach the warm start.)"""
+    converges here, is switched off to reach the warm start; Ipopt with MUMPS.)"""
     from lgpforce import bench, nlp, planner
 
+    _with_mumps(monkeypatch)
     bench._cold()
     monkeypatch.setattr(nlp, "RESTAGE_PREFIX", restage)
     monkeypatch.setattr(nlp, "DIRECT_MAX_ITER", 0)
     problem = load_problem(ROOT / "problems" / "bottle_fixturing_two_arms.yaml")
     skeleton = "pick left bottle side; grasp_twist right cap bottle top"
     result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
-                                    require_goal=False)
+                                    require_goal=False, paths=False)
     log = capsys.readouterr().out.splitlines()
     (stage,) = [line for line in log if line.startswith("warm start keyframe 2:")]
     assert "exact failed" in stage
