@@ -77,21 +77,35 @@ def _build() -> Path | None:
     source = SOURCE.read_bytes()
     key = hashlib.sha256(b"\0".join([source, cc.encode(), " ".join(FLAGS).encode(),
                                      str(blas).encode()])).hexdigest()[:24]
-    root = cache_dir() or Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}"
-    so = root / f"kkt-{key}.so"
-    if so.exists():
-        return so
-    root.mkdir(parents=True, exist_ok=True)
+    roots = [Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}"]
+    if cache_dir() is not None:
+        roots.insert(0, cache_dir())
+    for root in roots:  # the cache, else (off or not writable) the temporary directory
+        so = root / f"kkt-{key}.so"
+        if so.exists():
+            return so
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            return _compile(cc, blas, so)
+        except OSError as error:
+            reason = str(error)
+        except subprocess.CalledProcessError as error:
+            reason = error.stderr[-500:]
+            break
+    warnings.warn(f"lgpforce's KKT solver could not be built ({reason}): Ipopt uses MUMPS",
+                  RuntimeWarning, stacklevel=3)
+    return None
+
+
+def _compile(cc: str, blas: Path, so: Path) -> Path:
     tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
-    done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(tmp), f"-L{blas.parent}",
-                           f"-l:{BLAS_NAME}", f"-Wl,-rpath,{blas.parent}", "-lm"],
-                          stdin=subprocess.DEVNULL, capture_output=True, text=True)
-    if done.returncode != 0:
+    try:
+        subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(tmp), f"-L{blas.parent}",
+                        f"-l:{BLAS_NAME}", f"-Wl,-rpath,{blas.parent}", "-lm"], check=True,
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True)
+        os.replace(tmp, so)  # atomic: a process never loads half a library
+    finally:
         tmp.unlink(missing_ok=True)
-        warnings.warn(f"lgpforce's KKT solver did not compile ({done.stderr[-500:]}): Ipopt "
-                      "uses MUMPS", RuntimeWarning, stacklevel=3)
-        return None
-    os.replace(tmp, so)  # atomic: a process never loads half a library
     return so
 
 

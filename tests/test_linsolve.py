@@ -5,6 +5,7 @@ reads them, and Ipopt's optima with it against clarabel's and MUMPS's."""
 from __future__ import annotations
 
 import ctypes
+import os
 
 import casadi as ca
 import cvxpy as cp
@@ -265,3 +266,25 @@ def test_mumps_can_be_asked_for(monkeypatch):
     monkeypatch.setenv("LGPFORCE_LINEAR_SOLVER", "ma57")
     with pytest.raises(ValueError, match="LGPFORCE_LINEAR_SOLVER"):
         linsolve.library()
+
+
+def test_an_unwritable_cache_builds_it_in_the_temporary_directory(monkeypatch, tmp_path):
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a directory")
+    monkeypatch.setattr(linsolve, "cache_dir", lambda: blocked / "cache")
+    monkeypatch.setattr(linsolve.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
+    monkeypatch.setattr(linsolve, "_LIBRARY", [])
+    built = linsolve.library()
+    assert built is not None and built.parent == tmp_path / "tmp" / f"lgpforce-kkt-{os.getuid()}"
+    assert linsolve.ipopt_options()["hsllib"] == str(built)
+
+
+def test_a_solver_that_does_not_compile_leaves_mumps_with_a_warning(monkeypatch, tmp_path):
+    broken = tmp_path / "kkt.c"
+    broken.write_text("this is not C\n")
+    monkeypatch.setattr(linsolve, "SOURCE", broken)
+    monkeypatch.setattr(linsolve, "cache_dir", lambda: tmp_path / "cache")
+    monkeypatch.setattr(linsolve, "_LIBRARY", [])
+    with pytest.warns(RuntimeWarning, match="could not be built"):
+        assert linsolve.ipopt_options() == {}
+    assert linsolve.name() == "mumps"
