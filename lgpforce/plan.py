@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import casadi as ca
 import numpy as np
 
+from lgpforce import linsolve
 from lgpforce import mechanics as mech
 from lgpforce.nlp import ChainJoint, Compiler, SolveResult
 from lgpforce.scene import GRASP_FRAME
@@ -89,7 +90,8 @@ def certificate(result: SolveResult, timing: dict[str, Any] | None = None) -> di
                    "bounds": {"sequence": 1}, "nlp": {
                        "variables": result.n_variables, "constraints": result.n_constraints,
                        "iterations": result.iterations, "attempts": result.attempts,
-                       "ipopt_status": result.status, "reused": result.reused}}
+                       "ipopt_status": result.status, "reused": result.reused,
+                       "linear_solver": linsolve.name()}}
         | (timing or {}),
         "skeleton": [{"action": a.name, "args": _action_args(c, a)}
                      for a in c.skeleton.actions],

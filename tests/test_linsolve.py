@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from lgpforce import linsolve
+from lgpforce.jit import compiler
 
 INT = ctypes.POINTER(ctypes.c_int)
 REAL = ctypes.POINTER(ctypes.c_double)
@@ -20,6 +21,8 @@ REAL = ctypes.POINTER(ctypes.c_double)
 
 @pytest.fixture(scope="module")
 def lib() -> ctypes.CDLL:
+    if compiler() is None:
+        pytest.skip("no C compiler on the PATH: Ipopt keeps MUMPS")
     path = linsolve.library()
     assert path is not None, "the solver must build on a machine with a C compiler"
     return ctypes.CDLL(str(path))
@@ -178,11 +181,10 @@ def test_inertia_is_the_count_of_negative_eigenvalues(lib):
     assert checked > 100
 
 
-def test_a_failed_leaf_pivot_is_taken_with_its_row():
+def test_a_failed_leaf_pivot_is_taken_with_its_row(lib):
     """A slack whose barrier term is tiny (an inactive inequality: 1e-12) fails the 1x1 test
     against its coupling (1); with its multiplier's row as a 2x2 pivot it is still
     eliminated, and the solve stays accurate where a 1x1 pivot would lose 1e-4 of it."""
-    lib = ctypes.CDLL(str(linsolve.library()))
     rng = np.random.default_rng(3)
     K = kkt(rng, 6, 2, 10, 0.0)
     s = 6
@@ -237,13 +239,13 @@ def _qp(solver_options: dict) -> np.ndarray:
     return np.array(result["x"]).ravel(), xc.value
 
 
-def test_ipopt_with_it_finds_clarabels_optimum():
+def test_ipopt_with_it_finds_clarabels_optimum(lib):
     ours, clarabel = _qp(linsolve.ipopt_options())
     assert linsolve.ipopt_options()["linear_solver"] == "ma27"
     assert np.allclose(ours, clarabel, atol=1e-6)
 
 
-def test_ipopt_with_it_matches_mumps_on_a_nonconvex_program():
+def test_ipopt_with_it_matches_mumps_on_a_nonconvex_program(lib):
     x = ca.SX.sym("x", 4)
     f = 100 * (x[1] - x[0] ** 2) ** 2 + (1 - x[0]) ** 2 + (x[2] - x[3]) ** 4 + x[3] ** 2
     g = ca.vertcat(ca.sumsqr(x) - 3.0, x[0] * x[2] + x[1], x[0] + x[1] + x[2] + x[3])
@@ -268,7 +270,8 @@ def test_mumps_can_be_asked_for(monkeypatch):
         linsolve.library()
 
 
-def test_an_unwritable_cache_builds_it_in_the_temporary_directory(monkeypatch, tmp_path):
+def test_an_unwritable_cache_builds_it_in_the_temporary_directory(lib, monkeypatch,
+                                                                 tmp_path):
     blocked = tmp_path / "a-file"
     blocked.write_text("not a directory")
     monkeypatch.setattr(linsolve, "cache_dir", lambda: blocked / "cache")
@@ -279,7 +282,8 @@ def test_an_unwritable_cache_builds_it_in_the_temporary_directory(monkeypatch, t
     assert linsolve.ipopt_options()["hsllib"] == str(built)
 
 
-def test_a_solver_that_does_not_compile_leaves_mumps_with_a_warning(monkeypatch, tmp_path):
+def test_a_solver_that_does_not_compile_leaves_mumps_with_a_warning(lib, monkeypatch,
+                                                                   tmp_path):
     broken = tmp_path / "kkt.c"
     broken.write_text("this is not C\n")
     monkeypatch.setattr(linsolve, "SOURCE", broken)
@@ -288,3 +292,15 @@ def test_a_solver_that_does_not_compile_leaves_mumps_with_a_warning(monkeypatch,
     with pytest.warns(RuntimeWarning, match="could not be built"):
         assert linsolve.ipopt_options() == {}
     assert linsolve.name() == "mumps"
+
+
+def test_a_plan_names_the_linear_solver_it_was_solved_with(lib):
+    from pathlib import Path
+
+    from lgpforce import load_problem, solve_skeleton
+
+    root = Path(__file__).resolve().parents[1]
+    problem = load_problem(root / "problems" / "nut_fingers.yaml")
+    result = solve_skeleton(problem, "hand_twist left nut bolt top", paths=False)
+    assert result.solved
+    assert result.plan["timing"]["nlp"]["linear_solver"] == "lgpforce kkt"
