@@ -870,8 +870,10 @@ class Compiler:
             if ii.size:
                 # the pair rows on lifted centres: quadratic in them, so each arm's
                 # kinematics is differentiated once per sphere instead of once per pair
-                Ci = self._lifted_centres(robot, C, np.unique(ii), centres)
-                Cj = self._lifted_centres(other, C2, np.unique(jj), guess2)
+                # (the spheres used, as np.unique gives them, without its first call's
+                # import of numpy.ma: 10-24 ms of a fresh process)
+                Ci = self._lifted_centres(robot, C, np.flatnonzero(np.bincount(ii)), centres)
+                Cj = self._lifted_centres(other, C2, np.flatnonzero(np.bincount(jj)), guess2)
                 D = Ci[:, ii.tolist()] - Cj[:, jj.tolist()]
                 self.add(f"{label}: clear of {other}",
                          ca.sum1(D ** 2).T - (radii[ii] + r2[jj]) ** 2, 0.0, np.inf, "geometry")
