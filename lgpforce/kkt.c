@@ -10,7 +10,7 @@
  * a 2x2 pivot, only where the pivot passes MA27's threshold test (no entry of its column of
  * L above 1/u, u = CNTL(1), Ipopt's ma27_pivtol); a row whose pivot fails joins the rest.
  * The rest (the primal variables, the equalities' multipliers, the failed rows: on these
- * programs some tens to a hundred and a half rows) is equilibrated (each row and column
+ * programs fifteen to a few hundred rows) is equilibrated (each row and column
  * scaled by the root of its largest entry: a congruence, so the same inertia) and
  * factorised densely with LAPACK's Bunch-Kaufman dsytrf from the BLAS CasADi ships. The
  * inertia Ipopt asks for is counted from both parts' pivots; a dense pivot at most
