@@ -196,6 +196,40 @@ def test_a_failed_leaf_pivot_is_taken_with_its_row(lib):
     assert np.allclose(f.solve(b), np.linalg.solve(K, b), rtol=1e-9, atol=1e-9)
 
 
+def restoration_kkt(rng: np.random.Generator, nx: int, m: int) -> np.ndarray:
+    """The shape of Ipopt's restoration phase: each constraint row c_i carries two leaves,
+    its slacks p_i and n_i ([W, Jt, 0, 0; J, -d, -I, I; 0, -I, Sp, 0; 0, I, 0, Sn]), whose
+    barrier terms span 10^+-12, so that none, one or both of a row's leaves fail the test."""
+    n = nx + 3 * m
+    K = np.zeros((n, n))
+    W = rng.normal(size=(nx, nx))
+    K[:nx, :nx] = W + W.T + nx * np.eye(nx)
+    J = rng.normal(size=(m, nx)) * (rng.random((m, nx)) < 0.4)
+    c, pp, nn = nx, nx + m, nx + 2 * m
+    K[c:pp, :nx], K[:nx, c:pp] = J, J.T
+    K[c:pp, c:pp] = -1e-9 * np.eye(m)
+    K[pp:nn, c:pp], K[c:pp, pp:nn] = -np.eye(m), -np.eye(m)
+    K[nn:, c:pp], K[c:pp, nn:] = np.eye(m), np.eye(m)
+    K[pp:nn, pp:nn] = np.diag(10.0 ** rng.uniform(-12, 12, m))
+    K[nn:, nn:] = np.diag(10.0 ** rng.uniform(-12, 12, m))
+    return K
+
+
+def test_rows_with_two_leaves_as_in_the_restoration_phase(lib):
+    rng = np.random.default_rng(13)
+    for _ in range(40):
+        K = restoration_kkt(rng, int(rng.integers(2, 15)), int(rng.integers(1, 25)))
+        eig = np.linalg.eigvalsh(K)
+        f = Factor(lib, *triplets(K, rng), K.shape[0])
+        assert f.factorise() == 0
+        if np.abs(eig).min() > 1e-8 * np.abs(eig).max():
+            assert f.negative == int((eig < 0).sum())
+        b = rng.normal(size=K.shape[0])
+        x = f.solve(b)
+        assert np.linalg.norm(K @ x - b) <= 1e-13 * (
+            np.linalg.norm(K, np.inf) * np.linalg.norm(x) + np.linalg.norm(b))
+
+
 def test_singular_and_short_workspace_are_reported_as_ma27_does(lib):
     rng = np.random.default_rng(5)
     K = kkt(rng, 5, 2, 4, 0.0)
