@@ -35,12 +35,17 @@ def source_unchanged() -> bool:
     return source_digest() == lgpforce.SOURCE_DIGEST
 
 
+def entry_name(kind: str, key: str, suffix: str) -> str:
+    """The file name of the entry of ``kind`` for ``key`` (a text naming every input)."""
+    return f"{kind}-{hashlib.sha256(key.encode()).hexdigest()[:24]}{suffix}"
+
+
 def cache_file(kind: str, key: str, suffix: str) -> pathlib.Path | None:
     """The entry of ``kind`` for ``key`` (a text naming every input), or None."""
     root = cache_dir()
     if root is None:
         return None
-    return root / f"{kind}-{hashlib.sha256(key.encode()).hexdigest()[:24]}{suffix}"
+    return root / entry_name(kind, key, suffix)
 
 
 def write_atomically(path: pathlib.Path, data: bytes) -> None:

@@ -25,7 +25,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from lgpforce.cache import cache_dir
+from lgpforce.cache import cache_dir, entry_name
 
 #: The C source of the solver.
 SOURCE = Path(__file__).with_name("kkt.c")
@@ -74,14 +74,13 @@ def _build() -> Path | None:
                       f"({'no compiler' if cc is None else 'no ' + BLAS_NAME}): Ipopt uses "
                       "MUMPS", RuntimeWarning, stacklevel=3)
         return None
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, cc.encode(), " ".join(FLAGS).encode(),
-                                     str(blas).encode()])).hexdigest()[:24]
-    roots = [Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}"]
-    if cache_dir() is not None:
-        roots.insert(0, cache_dir())
+    name = entry_name("kkt", repr((hashlib.sha256(SOURCE.read_bytes()).hexdigest(), cc,
+                                   FLAGS, str(blas))), ".so")
+    cache = cache_dir()
+    roots = [cache] if cache is not None else []
+    roots.append(Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}")
     for root in roots:  # the cache, else (off or not writable) the temporary directory
-        so = root / f"kkt-{key}.so"
+        so = root / name
         if so.exists():
             return so
         try:
