@@ -7,8 +7,9 @@ factorisation. ``kkt.c`` eliminates the inequalities' slacks and multipliers wit
 pivots and factorises the remaining rows densely (LAPACK's Bunch-Kaufman, from the BLAS
 CasADi ships), behind the interface of HSL's MA27, which Ipopt loads from any library named
 by its ``hsllib`` option. :func:`library` compiles it once per machine into the cache
-(``kkt-<digest>.so``); :func:`ipopt_options` are the options that select it, given to the
-keyframe programs, the stability bound's closures and the path program alike.
+(``kkt-<digest>.so``, :mod:`lgpforce.native`); :func:`ipopt_options` are the options that
+select it, given to the keyframe programs, the stability bound's closures and the path
+program alike.
 
 ``LGPFORCE_LINEAR_SOLVER=mumps`` keeps MUMPS (as does a machine without a C compiler or
 without CasADi's bundled BLAS, with a warning): the same programs, other rounding, so the
@@ -17,15 +18,12 @@ nonconvex nut programs can end at other local optima (docs/benchmarks.md).
 
 from __future__ import annotations
 
-import hashlib
 import os
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
 
-from lgpforce.cache import cache_dir, entry_name
+from lgpforce import native
 
 #: The C source of the solver.
 SOURCE = Path(__file__).with_name("kkt.c")
@@ -66,46 +64,18 @@ def library() -> Path | None:
 
 
 def _build() -> Path | None:
-    from lgpforce.jit import compiler
-
-    cc, blas = compiler(), _blas()
-    if cc is None or blas is None:
-        warnings.warn("lgpforce's KKT solver needs a C compiler and CasADi's bundled BLAS "
-                      f"({'no compiler' if cc is None else 'no ' + BLAS_NAME}): Ipopt uses "
-                      "MUMPS", RuntimeWarning, stacklevel=3)
+    blas = _blas()
+    if blas is None:
+        warnings.warn(f"lgpforce's KKT solver needs CasADi's bundled BLAS (no {BLAS_NAME}): "
+                      "Ipopt uses MUMPS", RuntimeWarning, stacklevel=3)
         return None
-    name = entry_name("kkt", repr((hashlib.sha256(SOURCE.read_bytes()).hexdigest(), cc,
-                                   FLAGS, str(blas))), ".so")
-    cache = cache_dir()
-    roots = [cache] if cache is not None else []
-    roots.append(Path(tempfile.gettempdir()) / f"lgpforce-kkt-{os.getuid()}")
-    for root in roots:  # the cache, else (off or not writable) the temporary directory
-        so = root / name
-        if so.exists():
-            return so
-        try:
-            root.mkdir(parents=True, exist_ok=True)
-            return _compile(cc, blas, so)
-        except OSError as error:
-            reason = str(error)
-        except subprocess.CalledProcessError as error:
-            reason = error.stderr[-500:]
-            break
-    warnings.warn(f"lgpforce's KKT solver could not be built ({reason}): Ipopt uses MUMPS",
-                  RuntimeWarning, stacklevel=3)
-    return None
-
-
-def _compile(cc: str, blas: Path, so: Path) -> Path:
-    tmp = so.with_suffix(f".{os.getpid()}.tmp.so")
     try:
-        subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(tmp), f"-L{blas.parent}",
-                        f"-l:{BLAS_NAME}", f"-Wl,-rpath,{blas.parent}", "-lm"], check=True,
-                       stdin=subprocess.DEVNULL, capture_output=True, text=True)
-        os.replace(tmp, so)  # atomic: a process never loads half a library
-    finally:
-        tmp.unlink(missing_ok=True)
-    return so
+        return native.build("kkt", SOURCE, FLAGS, (f"-L{blas.parent}", f"-l:{BLAS_NAME}",
+                                                  f"-Wl,-rpath,{blas.parent}", "-lm"))
+    except native.NativeBuildError as error:
+        warnings.warn(f"lgpforce's KKT solver could not be built ({error}): Ipopt uses MUMPS",
+                      RuntimeWarning, stacklevel=3)
+        return None
 
 
 def ipopt_options() -> dict[str, Any]:

@@ -12,7 +12,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from lgpforce import linsolve
+from lgpforce import linsolve, native
 from lgpforce.jit import compiler
 
 INT = ctypes.POINTER(ctypes.c_int)
@@ -308,11 +308,11 @@ def test_an_unwritable_cache_builds_it_in_the_temporary_directory(lib, monkeypat
                                                                  tmp_path):
     blocked = tmp_path / "a-file"
     blocked.write_text("not a directory")
-    monkeypatch.setattr(linsolve, "cache_dir", lambda: blocked / "cache")
-    monkeypatch.setattr(linsolve.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
+    monkeypatch.setattr(native, "cache_dir", lambda: blocked / "cache")
+    monkeypatch.setattr(native.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
     monkeypatch.setattr(linsolve, "_LIBRARY", [])
     built = linsolve.library()
-    assert built is not None and built.parent == tmp_path / "tmp" / f"lgpforce-kkt-{os.getuid()}"
+    assert built is not None and built.parent == tmp_path / "tmp" / f"lgpforce-native-{os.getuid()}"
     assert linsolve.ipopt_options()["hsllib"] == str(built)
 
 
@@ -321,7 +321,7 @@ def test_a_solver_that_does_not_compile_leaves_mumps_with_a_warning(lib, monkeyp
     broken = tmp_path / "kkt.c"
     broken.write_text("this is not C\n")
     monkeypatch.setattr(linsolve, "SOURCE", broken)
-    monkeypatch.setattr(linsolve, "cache_dir", lambda: tmp_path / "cache")
+    monkeypatch.setattr(native, "cache_dir", lambda: tmp_path / "cache")
     monkeypatch.setattr(linsolve, "_LIBRARY", [])
     with pytest.warns(RuntimeWarning, match="could not be built"):
         assert linsolve.ipopt_options() == {}
