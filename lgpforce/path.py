@@ -82,11 +82,12 @@ import pinocchio as pin
 
 from lgpforce import jit, linsolve
 from lgpforce.collision import NEUTRAL_Q, checker_for, jaw_width, vise_boxes
+from lgpforce.ik import dls
 from lgpforce.kinematics import ArmKinematics, numeric_frame_jacobian, numeric_gravity
 from lgpforce.nlp import TWIST_ANGLE
 from lgpforce.problem import Box, Cylinder, Problem, load_problem, rpy_to_matrix, shape_height
 from lgpforce.robots import load_arm
-from lgpforce.spatial import cross3, homogeneous, inverse, list_to_pose, pose_to_list, solve_vector
+from lgpforce.spatial import cross3, homogeneous, inverse, list_to_pose, pose_to_list
 from lgpforce.spheres import fit_link_spheres
 
 __all__ = ["PathOptions", "PathResult", "plan_paths"]
@@ -2015,21 +2016,15 @@ def _blend(a: np.ndarray, b: np.ndarray, fixed: dict[int, np.ndarray], n: int,
 
 def _ik_path(arm: _Arm, q: np.ndarray, targets: list[np.ndarray], strict: bool = True
              ) -> list[np.ndarray] | None:
-    """Damped least-squares IK through grasp-frame ``targets`` in turn, each from the previous
+    """Damped least-squares IK (:func:`lgpforce.ik.dls`: damping 1e-8, steps unclamped,
+    residual norm to 1e-10) through grasp-frame ``targets`` in turn, each from the previous
     solution, within the joint limits; None (``strict``) when a target is missed by > 0.1 mm."""
     q = np.asarray(q, float).copy()
+    to_model = np.linalg.inv(arm.base)
     out = []
     for target in targets:
-        err = np.full(6, np.inf)
-        for _ in range(40):
-            T = arm.tcp(q, keep=False)
-            err = np.concatenate([target[:3, 3] - T[:3, 3],
-                                  pin.log3(target[:3, :3] @ T[:3, :3].T)])
-            if np.linalg.norm(err) < 1e-10:
-                break
-            J = numeric_frame_jacobian(arm.model, q, arm.frame, arm.base_se3)
-            dq = J.T @ solve_vector(J @ J.T + 1e-8 * np.eye(6), err)
-            q = np.clip(q + dq, arm.lower, arm.upper)
+        q, _norm, err = dls(arm.model, arm.frame, to_model @ target, q, iterations=40,
+                            tol=1e-10, damping=1e-8, step_max=0.0)
         if strict and np.linalg.norm(err[:3]) > 1e-4:
             return None
         out.append(q.copy())

@@ -359,8 +359,8 @@ def test_a_lean_compile_solves_no_configuration_it_does_not_need(monkeypatch) ->
     problem = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
     skeleton = "pick right beam top; hand_twist left nut bolt top"
     calls = []
-    solve = ik._solve_ik
-    monkeypatch.setattr(ik, "_solve_ik", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    solve = ik._solve
+    monkeypatch.setattr(ik, "_solve", lambda *a, **k: calls.append(1) or solve(*a, **k))
     ik._SOLVED.clear()
     lean = _compile_mode(problem, skeleton, lean=True)
     x0 = build_program(lean, SolveOptions()).bounds["x0"]
