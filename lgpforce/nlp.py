@@ -1771,6 +1771,10 @@ class _IterationCap(ca.Callback):
         """Before a solve: stop it after ``limit`` iterations (``None``: never)."""
         self.limit, self.count = limit, 0
 
+    def stopped(self) -> bool:
+        """Whether the last solve was stopped here (at its limit)."""
+        return self.limit is not None and self.count > self.limit
+
     def get_n_in(self) -> int:
         return ca.nlpsol_n_out()
 
@@ -2023,14 +2027,25 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             continue
         # feasible, or so nearly that the exact program is worth a try from here; from a
         # feasible point the polish only improves the objective, and one that has not
-        # settled within a few dozen iterations keeps the point it started from
+        # settled within a few dozen iterations (and as many again, resumed) keeps the point
+        # it started from
         start_feasible = not _violations(c, report(x0))
-        x_sol, stats = exact(x0, POLISH_MAX_ITER if total <= SLACK_TOL and start_feasible
-                             else None)
+        capped = total <= SLACK_TOL and start_feasible
+        x_sol, stats = exact(x0, POLISH_MAX_ITER if capped else None)
         status = str(stats.get("return_status", ""))
         viol = _violations(c, report(x_sol))
         stats_log.append(f"polish {attempt}: {stats.get('iter_count')} iterations, {status}, "
                          f"{len(viol)} groups violated")
+        for _resume in range(POLISH_RESUMES if capped else 0):
+            if not viol or not program.cap.stopped():
+                break
+            # stopped at its cap on the way between two feasible points: finished from
+            # where it stopped, rather than the unpolished start kept
+            x_sol, stats = exact(np.clip(x_sol, lbx, ubx), POLISH_MAX_ITER)
+            status = str(stats.get("return_status", ""))
+            viol = _violations(c, report(x_sol))
+            stats_log.append(f"polish {attempt} resumed: {stats.get('iter_count')} "
+                             f"iterations, {status}, {len(viol)} groups violated")
         if not viol:
             best = (x_sol, 0.0)
             break
@@ -2209,6 +2224,11 @@ DIRECT_MAX_ITER = 25
 #: level from the nominal optimum, is stopped: its last point is kept if it violates nothing,
 #: else the point it started from.
 POLISH_MAX_ITER = 40
+#: Times a polish from a feasible point that its cap stopped at an infeasible one is resumed
+#: from there (each for ``POLISH_MAX_ITER`` more): nut_three_weights' accepted plan stops at
+#: 40 iterations with 8 groups violated or converges in 39, as rounding has it, and its
+#: unpolished start certifies at P = 0.0045 instead of 0.17 (docs/benchmarks.md).
+POLISH_RESUMES = 1
 #: Weight of the exact program's objective in the elastic one (beside the slacks).
 ELASTIC_F_SCALE = 1e-4
 #: Slack weights of the elastic program: give way on physics before geometry.

@@ -560,3 +560,37 @@ def test_a_program_extending_a_built_prefix_adds_to_its_derivatives(margin: floa
         for a, b in zip(jac_extended(*args), jac_direct(*args), strict=True):
             np.testing.assert_allclose(np.array(ca.densify(a)), np.array(ca.densify(b)),
                                        rtol=1e-12, atol=1e-12)
+
+
+def test_a_polish_stopped_at_its_cap_short_of_feasible_is_resumed(monkeypatch,
+                                                                  capsys) -> None:
+    """nut_three_weights' accepted plan is warm-started with elastic repairs and polished
+    from the feasible point they reach. With the polish capped at 20 iterations it stops
+    with groups violated; resumed from there it converges, violating nothing, to a lower
+    objective than the point it started from, which is what an unresumed polish keeps."""
+    from lgpforce import bench, nlp, planner
+
+    problem = load_problem(ROOT / "problems" / "nut_three_weights.yaml")
+    skeleton = ("pick left weight_heavy side; place left weight_heavy beam; "
+                "pick left spanner top; tool_twist left spanner nut bolt")
+    monkeypatch.setattr(nlp, "POLISH_MAX_ITER", 20)
+    objective = {}
+    for resumes in (1, 0):
+        bench._cold()
+        monkeypatch.setattr(nlp, "POLISH_RESUMES", resumes)
+        result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
+                                        paths=False)
+        log = [line for line in capsys.readouterr().out.splitlines()
+               if line.startswith("polish 0")]
+        assert result.solved, result.reasons
+        assert log[0].startswith("polish 0: 20 iterations, User_Requested_Stop")
+        assert not log[0].endswith(" 0 groups violated")
+        if resumes:
+            assert len(log) == 2 and log[1].startswith("polish 0 resumed: ")
+            assert "Solve_Succeeded, 0 groups violated" in log[1]
+        else:
+            assert len(log) == 1
+        _c, program = next(v for k, v in planner._PROGRAMS.items() if k[1] == skeleton)
+        objective[resumes] = float(result.solve.evaluate(program.nlp["f"]))
+    assert objective[1] < objective[0] - 1e-3
+    bench._cold()
