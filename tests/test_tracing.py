@@ -48,8 +48,10 @@ def test_a_program_compiled_through_traces_is_the_one_compiled_directly(
         problem_file: str, skeleton: str, robust: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     traced_program = _serialised(problem_file, skeleton, robust)
-    # the compile went through the traces (none fell back to building directly)
-    for helper in (orientation_residual, GraspFamily.pose, nlp._spheres_at, nlp._solid_gap,
+    # the compile went through the traces (none fell back to building directly; the
+    # helpers it calls itself: _solid_gap runs inside _gap_to_solid's trace only when that
+    # trace is made, not when it is read from the on-disk cache)
+    for helper in (orientation_residual, GraspFamily.pose, nlp._spheres_at, nlp._gap_to_solid,
                    mech.inverse_transform_wrench_ca):
         assert helper.traces and None not in helper.traces.values()
     monkeypatch.setattr(tracing, "ENABLED", False)
