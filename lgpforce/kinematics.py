@@ -22,6 +22,7 @@ The module also has numeric re-check helpers (:func:`numeric_frame_pose`,
 from __future__ import annotations
 
 import difflib
+import functools
 import re
 import threading
 from collections import OrderedDict
@@ -225,7 +226,13 @@ class ArmKinematics:
         self._gravity = g
         self._nq = int(model.nq)
         self._q = cs.SX.sym("q", self._nq)
-        self._build_joint_placements()
+        #: what every function below depends on (with each function's own part): the key
+        #: under which the on-disk cache keeps them (:func:`lgpforce.tracing.stored`)
+        self._key = (self._nq, self._base.homogeneous.tobytes(), self._gravity.tobytes(),
+                     tuple((j.kind, j.axis.tobytes(), j.aligned, j.idx_q, j.parent,
+                            j.placement.homogeneous.tobytes())
+                           for j in self._joints[1:] if j is not None))
+        self._chain_fun = self._stored("chain", self._build_chain_fun)
         #: the joint chain of each symbolic configuration seen (by the id of the object
         #: passed, kept alive here): every frame, Jacobian and gravity torque at the same q
         #: is built on one chain instead of each inlining its own
@@ -316,7 +323,15 @@ class ArmKinematics:
         return float(inertia.mass) * float(np.linalg.norm(self._gravity)) * off_axis
 
     # ------------------------------------------------------------------ construction
-    def _build_joint_placements(self) -> None:
+    def _stored(self, kind: str, build: Any, *part: Any) -> cs.Function:
+        """The function ``build()`` makes (``kind``, ``part``: what names it besides the
+        chain), read from the on-disk cache where an earlier process stored it."""
+        from lgpforce.tracing import stored
+
+        return stored(("kinematics", kind, self._key, *part), build)
+
+    @functools.cached_property
+    def _placements(self) -> tuple[list[cs.SX], list[cs.SX]]:
         """World rotation/position of every joint frame as SX expressions of ``self._q``."""
         q = self._q
         rots: list[cs.SX] = [cs.SX(cs.DM(self._base.rotation))]
@@ -333,19 +348,25 @@ class ArmKinematics:
             else:
                 rots.append(r_place)
                 poss.append(p_place + cs.mtimes(r_place, cs.DM(joint.axis)) * qi)
-        self._rots = rots
-        self._poss = poss
-        # the same placements as one vector (each joint's vec(R) then p) and, for the
-        # functions below, as symbols of that vector: a frame's pose, Jacobian or gravity
-        # torque is a function of the chain, which is built once per configuration
-        self._chain_fun = cs.Function(
-            "chain", [q], [cs.vertcat(*[cs.vertcat(cs.vec(r), p) for r, p in zip(rots, poss,
-                                                                                strict=True)])],
-            ["q"], ["chain"])
-        self._chain_sym = cs.SX.sym("chain", CHAIN_STRIDE * len(rots))
-        at = [CHAIN_STRIDE * j for j in range(len(rots))]
-        self._chain_rots = [cs.reshape(self._chain_sym[a:a + 9], 3, 3) for a in at]
-        self._chain_poss = [self._chain_sym[a + 9:a + 12] for a in at]
+        return rots, poss
+
+    def _build_chain_fun(self) -> cs.Function:
+        # the placements as one vector (each joint's vec(R) then p): a frame's pose,
+        # Jacobian or gravity torque is a function of the chain, which is built once per
+        # configuration
+        rots, poss = self._placements
+        return cs.Function(
+            "chain", [self._q], [cs.vertcat(*[cs.vertcat(cs.vec(r), p) for r, p in zip(
+                rots, poss, strict=True)])], ["q"], ["chain"])
+
+    @functools.cached_property
+    def _chain_parts(self) -> tuple[cs.SX, list[cs.SX], list[cs.SX]]:
+        """A chain symbol and its joints' rotations and positions, for the functions of the
+        chain below."""
+        chain = cs.SX.sym("chain", CHAIN_STRIDE * len(self._joints))
+        at = [CHAIN_STRIDE * j for j in range(len(self._joints))]
+        return (chain, [cs.reshape(chain[a:a + 9], 3, 3) for a in at],
+                [chain[a + 9:a + 12] for a in at])
 
     def _chain(self, q: Any) -> Any:
         """The joint chain at ``q`` (a checked configuration): built once per symbolic
@@ -387,56 +408,68 @@ class ArmKinematics:
         pos = poss[jid] + cs.mtimes(rots[jid], cs.DM(frame.placement.translation))
         return rot, pos
 
+    def _frame_key(self, fid: int) -> tuple[str, int, bytes]:
+        frame = self._model.frames[fid]
+        return frame.name, int(frame.parentJoint), frame.placement.homogeneous.tobytes()
+
     def _pose_fun(self, fid: int) -> cs.Function:
         """chain -> (R, p) of frame ``fid``."""
         if fid not in self._pose_funs:
-            rot, pos = self._frame_expr(fid, self._chain_rots, self._chain_poss)
-            name = f"pose_{_safe(self._model.frames[fid].name)}"
-            self._pose_funs[fid] = cs.Function(name, [self._chain_sym], [rot, pos], ["chain"],
-                                               ["R", "p"])
+            def build() -> cs.Function:
+                chain, rots, poss = self._chain_parts
+                rot, pos = self._frame_expr(fid, rots, poss)
+                return cs.Function(f"pose_{_safe(self._model.frames[fid].name)}", [chain],
+                                   [rot, pos], ["chain"], ["R", "p"])
+            self._pose_funs[fid] = self._stored("pose", build, *self._frame_key(fid))
         return self._pose_funs[fid]
 
     def _jac_fun(self, fid: int) -> cs.Function:
         """chain -> the LOCAL_WORLD_ALIGNED Jacobian of frame ``fid``."""
         if fid not in self._jac_funs:
-            rots, poss = self._chain_rots, self._chain_poss
-            _, pos = self._frame_expr(fid, rots, poss)
-            jac = self._point_jacobian_expr(int(self._model.frames[fid].parentJoint), pos,
-                                            rots, poss)
-            name = f"frame_jac_{_safe(self._model.frames[fid].name)}"
-            self._jac_funs[fid] = cs.Function(name, [self._chain_sym], [jac], ["chain"], ["J"])
+            def build() -> cs.Function:
+                chain, rots, poss = self._chain_parts
+                _, pos = self._frame_expr(fid, rots, poss)
+                jac = self._point_jacobian_expr(int(self._model.frames[fid].parentJoint), pos,
+                                                rots, poss)
+                return cs.Function(f"frame_jac_{_safe(self._model.frames[fid].name)}",
+                                   [chain], [jac], ["chain"], ["J"])
+            self._jac_funs[fid] = self._stored("jac", build, *self._frame_key(fid))
         return self._jac_funs[fid]
 
     def _point_jac_fun(self, fid: int) -> cs.Function:
         """(chain, point in frame ``fid``) -> its linear Jacobian."""
         if fid not in self._point_jac_funs:
-            point = cs.SX.sym("point", 3)
-            rots, poss = self._chain_rots, self._chain_poss
-            rot, pos = self._frame_expr(fid, rots, poss)
-            jid = int(self._model.frames[fid].parentJoint)
-            jac = self._point_jacobian_expr(jid, pos + cs.mtimes(rot, point), rots, poss)[0:3, :]
-            name = f"point_jac_{_safe(self._model.frames[fid].name)}"
-            self._point_jac_funs[fid] = cs.Function(
-                name, [self._chain_sym, point], [jac], ["chain", "point"], ["J"]
-            )
+            def build() -> cs.Function:
+                point = cs.SX.sym("point", 3)
+                chain, rots, poss = self._chain_parts
+                rot, pos = self._frame_expr(fid, rots, poss)
+                jid = int(self._model.frames[fid].parentJoint)
+                jac = self._point_jacobian_expr(jid, pos + cs.mtimes(rot, point), rots,
+                                                poss)[0:3, :]
+                return cs.Function(f"point_jac_{_safe(self._model.frames[fid].name)}",
+                                   [chain, point], [jac], ["chain", "point"], ["J"])
+            self._point_jac_funs[fid] = self._stored("point_jac", build, *self._frame_key(fid))
         return self._point_jac_funs[fid]
 
     def _robot_gravity_fun(self) -> cs.Function:
         """chain -> the arm's own gravity torque."""
         if self._gravity_fun is None:
-            rots, poss = self._chain_rots, self._chain_poss
-            weight_dir = cs.DM(-self._gravity)
-            tau = cs.SX.zeros(self._nq, 1)
-            for jid in range(1, self._model.njoints):
-                inertia = self._model.inertias[jid]
-                mass = float(inertia.mass)
-                if mass == 0.0:
-                    continue
-                com = poss[jid] + cs.mtimes(rots[jid], cs.DM(inertia.lever))
-                jac = self._point_jacobian_expr(jid, com, rots, poss)[0:3, :]
-                tau += cs.mtimes(jac.T, mass * weight_dir)
-            self._gravity_fun = cs.Function("gravity", [self._chain_sym], [tau], ["chain"],
-                                            ["tau"])
+            def build() -> cs.Function:
+                chain, rots, poss = self._chain_parts
+                weight_dir = cs.DM(-self._gravity)
+                tau = cs.SX.zeros(self._nq, 1)
+                for jid in range(1, self._model.njoints):
+                    inertia = self._model.inertias[jid]
+                    mass = float(inertia.mass)
+                    if mass == 0.0:
+                        continue
+                    com = poss[jid] + cs.mtimes(rots[jid], cs.DM(inertia.lever))
+                    jac = self._point_jacobian_expr(jid, com, rots, poss)[0:3, :]
+                    tau += cs.mtimes(jac.T, mass * weight_dir)
+                return cs.Function("gravity", [chain], [tau], ["chain"], ["tau"])
+            inertias = tuple((float(i.mass), np.asarray(i.lever, float).tobytes())
+                             for i in self._model.inertias)
+            self._gravity_fun = self._stored("gravity", build, inertias)
         return self._gravity_fun
 
     # ------------------------------------------------------------------ helpers
@@ -496,7 +529,7 @@ class ArmKinematics:
     def fk_function(self, frame: str) -> cs.Function:
         """``casadi.Function`` q -> 4x4 homogeneous world placement of ``frame``."""
         fid = self.frame_id(frame)
-        rot, pos = self._frame_expr(fid, self._rots, self._poss)
+        rot, pos = self._frame_expr(fid, *self._placements)
         hom = cs.vertcat(cs.horzcat(rot, pos), cs.DM([[0.0, 0.0, 0.0, 1.0]]))
         return cs.Function(f"fk_{_safe(frame)}", [self._q], [hom], ["q"], ["T"])
 

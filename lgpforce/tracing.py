@@ -127,6 +127,26 @@ def traced(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def stored(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
+    """The function ``build()`` makes, read from the on-disk cache where an earlier process
+    stored it under ``key`` (everything it depends on; lgpforce's source and CasADi's
+    version name it too): the same function, whose symbolic calls build the same
+    operations, for about a tenth of its building (the arms' kinematics functions,
+    :class:`lgpforce.kinematics.ArmKinematics`). Built directly while tracing is off."""
+    if not ENABLED:
+        return build()
+    import lgpforce
+
+    path = cache_file("function", repr((lgpforce.SOURCE_DIGEST, ca.__version__, key)),
+                      ".casadi")
+    entry = _load(path)
+    if entry is not None:
+        return entry[0]
+    function = build()
+    _save(path, (function, False))
+    return function
+
+
 def _stored(fn: Callable[..., Any], key: tuple) -> pathlib.Path | None:
     """Where the on-disk cache keeps ``fn``'s trace for ``key``: named by lgpforce's source
     as this process imported it and the CasADi version too, so changed code is a miss."""

@@ -596,3 +596,39 @@ def test_base_pose_check_is_allclose_of_the_rotation():
     for bad in (mirrored, broken):
         with pytest.raises(KinematicsError, match="proper rotation"):
             _as_base(bad)
+
+
+def test_kinematics_functions_are_read_back_from_the_cache(panda: pin.Model, monkeypatch,
+                                                          tmp_path) -> None:
+    """A second arm of the same model, base and gravity reads its chain, pose, Jacobian and
+    gravity functions from the on-disk cache instead of building them: the same functions,
+    serialised alike, so the programs built on them are the same operation for operation.
+    Another base or another gravity is another entry (its own values, Pinocchio's)."""
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+
+    def functions(k: ArmKinematics) -> list[str]:
+        fid = k.frame_id("panda_hand_tcp")
+        return [f.serialize() for f in (k._chain_fun, k._pose_fun(fid), k._jac_fun(fid),
+                                        k._point_jac_fun(fid), k._robot_gravity_fun())]
+
+    built = functions(ArmKinematics(panda, BASES["rotated"]))
+    assert len(list(tmp_path.glob("function-*.casadi"))) == 5
+    builds = []
+    monkeypatch.setattr(ArmKinematics, "_build_chain_fun",
+                        lambda self: builds.append(1) or pytest.fail("built again"))
+    read = ArmKinematics(panda, BASES["rotated"])
+    assert functions(read) == built and builds == []
+    assert "_chain_parts" not in read.__dict__  # nothing was built on the chain symbols
+    monkeypatch.undo()
+    monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
+    q = random_configs(panda, 1, seed=7)[0]
+    for base, gravity in ((BASES["identity"], (0.0, 0.0, -9.81)),
+                          (BASES["rotated"], (0.0, -9.81, 0.0))):
+        other = ArmKinematics(panda, base, gravity)
+        R, p = other.frame_pose(q, "panda_hand_tcp")
+        M = numeric_frame_pose(panda, q, "panda_hand_tcp", base)
+        np.testing.assert_allclose(np.array(R), M.rotation, atol=TOL)
+        np.testing.assert_allclose(np.array(p).ravel(), M.translation, atol=TOL)
+        np.testing.assert_allclose(np.array(other.gravity_torque(q)).ravel(),
+                                   numeric_gravity(panda, q, base, gravity=gravity), atol=TOL)
+    assert len(list(tmp_path.glob("function-*.casadi"))) == 5 + 2 * 3
