@@ -51,8 +51,8 @@ returns a fresh list.
 from __future__ import annotations
 
 import functools
-import io
 import itertools
+import json
 import math
 import os
 import pathlib
@@ -448,8 +448,8 @@ def _fit_points(points: np.ndarray, k: int, margin: float) -> tuple[np.ndarray, 
     return centres, radii
 
 
-#: Bump when the fitting changes: it names the on-disk cache entries.
-FIT_VERSION = 1
+#: Bump when the fitting or its file layout changes: it names the on-disk cache entries.
+FIT_VERSION = 2
 
 
 def _cache_file(model: str, finger_opening: float, per_link: int, margin: float,
@@ -463,7 +463,32 @@ def _cache_file(model: str, finger_opening: float, per_link: int, margin: float,
         return None
     text = repr((FIT_VERSION, str(urdf.resolve()), st.st_size, st.st_mtime_ns,
                  float(finger_opening), per_link, float(margin), links))
-    return cache_file("spheres", text, ".npz")
+    return cache_file("spheres", text, ".bin")
+
+
+def _encode(fits: tuple[LinkSpheres, ...]) -> bytes:
+    """A fit as its file holds it: a JSON line of the links and their sphere counts, then
+    every link's centres (n x 3) and radii (n) as little-endian float64. (An ``.npz`` took
+    about 0.4 ms an array to read, 8 ms for the ten links of a fresh process's first fit.)"""
+    header = {"names": [f.frame for f in fits], "counts": [len(f.radii) for f in fits]}
+    body = [np.ascontiguousarray(a, "<f8").tobytes() for f in fits for a in (f.centres, f.radii)]
+    return json.dumps(header).encode() + b"\n" + b"".join(body)
+
+
+def _decode(data: bytes) -> tuple[LinkSpheres, ...]:
+    """The fit :func:`_encode` wrote (ValueError for a file that is not one)."""
+    line, _, body = data.partition(b"\n")
+    header = json.loads(line)
+    values = np.frombuffer(body, "<f8")
+    if values.size != 4 * sum(header["counts"]) or len(header["names"]) != len(header["counts"]):
+        raise ValueError("a sphere fit of another size")
+    out, at = [], 0
+    for name, n in zip(header["names"], header["counts"], strict=True):
+        centres = values[at:at + 3 * n].reshape(n, 3)
+        radii = values[at + 3 * n:at + 4 * n]
+        out.append(LinkSpheres(str(name), _readonly(centres), _readonly(radii)))
+        at += 4 * n
+    return tuple(out)
 
 
 @functools.lru_cache(maxsize=32)
@@ -472,20 +497,12 @@ def _fit_cached(model: str, finger_opening: float, per_link: int, margin: float,
     path = _cache_file(model, finger_opening, per_link, margin, links)
     if path is not None and path.exists():
         try:
-            with np.load(path, allow_pickle=False) as data:
-                names = [str(n) for n in data["names"]]
-                return tuple(LinkSpheres(n, _readonly(data[f"c_{i}"]), _readonly(data[f"r_{i}"]))
-                             for i, n in enumerate(names))
-        except (OSError, KeyError, ValueError):
+            return _decode(path.read_bytes())
+        except (OSError, KeyError, TypeError, ValueError):
             pass  # unreadable: fit again and overwrite
     out = _fit(model, finger_opening, per_link, margin, links)
     if path is not None:  # a read-only home: fit every run
-        arrays = {"names": np.array([s.frame for s in out])}
-        for i, sph in enumerate(out):
-            arrays[f"c_{i}"], arrays[f"r_{i}"] = sph.centres, sph.radii
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        write_atomically(path, buffer.getvalue())
+        write_atomically(path, _encode(out))
     return out
 
 

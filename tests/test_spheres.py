@@ -241,15 +241,16 @@ def test_fits_are_cached_on_disk_and_survive_a_corrupt_file(tmp_path, monkeypatc
     monkeypatch.setenv("LGPFORCE_CACHE", str(tmp_path))
     sp._fit_cached.cache_clear()
     fresh = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
-    files = list(tmp_path.glob("spheres-*.npz"))
+    files = list(tmp_path.glob("spheres-*.bin"))
     assert len(files) == 1
     sp._fit_cached.cache_clear()
     again = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
     for a, b in zip(fresh, again, strict=True):
         assert a.frame == b.frame and np.array_equal(a.centres, b.centres)
         assert np.array_equal(a.radii, b.radii)
-    files[0].write_bytes(b"not an npz")
-    sp._fit_cached.cache_clear()
-    refit = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
-    assert all(np.allclose(a.radii, b.radii) for a, b in zip(fresh, refit, strict=True))
+    for corrupt in (b"not a fit", files[0].read_bytes()[:-8]):  # garbage, a truncated file
+        files[0].write_bytes(corrupt)
+        sp._fit_cached.cache_clear()
+        refit = sp.fit_link_spheres(links=["panda_link7", "panda_hand"])
+        assert all(np.array_equal(a.radii, b.radii) for a, b in zip(fresh, refit, strict=True))
     sp._fit_cached.cache_clear()
