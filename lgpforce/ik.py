@@ -3,7 +3,7 @@
 Damped least squares with joint-limit clamping and seeded random restarts, only used to
 start Ipopt near a kinematically consistent point: the NLP imposes the real constraints.
 The loop runs compiled (``ik.c``, built once per machine by :mod:`lgpforce.native`: about
-1 us an iteration) on the chain of the Pinocchio model's joint placements and axes, and in
+3 us an iteration) on the chain of the Pinocchio model's joint placements and axes, and in
 Python with Pinocchio (:func:`_dls_python`, about 50 us an iteration) where it cannot:
 ``LGPFORCE_IK=python``, no C compiler (with a warning), or joints other than 1-DoF revolute
 and prismatic ones. The two are the same algorithm and agree to rounding
@@ -31,7 +31,6 @@ _SOLVED: OrderedDict[tuple, tuple[pin.Model, np.ndarray, float]] = OrderedDict()
 SOLVED_CACHE = 4096
 #: Damping of the least-squares step.
 DAMPING = 1e-4
-_DAMPING = DAMPING * np.eye(6)
 #: Largest change of a joint in one step [rad or m].
 STEP_MAX = 0.4
 #: The compiled loop's source and flags (no fast-math: IEEE arithmetic as written).
