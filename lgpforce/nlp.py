@@ -1898,7 +1898,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
        constraints active, the exact program first (capped at ``STAGE_MAX_ITER``); if it
        fails, keyframes 1..k together (``RESTAGE_PREFIX``); if that fails too, keyframe k
        as an *elastic* program (geometry and stability groups relaxed by weighted slacks,
-       kinematics hard) so every stage converges.
+       kinematics hard) so every stage converges. After one elastic stage, the later ones
+       are elastic straight away (``STRAIGHT_TO_ELASTIC``).
     3. If the warm start needed no slack, polish with the real program from there.
     4. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
        slack means a feasible point, polished by the real program; positive slack means the
@@ -1970,6 +1971,11 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if not free.any():
             continue
         active = group_k == k
+        if elastic_used and STRAIGHT_TO_ELASTIC:
+            # an earlier stage needed the elastic repair: so does this one, as a rule
+            x, _slack = lazy.get().solve(x, keyframe=k)
+            stats_log.append(f"warm start keyframe {k}: elastic {lazy.get().last}")
+            continue
         # the exact program first, staged through bounds; the elastic one (built only when
         # needed) when a stage fails
         x_stage, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(free, lbx, x),
@@ -2229,6 +2235,13 @@ POLISH_MAX_ITER = 40
 #: 40 iterations with 8 groups violated or converges in 39, as rounding has it, and its
 #: unpolished start certifies at P = 0.0045 instead of 0.17 (docs/benchmarks.md).
 POLISH_RESUMES = 1
+#: Once a warm-start stage has needed the elastic repair, the later stages go straight to it
+#: (the exact stage and the joint restage are not tried): their keyframes start from a
+#: repaired point the exact program rarely converges from with the others held.
+#: nut_three_weights' accepted plan repaired keyframe 2, and keyframes 3 and 4 then stopped
+#: at their caps twice each (117 iterations) before the same repair; an elastic stage that
+#: needs no slack is feasible, and the polish optimises from there (docs/benchmarks.md).
+STRAIGHT_TO_ELASTIC = True
 #: Weight of the exact program's objective in the elastic one (beside the slacks).
 ELASTIC_F_SCALE = 1e-4
 #: Slack weights of the elastic program: give way on physics before geometry.

@@ -594,3 +594,45 @@ def test_a_polish_stopped_at_its_cap_short_of_feasible_is_resumed(monkeypatch,
         objective[resumes] = float(result.solve.evaluate(program.nlp["f"]))
     assert objective[1] < objective[0] - 1e-3
     bench._cold()
+
+
+def _numbers(tree) -> list[float]:
+    """Every number of a JSON-like tree, in order."""
+    if isinstance(tree, dict):
+        return [v for key in sorted(tree) for v in _numbers(tree[key])]
+    if isinstance(tree, list | tuple):
+        return [v for item in tree for v in _numbers(item)]
+    return [float(tree)] if isinstance(tree, int | float) and not isinstance(tree, bool) else []
+
+
+def test_after_an_elastic_stage_the_later_stages_go_straight_to_it(monkeypatch,
+                                                                   capsys) -> None:
+    """nut_three_weights' accepted plan: keyframe 2 (the heavy weight placed on the beam)
+    needs the elastic repair. Tried anyway, the exact stages of keyframes 3 and 4 from the
+    repaired point and their joint restages all stop at their caps; going straight to the
+    elastic repair skips those iterations and reaches the same plan (its keyframes to 1e-6)."""
+    from lgpforce import bench, nlp, planner
+
+    problem = load_problem(ROOT / "problems" / "nut_three_weights.yaml")
+    skeleton = ("pick left weight_heavy side; place left weight_heavy beam; "
+                "pick left spanner top; tool_twist left spanner nut bolt")
+    runs = {}
+    for straight in (False, True):
+        bench._cold()
+        monkeypatch.setattr(nlp, "STRAIGHT_TO_ELASTIC", straight)
+        result = planner.solve_skeleton(problem, skeleton, SolveOptions(verbose=True),
+                                        paths=False)
+        log = capsys.readouterr().out.splitlines()
+        stages = {k: next(line for line in log if line.startswith(f"warm start keyframe {k}:"))
+                  for k in (2, 3, 4)}
+        assert result.solved, result.reasons
+        assert "exact failed" in stages[2] and ", elastic " in stages[2]
+        runs[straight] = (result.solve, stages, result.plan["keyframes"])
+    for k in (3, 4):
+        assert runs[False][1][k].count("User_Requested_Stop") == 2  # exact, then keyframes 1-k
+        assert runs[True][1][k].startswith(f"warm start keyframe {k}: elastic ")
+    assert runs[True][0].iterations < runs[False][0].iterations - 100
+    # the same configurations and poses (the beam's corner forces, which statics leaves
+    # undetermined, may be shared out otherwise)
+    np.testing.assert_allclose(_numbers(runs[True][2]), _numbers(runs[False][2]), atol=1e-6)
+    bench._cold()
