@@ -26,7 +26,7 @@ import functools
 import re
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -323,7 +323,7 @@ class ArmKinematics:
         return float(inertia.mass) * float(np.linalg.norm(self._gravity)) * off_axis
 
     # ------------------------------------------------------------------ construction
-    def _stored(self, kind: str, build: Any, *part: Any) -> cs.Function:
+    def _stored(self, kind: str, build: Callable[[], cs.Function], *part: Any) -> cs.Function:
         """The function ``build()`` makes (``kind``, ``part``: what names it besides the
         chain), read from the on-disk cache where an earlier process stored it."""
         from lgpforce.tracing import stored
