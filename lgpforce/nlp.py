@@ -333,6 +333,10 @@ class Compiler:
         #: still (:meth:`fixture`: its limit surface or corner patch on what it rests on, or
         #: its vise grasp), as indices into :attr:`groups`
         self.support_groups: dict[int, tuple[int, ...]] = {}
+        #: per keyframe, the groups of its acting robot's own conditions (its grasp on what
+        #: it acts with, its joint torques and wrist: :meth:`acting_robot`), which depend on
+        #: the action's wrench and its robot, not on what holds the acted-on object still
+        self.actor_groups: dict[int, tuple[int, ...]] = {}
         self._init_state()
 
     def fork(self, skeleton: Skeleton) -> Compiler:
@@ -1230,6 +1234,18 @@ class Compiler:
                                    frame, transmitted, grasp.mu, grasp.pad_radius,
                                    grasp.normal_force, body)
 
+    def acting_robot(self, op: ForcefulOperation, robot: str, exerted: Load, body: str | None,
+                     label: str) -> None:
+        """The acting robot's own chain joints: its grasp on ``body`` (None: it acts through
+        a contact, no grasp) and its joints, exerting ``exerted``; recorded as the action's
+        own conditions (:attr:`actor_groups`)."""
+        first = len(self.groups)
+        if body is not None:
+            self.grasp_joint(op, robot, exerted, body)
+        self.robot_joints(op, robot, exerted, label)
+        self.actor_groups[self.k] = (self.actor_groups.get(self.k, ())
+                                     + tuple(range(first, len(self.groups))))
+
     def carry_chain(self, robot: str, obj: str) -> None:
         """A held object must stay in the hand under its weight, and the arm hold it."""
         names = self.assembly(obj)
@@ -1506,6 +1522,10 @@ class SolveResult:
     #: bound proved infeasible by themselves: the acted-on object's support cannot hold the
     #: operation, whoever exerts it
     infeasible_support: int | None = None
+    #: the keyframe whose action's own stability conditions (not its support's) the stability
+    #: bound proved infeasible by themselves: that action fails after any actions that leave
+    #: the objects it acts on where they are and its robot holding the same
+    infeasible_action: int | None = None
 
     def evaluate(self, expr: Any) -> Any:
         """Numeric value of a compiled expression at the solution."""

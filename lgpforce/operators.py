@@ -417,8 +417,7 @@ def _grasp_and_twist(c: Compiler, robot: str, obj: str, family: str, operation: 
     extra = c.var("extra_push", 1, 0.0, MAX_EXTRA_FORCE, 5.0) if extra_down else None
     side = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0) if lateral else None
     exerted = _exerted(c, op, frame, w, extra_down=extra, lateral=side)
-    c.grasp_joint(op, robot, exerted, obj)
-    c.robot_joints(op, robot, exerted, f"{robot} {verb} {obj}:")
+    c.acting_robot(op, robot, exerted, obj, f"{robot} {verb} {obj}:")
     op.decision["fixturing"] = c.fixture(op, obj)
     c.hand_clear_of(robot, ignore, f"{robot} twisting {obj}")
     c.turn(op, robot, exerted, ignore, f"{robot} twisting {obj}")
@@ -454,7 +453,7 @@ def contact_twist(c: Compiler, a: Action) -> None:
     exerted = _exerted(c, op, frame, w, extra_down=extra)
     c.circular_joint(op, f"{robot} {contact}-{cap}", mech.JointKind.ROBOT_CONTACT,
                      (PRESS_FRAME, frame[1]), exerted, rc.mu, rc.radius, body=cap)
-    c.robot_joints(op, robot, exerted, f"{robot} push-twisting {cap}:")
+    c.acting_robot(op, robot, exerted, None, f"{robot} push-twisting {cap}:")
     op.decision["fixturing"] = c.fixture(op, cap)
     c.hand_clear_of(robot, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
     c.turn(op, robot, exerted, set(c.assembly(c.scene.root(cap))), f"{robot} twisting {cap}")
@@ -475,8 +474,7 @@ def tool_twist_bottle(c: Compiler, a: Action) -> None:
     c.circular_joint(op, f"{tool}-{cap}", mech.JointKind.ROBOT_CONTACT,
                      (PRESS_FRAME, frame[1]), exerted, t.tip.mu, t.tip.radius, body=cap)
     through_hand = exerted - c.gravity([tool])
-    c.grasp_joint(op, robot, through_hand, tool)
-    c.robot_joints(op, robot, through_hand, f"{robot} push-twisting {cap}:")
+    c.acting_robot(op, robot, through_hand, tool, f"{robot} push-twisting {cap}:")
     op.decision["fixturing"] = c.fixture(op, cap)
     ignore = {tool, *c.assembly(c.scene.root(cap))}
     c.hand_clear_of(robot, ignore, f"{robot} twisting {cap}")
@@ -534,8 +532,7 @@ def tool_twist_nut(c: Compiler, a: Action) -> None:
     lateral = c.var("lateral", 2, -MAX_LATERAL_FORCE, MAX_LATERAL_FORCE, 0.0)
     exerted = _exerted(c, op, frame, w, lateral=lateral)
     through_hand = exerted - c.gravity([tool])
-    c.grasp_joint(op, robot, through_hand, tool)
-    c.robot_joints(op, robot, through_hand, f"{robot} twisting {nut}:")
+    c.acting_robot(op, robot, through_hand, tool, f"{robot} twisting {nut}:")
     op.decision["fixturing"] = c.fixture(op, nut)
     root = c.scene.root(nut)
     c.apart(tool, (R_t, p_t), set(c.assembly(root)) | {root}, f"{tool} on {nut}")
@@ -582,8 +579,7 @@ def slice_cut(c: Compiler, a: Action) -> None:
         op.task_frame = (R_across, cut)
         exerted = _exerted(c, op, op.task_frame, w)
         through_hand = exerted - c.gravity([knife])
-        c.grasp_joint(op, robot, through_hand, knife)
-        c.robot_joints(op, robot, through_hand, f"{robot} {name}:")
+        c.acting_robot(op, robot, through_hand, knife, f"{robot} {name}:")
         fixings.append(c.fixture(op, veg))
         op.decision["fixturing"] = fixings[-1]
         op.decision["cut_position"] = s

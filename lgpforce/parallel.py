@@ -82,22 +82,25 @@ class SolveRecord:
     seconds: float
     infeasible_prefix: int | None = None  # SolveResult.infeasible_prefix
     infeasible_support: int | None = None  # SolveResult.infeasible_support
+    infeasible_action: int | None = None  # SolveResult.infeasible_action
 
     @classmethod
     def of(cls, r: PlanResult) -> SolveRecord:
         violations = None if r.solve is None else list(r.solve.violations)
         prefix = None if r.solve is None else r.solve.infeasible_prefix
         support = None if r.solve is None else r.solve.infeasible_support
+        action = None if r.solve is None else getattr(r.solve, "infeasible_action", None)
         # a failed solve's certificate is written when read, and the search reads only a
         # solved one's: writing it here would compile a pruned lean candidate whole
         plan = r.plan if r.solved else r.written
         return cls(r.solved, plan, list(r.reasons), violations, r.estimate, r.seconds, prefix,
-                   support)
+                   support, action)
 
     def result(self) -> PlanResult:
         solve = None if self.violations is None else SimpleNamespace(
             violations=self.violations, infeasible_prefix=self.infeasible_prefix,
-            infeasible_support=self.infeasible_support)
+            infeasible_support=self.infeasible_support,
+            infeasible_action=self.infeasible_action)
         return PlanResult(self.solved, self.plan, list(self.reasons), solve,  # type: ignore[arg-type]
                           None, self.seconds, self.estimate)
 

@@ -325,11 +325,11 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
         violations, x = list(c.unreachable), np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
         status = BOUND_STATUSES[0]
         # a grasp out of reach after the actions before it, whatever comes next
-        prefix, support = min(v.keyframe for v in violations), None
+        prefix, support, action = min(v.keyframe for v in violations), None, None
     else:
-        violations, x, prefix, support = bound_verdict(c, program,
-                                                       margin if c.robust else None,
-                                                       options.seed)
+        violations, x, prefix, support, action = bound_verdict(c, program,
+                                                               margin if c.robust else None,
+                                                               options.seed)
         status = BOUND_STATUSES[1]
     if not violations:
         return None
@@ -337,7 +337,8 @@ def bounded(c: Compiler, program: Program, options: SolveOptions, margin: float
     return SolveResult(success=False, compiler=c, x=x, violations=violations,
                        seconds=time.perf_counter() - start, iterations=0, attempts=0,
                        n_variables=int(nlp["x"].shape[0]), n_constraints=int(nlp["g"].shape[0]),
-                       status=status, infeasible_prefix=prefix, infeasible_support=support)
+                       status=status, infeasible_prefix=prefix, infeasible_support=support,
+                       infeasible_action=action)
 
 
 def _whole(problem: Problem, sk: Skeleton, options: SolveOptions, margin: float,

@@ -188,34 +188,37 @@ def stability_bound(c: Compiler, program: Program, level: float | None = None,
     point (the initial guess with the closure's optimum) they were found at; ``[]`` if every
     closure is feasible. The verdict is kept on the program per level, and per seed only
     when a seeded restart decided it (else it holds for every seed)."""
-    violations, x, _prefix, _support = bound_verdict(c, program, level, seed)
+    violations, x, _prefix, _support, _action = bound_verdict(c, program, level, seed)
     return violations, x
 
 
 def bound_verdict(c: Compiler, program: Program, level: float | None = None, seed: int = 0
-                  ) -> tuple[list[Violation], np.ndarray | None, int | None, int | None]:
+                  ) -> tuple[list[Violation], np.ndarray | None, int | None, int | None,
+                             int | None]:
     """:func:`stability_bound`'s violations and point; how many leading actions of the
     skeleton (all of them, or fewer; None if none are proven) are infeasible on their own:
     the rows of the violating closure that those actions' keyframes hold need slack by
     themselves, so every skeleton starting with these actions is infeasible; and the keyframe
     whose support conditions (``Compiler.support_groups``) are infeasible by themselves
-    (:func:`_infeasible_support`; None if not proven)."""
+    (:func:`_infeasible_support`; None if not proven); and the keyframe whose action's own
+    stability conditions are (:func:`_infeasible_action`; None if not proven)."""
     for key in ((level, None), (level, seed)):
         if key in program.bound_verdicts:
             break
     else:
-        violations, x, prefix, support, seeded = _stability_bound(c, program, level, seed)
+        violations, x, prefix, support, action, seeded = _stability_bound(c, program, level,
+                                                                          seed)
         key = (level, seed if seeded else None)
-        program.bound_verdicts[key] = (violations, x, prefix, support)
-    violations, x, prefix, support = program.bound_verdicts[key]
-    return list(violations), None if x is None else x.copy(), prefix, support
+        program.bound_verdicts[key] = (violations, x, prefix, support, action)
+    violations, x, prefix, support, action = program.bound_verdicts[key]
+    return list(violations), None if x is None else x.copy(), prefix, support, action
 
 
 def _stability_bound(c: Compiler, program: Program, level: float | None, seed: int
                      ) -> tuple[list[Violation], np.ndarray | None, int | None, int | None,
-                                bool]:
-    """The verdict, its point, its infeasible prefix and support (:func:`bound_verdict`), and
-    whether a restart drawn from ``seed`` ran."""
+                                int | None, bool]:
+    """The verdict, its point, its infeasible prefix, support and action
+    (:func:`bound_verdict`), and whether a restart drawn from ``seed`` ran."""
     bounds = program.bounds
     x0 = np.clip(bounds["x0"], bounds["lbx"], bounds["ubx"])
     rng = np.random.default_rng(seed)
@@ -239,6 +242,8 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
             prefix = _infeasible_prefix(c, program, cl, max(v.keyframe for v in out), x0,
                                         level, rng)
             support = _infeasible_support(c, program, cl, values, x0, level, rng)
+            action = (None if support is not None
+                      else _infeasible_action(c, program, cl, values, x0, level, rng))
             # the other side of the conflict: stability groups of the closure at their limits
             for gi in cl.groups:
                 grp, v = c.groups[gi], float(values[gi])
@@ -246,8 +251,8 @@ def _stability_bound(c: Compiler, program: Program, level: float | None, seed: i
                         and grp.limit * 0.98 <= v <= grp.limit * (1 + 1e-5)):
                     out.append(Violation(grp.label, grp.keyframe, grp.action, v, grp.limit,
                                          "binding"))
-            return out, x, prefix, support, seeded
-    return [], None, None, None, seeded
+            return out, x, prefix, support, action, seeded
+    return [], None, None, None, None, seeded
 
 
 def _violated(c: Compiler, groups: list[int], values: np.ndarray) -> list[Violation]:
@@ -360,3 +365,34 @@ def _infeasible_support(c: Compiler, program: Program, cl: Closure, values: np.n
     group_rows = c.group_rows()
     rows = np.concatenate([np.array(group_rows[gi]) for gi in support])
     return k if _infeasible_alone(c, program, rows, support, x0, level, rng) else None
+
+
+def _infeasible_action(c: Compiler, program: Program, cl: Closure, values: np.ndarray,
+                       x0: np.ndarray, level: float | None, rng: np.random.Generator
+                       ) -> int | None:
+    """The keyframe ``k`` of the first of its acting robot's own conditions
+    (``Compiler.actor_groups``: its grasp, joint torques and wrist) that ``values`` (the
+    report at the optimum of ``cl``) violates, when the rows of ``k``'s violated such
+    conditions are constant (the task torque against the wrist's limit), or lie
+    on keyframe ``k``'s variables alone and are infeasible by themselves (solved as the
+    closure was: from the guess and a perturbed start, both converged, one of them violated
+    at the optimum). They depend on the action, where the objects it acts on are and what its
+    robot holds, not on the actions before it or on what rests on, clamps or presses the
+    acted-on object's support; else None."""
+    actor = {gi for groups in c.actor_groups.values() for gi in groups}
+    own = [gi for gi in _violated_groups(c, cl.groups, values) if gi in actor]
+    if not own:
+        return None
+    k = c.groups[own[0]].keyframe
+    groups = [gi for gi in own if c.groups[gi].keyframe == k]
+    group_rows = c.group_rows()
+    rows = np.concatenate([np.array(group_rows[gi]) for gi in groups])
+    if not 1 <= k <= c.k:
+        return None
+    nlp = program.nlp
+    _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
+    if not cols:  # constant rows (the task torque against the wrist's limit), violated
+        return k
+    if np.any(c.variable_keyframes()[sorted(set(cols))] != k):
+        return None
+    return k if _infeasible_alone(c, program, rows, groups, x0, level, rng) else None

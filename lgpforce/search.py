@@ -120,6 +120,27 @@ def support_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
             _situation(problem, acted, where, clamped, presses))
 
 
+def actor_key(problem: Problem, skeleton: Skeleton, index: int) -> tuple:
+    """What the own stability conditions of forceful action ``index`` depend on, once proven
+    infeasible by themselves (``SolveResult.infeasible_action``): the action, where each
+    object it acts on is and where that object's root rests, and what its robot (or vise)
+    holds, with the grasps. Unlike :func:`subproblem_key` it leaves out what rests on,
+    clamps or presses the roots: the support's conditions, which those rows do not hold."""
+    action = skeleton.actions[index]
+    objects = {o.name for o in problem.objects}
+    where, grasp, _clamped, _presses = _replay(problem, skeleton, index)
+    acted = []
+    for a in action.args:
+        if a in objects:
+            root = root_object(problem, a)
+            acted.append((a, where.get(a, ("",)), grasp.get(a, ""), root,
+                          where.get(root, ("",))))
+    holder = action.args[0] if action.args else ""
+    holding = tuple(sorted((o, grasp.get(o, "")) for o, state in where.items()
+                           if state == ("held", holder)))
+    return ("actor", str(action), tuple(acted), holding)
+
+
 def _replay(problem: Problem, skeleton: Skeleton, index: int
             ) -> tuple[dict[str, tuple], dict[str, str], set[str], dict[str, set[tuple]]]:
     """Where each object is after the actions before ``index`` (held by a robot, or on
@@ -338,7 +359,8 @@ class _Evaluator:
         text = str(sk)
         keys = {i: (margin, subproblem_key(self.problem, sk, i)) for i in forceful}
         supports = [(margin, support_key(self.problem, sk, i)) for i in forceful]
-        cached = next((self.infeasible_keys[k] for k in [*keys.values(), *supports]
+        actors = [(margin, actor_key(self.problem, sk, i)) for i in forceful]
+        cached = next((self.infeasible_keys[k] for k in [*keys.values(), *supports, *actors]
                        if k in self.infeasible_keys), None)
         if cached is None:
             cached = next((self.infeasible_prefixes[k] for k in _prefix_keys(sk, margin)
@@ -404,6 +426,10 @@ class _Evaluator:
         k = getattr(result.solve, "infeasible_support", None)
         if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
             self.infeasible_keys[(margin, support_key(self.problem, sk, k - 1))] = \
+                result.reasons[0]
+        k = getattr(result.solve, "infeasible_action", None)
+        if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
+            self.infeasible_keys[(margin, actor_key(self.problem, sk, k - 1))] = \
                 result.reasons[0]
 
     def _timed(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:

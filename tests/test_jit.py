@@ -439,7 +439,7 @@ def test_compiled_stability_bound_closures_give_the_virtual_machines_verdict(
 
     verdicts, solvers = [], []
     for c, program in _in_the_vm_then_compiled(monkeypatch, problem_file, skeleton, 0.0):
-        violations, x, prefix, support = bound_verdict(c, program)
+        violations, x, prefix, support, _action = bound_verdict(c, program)
         verdicts.append(([(v.label, v.keyframe, float(v.value).hex(), v.limit) for v in violations],
                          None if x is None else x.tobytes(), prefix, support))
         solvers.append([cl.solver._solver for whole in program.closures

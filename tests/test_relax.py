@@ -429,7 +429,8 @@ def test_a_support_proven_infeasible_by_itself_holds_whoever_twists() -> None:
 
     def support(problem, skeleton: str):
         c = compile_skeleton(problem, skeleton)
-        violations, _x, _prefix, k = relax.bound_verdict(c, build_program(c, SolveOptions()))
+        violations, _x, _prefix, k, _action = relax.bound_verdict(
+            c, build_program(c, SolveOptions()))
         return [v.label.split(" (")[0] for v in violations], k
 
     tight = load_problem(ROOT / "problems" / "nut_weight_spanner.yaml")
@@ -534,3 +535,39 @@ def test_a_geometric_conflict_is_still_found_by_the_whole_closure() -> None:
     assert violations[0].kind == "geometry"
     tiered = [cl for cl in closures(c, program) if cl.core is not None]
     assert tiered and not any(_closure_needs_slack(cl.core, program) for cl in tiered)
+
+
+def test_an_action_proven_infeasible_by_itself_is_its_robots_own_condition() -> None:
+    """With the heavy weight on the beam the support holds, and what fails is the hand twist
+    itself: the whole nut torque goes through the Panda's joint 7, whose effort limit
+    (Pinocchio's model) is below it even widened by the hand's weight. That row is constant,
+    the acting robot's own (``Compiler.actor_groups``), so ``infeasible_action`` is the
+    twist's keyframe; with the torque at 0.9 of the wrist's limit it is not. A failing patch
+    under the cucumber is the support's, though the cut sets its frame: not the action's."""
+    from lgpforce import relax
+    from lgpforce.robots import load_arm
+
+    def verdict(problem, skeleton: str):
+        c = compile_skeleton(problem, skeleton)
+        violations, _x, _prefix, support, action = relax.bound_verdict(
+            c, build_program(c, SolveOptions()))
+        return [v.label.split(" (")[0] for v in violations], support, action
+
+    nut = load_problem(ROOT / "problems" / "nut_three_weights.yaml")
+    twist = ("pick left weight_heavy side; place left weight_heavy beam; "
+             "hand_twist left nut bolt top")
+    limit = float(load_arm("panda", 0.04).effortLimit[6])
+    torque = abs(nut.task.operations["twist"].wrench[5])
+    assert torque > 1.03 * limit
+    labels, support, action = verdict(nut, twist)
+    assert labels == ["left twisting nut: wrist torque about the grasp axis"]
+    assert support is None and action == 3
+    labels, _support, action = verdict(with_twist(nut, 0.9 * limit), twist)
+    assert "left twisting nut: wrist torque about the grasp axis" not in labels
+    assert action is None
+    labels, support, action = verdict(nut, "hand_twist left nut bolt top")
+    assert "beam-table patch equilibrium" in labels and support == 1 and action is None
+    cutting = load_problem(ROOT / "problems" / "cutting_vise_block.yaml")
+    labels, support, action = verdict(cutting, "pick left knife side; slice_cut left knife "
+                                               "cucumber")
+    assert labels[0] == "cucumber-table patch equilibrium" and action is None

@@ -256,3 +256,44 @@ def test_the_support_key_tells_apart_what_the_support_rows_depend_on() -> None:
     probe = "pick left knife side; slice_cut left knife block"
     assert key(closed, probe) != key(cutting, probe)
     assert key(closed, "open_vise vise block; " + probe) == key(cutting, probe)
+
+
+def test_the_actor_key_leaves_out_the_support_and_keeps_the_actors_own_state() -> None:
+    """The actor key of a forceful action keeps the action, where its objects and their
+    roots are and what its robot holds, and leaves out what rests on the support: the hand
+    twist after any weight is placed on the beam has one key, after the other arm picked the
+    beam (the root held) another, and holding the spanner another."""
+    from lgpforce.search import actor_key
+    from lgpforce.skeleton import load_skeleton
+
+    def key(problem, skeleton: str) -> tuple:
+        sk = load_skeleton(skeleton)
+        return actor_key(problem, sk, len(sk) - 1)
+
+    nut = load_problem(ROOT / "problems" / "nut_three_weights.yaml")
+    hand = "hand_twist left nut bolt top"
+    placed = [key(nut, f"pick left {w} side; place left {w} beam; {hand}")
+              for w in ("weight_light", "weight_medium", "weight_heavy")]
+    assert placed[0] == placed[1] == placed[2] == key(nut, hand)
+    two_arms = load_problem(ROOT / "problems" / "nut_second_arm.yaml")
+    assert key(two_arms, "pick right beam top; " + hand) != key(two_arms, hand)
+    assert key(nut, "pick left spanner top; " + hand) != key(nut, hand)
+
+
+def test_a_hand_twist_beyond_the_wrist_is_pruned_after_any_weight() -> None:
+    """nut_three_weights: with the heavy weight on the beam, the hand twist fails at the
+    wrist whatever the arms do (the bound's infeasible action); the same twist after the light
+    and the medium weight is then decided from that proof without compiling, and the search
+    still finds the spanner's top-grasp twist with the heavy weight."""
+    result, skeleton, fixing = found("nut_three_weights.yaml", 7)
+    hand = "hand_twist left nut bolt top"
+    after = {a.skeleton.split(";")[0].split()[2]: a for a in result.attempts
+             if a.skeleton.endswith(hand) and "place" in a.skeleton}
+    assert after["weight_heavy"].bound == "sequence"
+    assert "wrist torque about the grasp axis" in after["weight_heavy"].reason
+    for weight in ("weight_light", "weight_medium"):
+        assert after[weight].bound == "cache"
+        assert after[weight].reason == after["weight_heavy"].reason
+    assert skeleton == ("pick left weight_heavy side; place left weight_heavy beam; pick left "
+                        "spanner top; tool_twist left spanner nut bolt")
+    assert fixing == ["weight on table"]
