@@ -8,7 +8,9 @@ Bounds, in order, for each candidate skeleton:
    how any tool in play was grasped — was already found infeasible prunes the candidate: one
    infeasible fixturing method prunes every skeleton that relies on it; so does a prefix
    that an earlier candidate's reach or stability bound proved infeasible on its own
-   (``SolveResult.infeasible_prefix``);
+   (``SolveResult.infeasible_prefix``), a support situation it proved unable to hold the
+   operation (``infeasible_support``, :func:`support_key`), and an action its robot's own
+   grasp or wrist conditions proved infeasible (``infeasible_action``, :func:`actor_key`);
 2. **pose bound**: the prefix up to and including the first forceful action, solved alone
    (its verdict is cached by the prefix; every longer skeleton contains its constraints);
 3. **sequence bound**: the whole skeleton's keyframe NLP, then the independent verification;
