@@ -1,12 +1,12 @@
 /* The damped least-squares IK loop of lgpforce.ik, compiled.
 
-   The same algorithm as lgpforce.ik._solve_ik (its Python form, with Pinocchio), on a
+   The same algorithm as lgpforce.ik._dls_python (its Python form, with Pinocchio), on a
    serial chain of 1-DoF revolute and prismatic joints described by the Pinocchio model's
    joint placements and axes (lgpforce.kinematics._parse_joints): per iteration the frame's
    forward kinematics, the Jacobian of the point `offset` in it (world axes), the error
    (position; orientation by Pinocchio's log3, or the z axis alone), a damped step
    J^T (J J^T + d I)^-1 e clamped to +-step_max, then the joint limits. The Python loop spends
-   about 50 us an iteration in interpreter overhead; this one about 1 us. tests/test_ik.py
+   about 50 us an iteration in interpreter overhead; this one about 3 us, the call included. tests/test_ik.py
    holds it to the Python loop and its kinematics to Pinocchio's.
 
    Arrays are row-major; a placement is 12 doubles: the rotation's 9 entries, then the
@@ -221,18 +221,17 @@ int lgp_ik_kinematics(int nj, int nq, const int *parent, const int *prismatic,
     return 0;
 }
 
-/* The restarts of lgpforce.ik._solve_ik from the given starts (row-major, restarts x nq):
-   the best configuration in q_out, its last residual norm in *err_out and that residual
-   (position, then orientation; world axes of the chain) in e_out; `counts` gets the restarts
-   and iterations run. step_max <= 0: steps unclamped. Returns -1 for a chain too
-   long for this loop. */
+/* lgpforce.ik.dls from the given starts (row-major, restarts x nq), each in turn until one
+   converges: the best configuration in q_out, its last residual norm in *err_out and that
+   residual (position, then orientation; axes of the chain's root) in e_out.
+   step_max <= 0: steps unclamped. Returns -1 for a chain too long for this loop. */
 int lgp_ik_solve(int nj, int nq, const int *parent, const int *prismatic, const int *aligned,
                  const int *idx_q, const double *axis, const double *place, int frame_joint,
                  const double *frame_place, const double *offset, const double *goal,
                  int axis_only, const double *lower, const double *upper,
                  const double *starts, int restarts, int iterations, double tol,
                  double damping, double step_max, double *q_out, double *err_out,
-                 double *e_out, int *counts) {
+                 double *e_out) {
     if (nj > MAX_JOINTS || nq > MAX_JOINTS) return -1;
     Chain c = {nj, nq, parent, prismatic, aligned, idx_q, axis, place, frame_joint,
                frame_place};
@@ -240,15 +239,12 @@ int lgp_ik_solve(int nj, int nq, const int *parent, const int *prismatic, const 
     double best_err = INFINITY, best_e[6] = {INFINITY, INFINITY, INFINITY, INFINITY,
                                               INFINITY, INFINITY};
     const double *goal_R = goal, *goal_p = goal + 9;
-    counts[0] = counts[1] = 0;
     memcpy(q_out, starts, nq * sizeof(double));
     for (int attempt = 0; attempt < restarts; attempt++) {
         memcpy(q, starts + attempt * nq, nq * sizeof(double));
         double err = INFINITY;
         for (int k = 0; k < 6; k++) e[k] = INFINITY;
-        counts[0]++;
         for (int it = 0; it < iterations; it++) {
-            counts[1]++;
             kinematics(&c, q, offset, Rf, point, J);
             for (int k = 0; k < 3; k++) e[k] = goal_p[k] - point[k];
             if (axis_only) {

@@ -177,7 +177,7 @@ def library() -> ctypes.CDLL | None:
         found.lgp_ik_solve.argtypes = [
             ctypes.c_int, ctypes.c_int, int_p, int_p, int_p, int_p, dbl_p, dbl_p, ctypes.c_int,
             dbl_p, dbl_p, dbl_p, ctypes.c_int, dbl_p, dbl_p, dbl_p, ctypes.c_int, ctypes.c_int,
-            ctypes.c_double, ctypes.c_double, ctypes.c_double, dbl_p, dbl_p, dbl_p, int_p]
+            ctypes.c_double, ctypes.c_double, ctypes.c_double, dbl_p, dbl_p, dbl_p]
         found.lgp_log3.restype = None
         found.lgp_log3.argtypes = [dbl_p, dbl_p]
         found.lgp_ik_kinematics.restype = ctypes.c_int
@@ -211,9 +211,11 @@ def _chain(model: pin.Model) -> tuple | None:
                 [j.idx_q for j in joints])]
             floats = [np.ascontiguousarray(v, float) for v in (
                 np.concatenate([j.axis for j in joints]),
-                np.concatenate([_placement(j.placement) for j in joints]))]
+                np.concatenate([_placement(j.placement.rotation, j.placement.translation)
+                                for j in joints]))]
             limits = [np.ascontiguousarray(v, float) for v in (model.lowerPositionLimit,
                                                                model.upperPositionLimit)]
+            # (the arrays themselves kept beside their pointers: the memory they point to)
             arguments = (len(joints), [*ints, *floats, *limits],
                          [_ptr(a, ctypes.c_int) for a in ints],
                          [_ptr(a, ctypes.c_double) for a in floats],
@@ -224,10 +226,9 @@ def _chain(model: pin.Model) -> tuple | None:
     return arguments
 
 
-def _placement(M: pin.SE3) -> np.ndarray:
+def _placement(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     """A placement as ``ik.c`` reads it: the rotation's entries row by row, the translation."""
-    return np.concatenate([np.asarray(M.rotation, float).reshape(9),
-                           np.asarray(M.translation, float).reshape(3)])
+    return np.concatenate([np.asarray(R, float).reshape(9), np.asarray(p, float).reshape(3)])
 
 
 def _ptr(a: np.ndarray, kind: type) -> ctypes._Pointer:
@@ -243,15 +244,14 @@ def _dls_native(model: pin.Model, frame: str, goal: np.ndarray, starts: np.ndarr
     n_joints, _arrays, ints, floats, limits = chain
     frame_ = model.frames[model.getFrameId(frame)]
     at = [np.ascontiguousarray(v, float) for v in (
-        _placement(frame_.placement), offset,
-        np.concatenate([goal[:3, :3].reshape(9), goal[:3, 3]]))]
-    q, e, counts, err = np.empty(model.nq), np.empty(6), np.zeros(2, np.intc), ctypes.c_double()
-    d = ctypes.c_double
+        _placement(frame_.placement.rotation, frame_.placement.translation), offset,
+        _placement(goal[:3, :3], goal[:3, 3]))]
+    q, e, err, d = np.empty(model.nq), np.empty(6), ctypes.c_double(), ctypes.c_double
     status = lib.lgp_ik_solve(
         n_joints, model.nq, *ints, *floats, int(frame_.parentJoint), _ptr(at[0], d),
         _ptr(at[1], d), _ptr(at[2], d), int(bool(axis_only)), *limits, _ptr(starts, d),
         starts.shape[0], iterations, tol, damping, step_max, _ptr(q, d), ctypes.byref(err),
-        _ptr(e, d), _ptr(counts, ctypes.c_int))
+        _ptr(e, d))
     if status != 0:
         raise ValueError(f"the compiled IK loop rejected a chain of {n_joints} joints")
     return q, err.value, e

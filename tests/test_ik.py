@@ -162,7 +162,7 @@ def test_compiled_kinematics_are_pinocchios(model: pin.Model, which: str, monkey
     m, frame = (model, FRAME) if which == "panda" else (_chain_model(), "tip")
     n_joints, _arrays, ints, floats, _limits = ik._chain(m)
     fr = m.frames[m.getFrameId(frame)]
-    place = ik._placement(fr.placement)
+    place = ik._placement(fr.placement.rotation, fr.placement.translation)
     data = m.createData()
     rng = np.random.default_rng(1)
     d = ctypes.c_double
