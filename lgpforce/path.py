@@ -797,10 +797,9 @@ class _Arm:
             rows.append(c @ M.rotation.T + M.translation)
         return np.vstack(rows) @ self.base[:3, :3].T + self.base[:3, 3]
 
-    def tcp(self, q: np.ndarray, keep: bool = True) -> np.ndarray:
-        """The grasp frame's world pose (4x4) at ``q``: kept for the next ask (read-only),
-        or with ``keep=False`` (an IK iterate, asked once) computed afresh."""
-        return self._at(q, "tcp") if keep else self._forward(q, "tcp")
+    def tcp(self, q: np.ndarray) -> np.ndarray:
+        """The grasp frame's world pose (4x4) at ``q``, kept for the next ask (read-only)."""
+        return self._at(q, "tcp")
 
     def centres(self, q: np.ndarray, which: str = "nlp") -> np.ndarray:
         """World centres (s, 3; read-only) of the NLP's spheres (``"nlp"``) or of ``"all"``
