@@ -1243,8 +1243,7 @@ class Compiler:
         if body is not None:
             self.grasp_joint(op, robot, exerted, body)
         self.robot_joints(op, robot, exerted, label)
-        self.actor_groups[self.k] = (self.actor_groups.get(self.k, ())
-                                     + tuple(range(first, len(self.groups))))
+        self._groups_since(self.actor_groups, first)
 
     def carry_chain(self, robot: str, obj: str) -> None:
         """A held object must stay in the hand under its weight, and the arm hold it."""
@@ -1316,8 +1315,11 @@ class Compiler:
         """The groups from ``first`` on are this keyframe's support conditions, if ``op``
         acts in the task frame it was given (they then depend on no robot, tool or grasp)."""
         if op.task_frame is op.given_frame:
-            self.support_groups[self.k] = (self.support_groups.get(self.k, ())
-                                           + tuple(range(first, len(self.groups))))
+            self._groups_since(self.support_groups, first)
+
+    def _groups_since(self, table: dict[int, tuple[int, ...]], first: int) -> None:
+        """Record the groups from ``first`` on in ``table`` under this keyframe."""
+        table[self.k] = table.get(self.k, ()) + tuple(range(first, len(self.groups)))
 
     def _press_wrench(self, robot: str, obj: str) -> Load:
         terms = []
@@ -2006,7 +2008,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
             continue
         # a stage stopped at the cap has come nearer than where it began: repair from there
-        capped = program.cap.limit is not None and program.cap.count > program.cap.limit
+        capped = program.cap.stopped()
         if capped and np.all(np.isfinite(x_stage)):
             x = np.clip(x_stage, lbx, ubx)
         failed = (f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
