@@ -1921,7 +1921,9 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
        fails, keyframes 1..k together (``RESTAGE_PREFIX``); if that fails too, keyframe k
        as an *elastic* program (geometry and stability groups relaxed by weighted slacks,
        kinematics hard) so every stage converges. After one elastic stage, the later ones
-       are elastic straight away (``STRAIGHT_TO_ELASTIC``).
+       are elastic straight away (``STRAIGHT_TO_ELASTIC``). A single stage that is the whole
+       program is not tried exact again: it is repaired from where step 1's cap stopped,
+       and that repair is step 4's first attempt (``SINGLE_STAGE_REPAIR``).
     3. If the warm start needed no slack, polish with the real program from there.
     4. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
        slack means a feasible point, polished by the real program; positive slack means the
@@ -1962,11 +1964,14 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         x = np.clip(np.asarray(x_start, float), lbx, ubx)
         first_stage = c.k + 1 if solved_keyframes is None else solved_keyframes + 1
 
+    whole_stopped: list[np.ndarray] = []  # where the cap stopped the whole program's try
+
     def whole(limit: int, label: str) -> tuple[np.ndarray, str] | None:
         """The whole exact program from ``x``, stopped after ``limit`` iterations (logged as
         ``label``): its point and status if it converged violating nothing, else None."""
         x_sol, stats = exact(x, limit)
         x_sol = np.clip(x_sol, lbx, ubx)
+        whole_stopped[:] = [x_sol] if program.cap.stopped() else []
         stats_log.append(f"{label}: {stats.get('iter_count')} iterations, "
                          f"{stats.get('return_status')}")
         if stats.get("success", False) and not _violations(c, report(x_sol)):
@@ -1981,11 +1986,16 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if done is not None:
             settled, status = done
     elastic_used = False
+    tried_whole = False
+    # the whole elastic program's optimum from the warm start's start, when its one stage is
+    # the whole program (attempt 0 then has nothing to add)
+    repaired: tuple[np.ndarray, float] | None = None
     if settled is None and first_stage <= c.k:
         # the whole program from its start (the guess, or a solved prefix's optimum) first:
         # most converge from there faster than keyframe by keyframe; one that does not
         # within DIRECT_MAX_ITER iterations is warm-started from the same start
         done = whole(DIRECT_MAX_ITER, "whole program first")
+        tried_whole = True
         if done is not None:
             (settled, status), first_stage = done, c.k + 1
     for k in range(first_stage, c.k + 1):
@@ -1993,6 +2003,17 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if not free.any():
             continue
         active = group_k == k
+        if SINGLE_STAGE_REPAIR and tried_whole and free.all() and active.all():
+            # a single stage that is the whole program, from the start the whole program has
+            # just been tried from: its exact try would repeat that one's iterations, so the
+            # elastic repair starts where the cap stopped it
+            if whole_stopped and np.all(np.isfinite(whole_stopped[0])):
+                x = whole_stopped[0]
+            x, slack = lazy.get().solve(x)
+            elastic_used, repaired = True, (x, slack)
+            stats_log.append(f"warm start keyframe {k}: the whole program, "
+                             f"elastic {lazy.get().last}")
+            continue
         if elastic_used and STRAIGHT_TO_ELASTIC:
             # an earlier stage needed the elastic repair: so does this one, as a rule
             x, _slack = lazy.get().solve(x, keyframe=k)
@@ -2041,11 +2062,16 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if attempt == 0:
             x0 = x
             total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
+            if repaired is not None:
+                # already the whole elastic program's optimum (from this start): a second
+                # solve from it would only re-converge
+                x0, total = repaired
+                stats_log.append(f"elastic attempt 0: the warm start's, slack {total:.3g}")
         else:
             span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
             x0 = np.clip(x + rng.normal(0.0, 0.15, x.shape) * np.minimum(span, 2.0), lbx, ubx)
             total = np.inf
-        if total > SLACK_TOL:
+        if total > SLACK_TOL and not (attempt == 0 and repaired is not None):
             elastic = lazy.get()
             x0, total = elastic.solve(x0)
             stats_log.append(f"elastic attempt {attempt}: {elastic.last}, slack {total:.3g}")
@@ -2241,6 +2267,12 @@ RESTAGE_PREFIX = True
 #: repairs it faster; one that would have converged a little later is repaired too
 #: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s, every verdict the same).
 STAGE_MAX_ITER = 30
+#: A warm start whose one stage is the whole program (every variable and row in the one
+#: keyframe) skips that stage's exact try, which would repeat the whole program's first try
+#: from the same start, and its elastic repair is attempt 0's (step 4 of
+#: :func:`solve_compiled`): the palm push-twist search's fingertip candidate, the one such
+#: solve in the 13 searches, 174 -> 147 Ipopt iterations to the same verdict.
+SINGLE_STAGE_REPAIR = True
 #: Iterations after which the whole program's first try from its start is stopped (step 1 of
 #: :func:`solve_compiled`): in the 13 searches those that converged took 7-22 (the two-arm
 #: bottle the 22); the spanner twists, which do not converge from the guess, stop here and

@@ -636,3 +636,40 @@ def test_after_an_elastic_stage_the_later_stages_go_straight_to_it(monkeypatch,
     # undetermined, may be shared out otherwise)
     np.testing.assert_allclose(_numbers(runs[True][2]), _numbers(runs[False][2]), atol=1e-6)
     bench._cold()
+
+
+def test_a_single_stage_that_is_the_whole_program_is_not_tried_exact_twice(monkeypatch,
+                                                                          capsys) -> None:
+    """The palm push-twist problem's fingertip twist: one keyframe, every variable and row in
+    it, so its only warm-start stage is the whole program. Tried exact again from the start
+    whole program's first try came from, it stops at the stage cap, and attempt 0 then solves
+    the same elastic program again from the stage's elastic optimum. Without both, the verdict
+    is the same (the same groups give, the same slack) in fewer Ipopt iterations."""
+    from lgpforce import bench, nlp, planner
+
+    problem = load_problem(ROOT / "problems" / "bottle_pushtwist_mat.yaml")
+    runs = {}
+    for single in (False, True):
+        bench._cold()
+        monkeypatch.setattr(nlp, "SINGLE_STAGE_REPAIR", single)
+        result = planner.solve_skeleton(problem, "contact_twist left fingertips cap bottle",
+                                        SolveOptions(verbose=True), require_goal=False,
+                                        paths=False)
+        log = capsys.readouterr().out.splitlines()
+        c = result.solve.compiler
+        assert c.k == 1 and (c.variable_keyframes() == 1).all()
+        assert (c.row_keyframes() == 1).all()
+        stage = next(line for line in log if line.startswith("warm start keyframe 1:"))
+        attempt0 = next(line for line in log if line.startswith("elastic attempt 0:"))
+        assert not result.solved
+        runs[single] = (result.solve, stage, attempt0)
+    off, on = runs[False], runs[True]
+    assert "exact failed" in off[1] and "User_Requested_Stop" in off[1]
+    assert "exact failed" not in on[1] and "the whole program, elastic" in on[1]
+    assert "iterations" in off[2] and on[2].startswith("elastic attempt 0: the warm start's")
+    assert sorted(v.label for v in on[0].violations) == sorted(v.label for v in off[0].violations)
+    assert any("joint torques" in v.label for v in on[0].violations)
+    slack = [float(r[2].rsplit("slack ", 1)[1]) for r in (off, on)]
+    assert slack[1] == pytest.approx(slack[0], rel=1e-3)
+    assert on[0].iterations < off[0].iterations
+    bench._cold()
