@@ -1563,7 +1563,12 @@ class Prefixes:
                 return n, self._states[key]
         return 0, None
 
-    def keep(self, scene: Scene, mode: tuple, keys: list[tuple], c: Compiler) -> None:
+    def of(self, scene: Scene) -> list[tuple[tuple, tuple, Compiler]]:
+        """The states kept for ``scene``, least recently used first: (mode, keys, state)."""
+        return [(mode, keys, c) for (sid, mode, keys), c in self._states.items()
+                if sid == id(scene) and c.scene is scene]
+
+    def keep(self, scene: Scene, mode: tuple, keys: list[tuple] | tuple, c: Compiler) -> None:
         key = (id(scene), mode, tuple(keys))
         self._states[key] = c
         self._states.move_to_end(key)
@@ -1834,12 +1839,19 @@ class _AtLevel:
 
 
 def build_program(c: Compiler, options: SolveOptions,
-                  prefix: tuple[Compiler, Program] | None = None) -> Program:
+                  prefix: tuple[Compiler, Program] | None = None,
+                  x0: np.ndarray | None = None) -> Program:
     """Transcribe ``c`` and prepare its solvers (built on first use). ``prefix``: a compiled
     prefix ``c`` extends (:meth:`Compiler.extends`) whose exact Hessian is built: this
     program's Hessian and constraint Jacobian are the prefix's plus those of the rows and
-    objective terms ``c`` adds (:class:`_BuiltPrefix`)."""
+    objective terms ``c`` adds (:class:`_BuiltPrefix`). ``x0``: the initial guess, instead
+    of the compiler's own (a stored compile's: :mod:`lgpforce.compile_cache`)."""
     nlp, bounds = c.transcribe(options.margin_weight)
+    if x0 is not None:
+        if x0.shape != bounds["x0"].shape:
+            raise ValueError(f"initial guess of {x0.shape[0]} values for "
+                             f"{bounds['x0'].shape[0]} variables")
+        bounds["x0"] = np.array(x0, float)
     inputs = [nlp["x"], nlp["p"]] if "p" in nlp else [nlp["x"]]
     base = None
     if prefix is not None:
