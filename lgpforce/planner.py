@@ -14,14 +14,14 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from lgpforce import compile_cache, path_worker
 from lgpforce import operators as ops
-from lgpforce import path_worker
 from lgpforce.arguments import is_number
 from lgpforce.nlp import (
     CompileError,
@@ -200,15 +200,36 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
         cache.move_to_end(key)
         return cache[key]
     phases = {} if phases is None else phases
+    def builder(name: str) -> Any:
+        return ops.operator(problem.domain, name).builder
+
+    # lgpforce's own operators only: a stored compile is named by lgpforce's source
+    stored_key = ((key[1], robust, lean)
+                  if compile_cache.own_builders(builder(a.name) for a in sk.actions) else None)
     with _phase(phases, "compile"):
-        c = _compile(scene_of(problem), sk, lambda n: ops.operator(problem.domain, n).builder,
-                     robust, _PREFIXES, lean=lean)
+        stored = None if stored_key is None else compile_cache.take(key[0], stored_key)
+        c = stored[0] if stored is not None else _compile(
+            scene_of(problem), sk, builder, robust, _PREFIXES, lean=lean)
     with _phase(phases, "build"):
-        entry = (c, build_program(c, options, None if lean else _built_prefix(c, key)))
+        entry = (c, build_program(c, options, None if lean else _built_prefix(c, key),
+                                  x0=None if stored is None else stored[1]))
+    if stored_key is not None:
+        compile_cache.record(key[0], stored_key, c, entry[1].bounds["x0"])
     cache[key] = entry
     while len(cache) > PROGRAM_CACHE:
         cache.popitem(last=False)
     return entry
+
+
+def compile_session(problem: Problem) -> Any:
+    """A context in which this problem's compiles are read from, and stored to, the on-disk
+    cache (:mod:`lgpforce.compile_cache`; a search runs in one). Only where this process
+    has compiled nothing of the problem yet: stored compiles then take the place of the
+    whole compiled state, never of a part of it."""
+    key, scene = problem.model_dump_json(), scene_of(problem)
+    fresh = not (_PREFIXES.of(scene) or any(k[0] == key for cache in (_PROGRAMS, _LEAN_PROGRAMS)
+                                            for k in cache))
+    return compile_cache.session(key, scene, _PREFIXES) if fresh else nullcontext()
 
 
 def _built_prefix(c: Compiler, key: tuple) -> tuple[Compiler, Program] | None:

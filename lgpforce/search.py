@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 from lgpforce.arguments import is_count, is_number
@@ -46,6 +46,7 @@ from lgpforce.planner import (
     FORCEFUL,
     PlanResult,
     as_skeleton,
+    compile_session,
     prefix_length,
     solve_skeleton,
     time_by_phase,
@@ -238,27 +239,10 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         # warm while the keyframes are solved, this problem's collision models included
         path_worker.prepare(problem)  # (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
-        n = 0
-        for n, sk in enumerate(deepening_skeletons(task, shortest, max_length), start=1):
-            result.candidates = n
-            elapsed = time.perf_counter() - start
-            if elapsed > time_limit:
-                result.stop = _time_stop(time_limit, n - 1)
-                result.candidates = n - 1
-                break
-            t0 = time.perf_counter()
-            outcome, verdict, best = evaluate_candidate(evaluate, sk, cost_threshold)
-            result.best_cost = min(result.best_cost, best)
-            if verdict is not None:
-                result.solved, result.plan = True, verdict.plan
-            outcome.seconds = time.perf_counter() - t0
-            result.attempts.append(outcome)
-            say(f"[{n}] {sk}: {_describe(outcome)}")
-            if result.solved:
-                break
-        else:
-            if not result.solved:
-                result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
+        # the compiles a search of this problem made before are read, not made again
+        with compile_session(problem):
+            _serial(evaluate, deepening_skeletons(task, shortest, max_length), result,
+                    start, time_limit, cost_threshold, max_length, say)
         result.phases = evaluate.phases
     if robust and not result.solved and result.stop.startswith("time limit"):
         result.stop += f"; best certified cost {format_cost(result.best_cost)}"
@@ -282,6 +266,34 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         if result.parallel is not None:
             result.plan["search"]["parallel"] = result.parallel
     return result
+
+
+def _serial(evaluate: _Evaluator, candidates: Iterable[Skeleton], result: SearchResult,
+            start: float, time_limit: float, cost_threshold: float, max_length: int,
+            say: Callable[[str], None]) -> None:
+    """The serial search loop: each candidate in order until one is accepted (``result``
+    filled in)."""
+    n = 0
+    for n, sk in enumerate(candidates, start=1):
+        result.candidates = n
+        elapsed = time.perf_counter() - start
+        if elapsed > time_limit:
+            result.stop = _time_stop(time_limit, n - 1)
+            result.candidates = n - 1
+            break
+        t0 = time.perf_counter()
+        outcome, verdict, best = evaluate_candidate(evaluate, sk, cost_threshold)
+        result.best_cost = min(result.best_cost, best)
+        if verdict is not None:
+            result.solved, result.plan = True, verdict.plan
+        outcome.seconds = time.perf_counter() - t0
+        result.attempts.append(outcome)
+        say(f"[{n}] {sk}: {_describe(outcome)}")
+        if result.solved:
+            break
+    else:
+        if not result.solved:
+            result.stop = _exhausted(n, max_length, cost_threshold, result.best_cost)
 
 
 def evaluate_candidate(evaluate: _Evaluator, sk: Skeleton, cost_threshold: float
