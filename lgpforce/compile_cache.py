@@ -39,12 +39,15 @@ switches it off.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import io
 import os
 import pickle
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -58,6 +61,8 @@ from lgpforce.scene import Scene
 ENV = "LGPFORCE_COMPILE_CACHE"
 #: The entry's layout; a file of another is a miss.
 FORMAT = 1
+#: Entries kept per problem (other sources or settings; the oldest written are removed).
+KEEP = 4
 #: A compile's key: (skeleton text, robust, lean).
 Key = tuple[str, bool, bool]
 #: A compiler's memo tables keyed by (robot, id(configuration), ...).
@@ -187,9 +192,9 @@ def _settings() -> list[tuple[str, str, str]]:
 
 
 def _path(scene: Scene) -> Any:
-    """The entry of this problem: named by lgpforce's source, CasADi's version, the
-    problem, its robots' model files (path, size, modification time) and the settings a
-    compile reads (:func:`_settings`)."""
+    """The entry of this problem (``compiled-<problem>-<the rest>.bin``): named by the
+    problem and its robots' model files (path, size, modification time), then by lgpforce's
+    source, CasADi's version and the settings a compile reads (:func:`_settings`)."""
     import lgpforce
     from lgpforce.robots import robot_urdf
 
@@ -198,9 +203,24 @@ def _path(scene: Scene) -> Any:
         urdf = robot_urdf(robot.model).resolve()
         st = urdf.stat()
         models.append((str(urdf), st.st_size, st.st_mtime_ns))
-    return cache_file("compiled", repr((lgpforce.SOURCE_DIGEST, ca.__version__, FORMAT,
-                                        scene.problem.model_dump_json(), models,
-                                        _settings())), ".bin")
+    problem = repr((scene.problem.model_dump_json(), models))
+    kind = f"compiled-{hashlib.sha256(problem.encode()).hexdigest()[:16]}"
+    return cache_file(kind, repr((lgpforce.SOURCE_DIGEST, ca.__version__, FORMAT, problem,
+                                  _settings())), ".bin")
+
+
+def _drop_others(path: Path) -> None:
+    """Remove the problem's entries beyond the :data:`KEEP` most recently written (those
+    of other sources or settings: two checkouts benchmarked side by side keep theirs)."""
+    family = path.name.rsplit("-", 1)[0]
+    entries = []
+    for other in path.parent.glob(f"{family}-*.bin"):
+        with contextlib.suppress(OSError):
+            entries.append((other.stat().st_mtime_ns, other))
+    for _mtime, other in sorted(entries, reverse=True)[KEEP:]:
+        if other != path:
+            with contextlib.suppress(OSError):
+                other.unlink()
 
 
 class _Pickler(pickle.Pickler):
@@ -289,6 +309,7 @@ def _write(scene: Scene, entries: Stored) -> None:
     except (pickle.PicklingError, TypeError, AttributeError, RuntimeError):
         return
     write_atomically(path, data)
+    _drop_others(path)
 
 
 def _read(scene: Scene) -> Stored | None:

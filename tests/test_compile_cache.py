@@ -214,3 +214,28 @@ def test_stored_entries_hold_the_initial_guess_the_program_was_built_with(store)
     with pytest.raises(ValueError, match="initial guess"):
         build_program(c, SolveOptions(), x0=x0[:-1])
     assert dataclasses.is_dataclass(compile_cache.Stored)
+
+
+def test_a_problem_keeps_its_most_recent_entries_only(store, monkeypatch) -> None:
+    """Entries of the same problem under other settings are removed beyond the most
+    recently written :data:`~lgpforce.compile_cache.KEEP`; another problem's stay."""
+    from lgpforce import nlp
+
+    directory, _counts = store
+    monkeypatch.setattr(compile_cache, "KEEP", 2)
+    problem = load_problem(ROOT / "problems" / "nut_fingers.yaml")
+    search(problem, 7)
+    other = load_problem(ROOT / "problems" / "bottle_robust_surfaces.yaml")
+    bench._cold()
+    search(other, 7)
+    kept_other = compile_cache._path(planner.scene_of(other))
+    paths = []
+    for step in range(3):
+        monkeypatch.setattr(nlp, "PAIR_CUTOFF", 0.15 + 0.01 * (step + 1))
+        bench._cold()
+        search(problem, 7)
+        paths.append(compile_cache._path(planner.scene_of(problem)))
+    assert len(set(paths)) == 3
+    family = paths[0].name.rsplit("-", 1)[0]
+    assert sorted(directory.glob(f"{family}-*.bin")) == sorted(paths[1:])
+    assert kept_other.exists()
