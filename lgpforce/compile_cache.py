@@ -136,7 +136,7 @@ def session(problem_key: str, scene: Scene, prefixes: Prefixes) -> Iterator[None
         yield
     finally:
         del _SESSIONS[problem_key]
-        state.write()
+    state.write()  # (a search that raised stores nothing)
 
 
 def take(problem_key: str, key: Key) -> tuple[Compiler, np.ndarray] | None:
@@ -306,7 +306,7 @@ def _write(scene: Scene, entries: Stored) -> None:
         world = ca.Function("stored_compiles", symbols, pickler.expressions)
         data = pickle.dumps((FORMAT, [s.name() for s in symbols], world.serialize(),
                              buffer.getvalue()), protocol=pickle.HIGHEST_PROTOCOL)
-    except (pickle.PicklingError, TypeError, AttributeError, RuntimeError):
+    except Exception:  # noqa: BLE001 - whatever does not store is compiled next time
         return
     write_atomically(path, data)
     _drop_others(path)
