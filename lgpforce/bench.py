@@ -403,7 +403,9 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
                   progress: bool = True, timeout: float = 900.0) -> list[CompareRow]:
     """Every problem file of ``root`` searched by the lgpforce checkout at ``against`` and by
     this one, alternately, each run a fresh ``lgpforce solve`` process (imports, mesh loading
-    and solver builds included); medians of ``repeat`` runs."""
+    and solver builds included), after an untimed warm-up run of each (which stores what a
+    checkout keeps from one run to the next: its compiled skeletons); medians of ``repeat``
+    runs."""
     against = _checkout(against)
     here, _warning = measured_checkout(root)
     for package in (against, here):
@@ -418,6 +420,8 @@ def bench_against(root: Path, against: Path, repeat: int = 3, max_length: int = 
     rows = []
     for path in sorted((root / "problems").glob("*.yaml")):
         runs: dict[str, list[tuple[dict, float]]] = {"then": [], "now": []}
+        for package in (against, here):  # untimed: what a checkout stores on a first run
+            _solve_in_process(package, path.resolve(), max_length, timeout)
         for _ in range(repeat):
             for label, package in (("then", against), ("now", here)):
                 runs[label].append(_solve_in_process(package, path.resolve(), max_length,
@@ -446,10 +450,11 @@ def against_table(rows: list[CompareRow], repeat: int, max_length: int, against:
              f"{max_length}), measured on {platform.machine()} / Python "
              f"{platform.python_version()}: every problem file solved by the previous "
              "release (*then*) and this version (*now*), alternately, each run a fresh "
-             "`lgpforce solve --json` process (both checkouts byte-compiled first); medians "
-             f"of {repeat} runs. *search*: the search's own time (enumeration, bounds, NLPs, "
-             "certificate, verification, paths); *process*: the whole command (imports, "
-             "mesh loading, solver builds, writing)." + _machine(calibration), "",
+             "`lgpforce solve --json` process (both checkouts byte-compiled first, each "
+             f"problem first solved once untimed by each); medians of {repeat} runs. "
+             "*search*: the search's own time (enumeration, bounds, NLPs, certificate, "
+             "verification, paths); *process*: the whole command (imports, mesh loading, "
+             "solver builds, writing)." + _machine(calibration), "",
              "| problem | plan found now | same as then | search then s | search now s | "
              "speed-up | process then s | process now s |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
