@@ -30,8 +30,9 @@ guess a lean compile leaves deferred (:class:`lgpforce.nlp.DeferredGuess`) may b
 later through a prefix state sharing it, and a read program must start where the compiled
 one did.
 
-The cache is used inside :func:`session` (the search opens one per problem): outside it
-nothing is read or kept. A file that does not read back (another format, truncated) is a
+The cache is used inside :func:`session` (the search opens one per problem, where the process
+has compiled nothing of it yet, and reads the entry then): outside it nothing is read or
+kept. A file that does not read back (another format, truncated) is a
 miss; compilers that do not pickle (an operator keeping an unpicklable object) are not
 stored. ``LGPFORCE_COMPILE_CACHE=0`` (or the whole cache off, ``LGPFORCE_CACHE=off``)
 switches it off.
@@ -44,6 +45,7 @@ import hashlib
 import io
 import os
 import pickle
+import sys
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -63,8 +65,8 @@ ENV = "LGPFORCE_COMPILE_CACHE"
 FORMAT = 1
 #: Entries kept per problem (other sources or settings; the oldest written are removed).
 KEEP = 4
-#: A compile's key: (skeleton text, robust, lean).
-Key = tuple[str, bool, bool]
+#: A compile's key: (skeleton text, robust, lean, each action's builder by qualified name).
+Key = tuple[str, bool, bool, tuple[str, ...]]
 #: A compiler's memo tables keyed by (robot, id(configuration), ...).
 _ID_KEYED = ("_fk_cache", "_sphere_cache", "lifted")
 
@@ -81,37 +83,41 @@ class Stored:
 
 
 class _Session:
-    """One problem's stored compiles while its search runs: those read from the entry and
-    those compiled here."""
+    """One problem's stored compiles while its search runs: those read from the entry when
+    it opened (in a process that had compiled nothing of the problem) and those compiled
+    here."""
 
     def __init__(self, scene: Scene, prefixes: Prefixes):
         self.scene, self.prefixes = scene, prefixes
-        self.read: Stored | None = None  # None: not read yet
         self.compiled: dict[Key, tuple[Compiler, np.ndarray]] = {}
-
-    def stored(self) -> Stored:
-        """The entry, read on first use; what it holds becomes this process's state: its
-        prefix states kept, its configurations' joint chains known to the robots."""
-        if self.read is None:
-            self.read = _read(self.scene) or Stored()
-            for mode, keys, state in self.read.prefixes:  # (none kept: a fresh process)
-                self.prefixes.keep(self.scene, mode, keys, state)
-            for robot, chains in self.read.chains.items():
-                kin = self.scene.robots[robot].kin
-                for q, chain in chains:
-                    kin._chains.setdefault(id(q), (q, chain))
-        return self.read
+        try:
+            self.path = _path(scene)
+        except Exception:  # noqa: BLE001 - e.g. a model file gone: nothing stored or read
+            self.path = None
+        self.read = _read(self.path, scene) or Stored()
+        # what it holds becomes this process's state: its prefix states kept, its
+        # configurations' joint chains known to the robots
+        for mode, keys, state in self.read.prefixes:
+            self.prefixes.keep(scene, mode, keys, state)
+        for robot, chains in self.read.chains.items():
+            kin = scene.robots[robot].kin
+            for q, chain in chains:
+                kin._chains.setdefault(id(q), (q, chain))
 
     def write(self) -> None:
-        """Store the entry with this session's compiles, if it did not hold them all."""
-        read = self.read.compilers if self.read is not None else {}
-        if all(k in read for k in self.compiled):
+        """Store the entry with this session's compiles, if it did not hold them all (and
+        nothing if that fails: they are compiled again next time)."""
+        read = self.read.compilers
+        if self.path is None or all(k in read for k in self.compiled):
             return
         chains = {name: list(info.kin._chains.values())
                   for name, info in self.scene.robots.items()}
         prefixes = [(mode, keys, c) for mode, keys, c in self.prefixes.of(self.scene)
                     if own_builders(b for _a, b in keys)]
-        _write(self.scene, Stored(read | self.compiled, prefixes, chains))
+        try:
+            _write(self.path, self.scene, Stored(read | self.compiled, prefixes, chains))
+        except Exception:  # noqa: BLE001 - a cache must not fail the search it served
+            return
 
 
 _SESSIONS: dict[str, _Session] = {}
@@ -143,7 +149,7 @@ def take(problem_key: str, key: Key) -> tuple[Compiler, np.ndarray] | None:
     """The stored compiler of ``key`` and the initial guess of its program, if this
     problem's session has it."""
     state = _SESSIONS.get(problem_key)
-    return None if state is None else state.stored().compilers.get(key)
+    return None if state is None else state.read.compilers.get(key)
 
 
 def record(problem_key: str, key: Key, c: Compiler, x0: np.ndarray) -> None:
@@ -155,9 +161,20 @@ def record(problem_key: str, key: Key, c: Compiler, x0: np.ndarray) -> None:
 
 
 def own_builders(builders: Iterable[Any]) -> bool:
-    """Whether every builder is one of lgpforce's own operators (whose code the source
-    digest covers): a compile with an operator registered from elsewhere is not stored."""
-    return all(getattr(b, "__module__", "").split(".")[0] == "lgpforce" for b in builders)
+    """Whether every builder is one of lgpforce's own operators, a function of an lgpforce
+    module under its own name (code the source digest covers): a compile with an operator
+    registered from elsewhere, or wrapped, is not stored."""
+    for b in builders:
+        module = getattr(b, "__module__", None) or ""
+        if module.split(".")[0] != "lgpforce" or \
+                getattr(sys.modules.get(module), getattr(b, "__qualname__", ""), None) is not b:
+            return False
+    return True
+
+
+def builder_names(builders: Iterable[Any]) -> tuple[str, ...]:
+    """The builders' qualified names (part of a stored compile's key)."""
+    return tuple(f"{b.__module__}.{b.__qualname__}" for b in builders)
 
 
 #: The modules whose settings a compile reads (module-level constants such as
@@ -177,6 +194,10 @@ def _settings() -> list[tuple[str, str, str]]:
     environment of :data:`COMPILE_ENVIRONMENT`."""
     import importlib
 
+    import pinocchio
+
+    from lgpforce import ik
+
     out = []
     for name in SETTINGS_MODULES:
         module = importlib.import_module(f"lgpforce.{name}")
@@ -185,9 +206,16 @@ def _settings() -> list[tuple[str, str, str]]:
                 continue
             if isinstance(value, frozenset | set):  # in an order of their own
                 out.append((name, attr, repr(sorted(map(repr, value)))))
+            elif isinstance(value, np.ndarray):
+                out.append((name, attr, repr((value.dtype.str, value.shape,
+                                              hashlib.sha256(value.tobytes()).hexdigest()))))
             elif isinstance(value, int | float | str | bool | tuple | dict | type(None)):
                 out.append((name, attr, repr(value)))
     out.extend(("env", k, os.environ.get(k, "")) for k in COMPILE_ENVIRONMENT)
+    # the IK loop that answers the initial guesses: its C source, and whether it runs
+    loop = "native" if ik.library() is not None else "python"
+    out.append(("ik", "loop", f"{loop} {hashlib.sha256(ik.SOURCE.read_bytes()).hexdigest()}"))
+    out.append(("versions", "numpy pinocchio", f"{np.__version__} {pinocchio.__version__}"))
     return out
 
 
@@ -250,8 +278,8 @@ class _Pickler(pickle.Pickler):
         return None
 
     def reducer_override(self, obj: Any) -> Any:
-        if type(obj) is Compiler:
-            return _rebuild, (_state_of(obj),)
+        if isinstance(obj, Compiler):
+            return _rebuild, (type(obj), _state_of(obj))
         if isinstance(obj, ca.DM):  # a constant: its sparsity and nonzeros
             return _rebuild_dm, (obj.sparsity().serialize(), obj.nonzeros())
         return NotImplemented
@@ -280,8 +308,8 @@ def _state_of(c: Compiler) -> dict[str, Any]:
     return state
 
 
-def _rebuild(state: dict[str, Any]) -> Compiler:
-    c = Compiler.__new__(Compiler)
+def _rebuild(cls: type[Compiler], state: dict[str, Any]) -> Compiler:
+    c = cls.__new__(cls)
     for name in _ID_KEYED:
         state[name] = {(key[0], id(key[1]), *key[2:]): value for key, value in state[name]}
     vars(c).update(state)
@@ -292,11 +320,10 @@ def _rebuild_dm(sparsity: str, nonzeros: list[float]) -> ca.DM:
     return ca.DM(ca.Sparsity.deserialize(sparsity), nonzeros)
 
 
-def _write(scene: Scene, entries: Stored) -> None:
-    """Store ``entries`` (nothing if the cache is off, lgpforce's source changed since it
-    was imported, or a compiler does not pickle)."""
-    path = _path(scene)
-    if path is None or not source_unchanged():
+def _write(path: Path, scene: Scene, entries: Stored) -> None:
+    """Store ``entries`` at ``path`` (nothing if lgpforce's source changed since it was
+    imported, or a compiler does not pickle)."""
+    if not source_unchanged():
         return
     buffer = io.BytesIO()
     pickler = _Pickler(buffer, scene)
@@ -309,13 +336,13 @@ def _write(scene: Scene, entries: Stored) -> None:
     except Exception:  # noqa: BLE001 - whatever does not store is compiled next time
         return
     write_atomically(path, data)
-    _drop_others(path)
+    if path.exists():
+        _drop_others(path)
 
 
-def _read(scene: Scene) -> Stored | None:
-    """The stored compiles of this problem, or None (no entry, or one that does not read
+def _read(path: Path | None, scene: Scene) -> Stored | None:
+    """The stored compiles at ``path``, or None (no entry, or one that does not read
     back)."""
-    path = _path(scene)
     if path is None:
         return None
     try:

@@ -1934,8 +1934,9 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
        as an *elastic* program (geometry and stability groups relaxed by weighted slacks,
        kinematics hard) so every stage converges. After one elastic stage, the later ones
        are elastic straight away (``STRAIGHT_TO_ELASTIC``). A single stage that is the whole
-       program is not tried exact again: it is repaired from where step 1's cap stopped,
-       and that repair is step 4's first attempt (``SINGLE_STAGE_REPAIR``).
+       program is not tried twice from the same start: step 1 runs to the stage's cap and is
+       its exact try, and its elastic repair is step 4's first attempt
+       (``SINGLE_STAGE_REPAIR``).
     3. If the warm start needed no slack, polish with the real program from there.
     4. Otherwise the whole elastic program (all keyframes free, a few seeded starts): zero
        slack means a feasible point, polished by the real program; positive slack means the
@@ -1976,14 +1977,15 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         x = np.clip(np.asarray(x_start, float), lbx, ubx)
         first_stage = c.k + 1 if solved_keyframes is None else solved_keyframes + 1
 
-    whole_stopped: list[np.ndarray] = []  # where the cap stopped the whole program's try
+    # the whole program's last try: its point, Ipopt's stats and whether the cap stopped it
+    whole_try: list[tuple[np.ndarray, dict, bool]] = []
 
     def whole(limit: int, label: str) -> tuple[np.ndarray, str] | None:
         """The whole exact program from ``x``, stopped after ``limit`` iterations (logged as
         ``label``): its point and status if it converged violating nothing, else None."""
         x_sol, stats = exact(x, limit)
         x_sol = np.clip(x_sol, lbx, ubx)
-        whole_stopped[:] = [x_sol] if program.cap.stopped() else []
+        whole_try[:] = [(x_sol, stats, program.cap.stopped())]
         stats_log.append(f"{label}: {stats.get('iter_count')} iterations, "
                          f"{stats.get('return_status')}")
         if stats.get("success", False) and not _violations(c, report(x_sol)):
@@ -1998,16 +2000,18 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if done is not None:
             settled, status = done
     elastic_used = False
-    tried_whole = False
-    # the whole elastic program's optimum from the warm start's start, when its one stage is
-    # the whole program (attempt 0 then has nothing to add)
+    # one stage, the whole program (every variable and row in its one keyframe, tried from the
+    # same start): the whole program's first try runs to the stage's cap and is the stage's
+    # exact try, and the stage's elastic repair, the whole elastic program's optimum from
+    # there, is attempt 0's (SINGLE_STAGE_REPAIR)
+    single = (SINGLE_STAGE_REPAIR and settled is None and first_stage == c.k
+              and bool((block_k == c.k).all()) and bool((group_k == c.k).all()))
     repaired: tuple[np.ndarray, float] | None = None
     if settled is None and first_stage <= c.k:
         # the whole program from its start (the guess, or a solved prefix's optimum) first:
         # most converge from there faster than keyframe by keyframe; one that does not
         # within DIRECT_MAX_ITER iterations is warm-started from the same start
-        done = whole(DIRECT_MAX_ITER, "whole program first")
-        tried_whole = True
+        done = whole(STAGE_MAX_ITER if single else DIRECT_MAX_ITER, "whole program first")
         if done is not None:
             (settled, status), first_stage = done, c.k + 1
     for k in range(first_stage, c.k + 1):
@@ -2015,17 +2019,6 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         if not free.any():
             continue
         active = group_k == k
-        if SINGLE_STAGE_REPAIR and tried_whole and free.all() and active.all():
-            # a single stage that is the whole program, from the start the whole program has
-            # just been tried from: its exact try would repeat that one's iterations, so the
-            # elastic repair starts where the cap stopped it
-            if whole_stopped and np.all(np.isfinite(whole_stopped[0])):
-                x = whole_stopped[0]
-            x, slack = lazy.get().solve(x)
-            elastic_used, repaired = True, (x, slack)
-            stats_log.append(f"warm start keyframe {k}: the whole program, "
-                             f"elastic {lazy.get().last}")
-            continue
         if elastic_used and STRAIGHT_TO_ELASTIC:
             # an earlier stage needed the elastic repair: so does this one, as a rule
             x, _slack = lazy.get().solve(x, keyframe=k)
@@ -2033,19 +2026,25 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             continue
         # the exact program first, staged through bounds; the elastic one (built only when
         # needed) when a stage fails
-        x_stage, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(free, lbx, x),
-                               ubx=np.where(free, ubx, x), lbg=np.where(active, lbg, -np.inf),
-                               ubg=np.where(active, ubg, np.inf))
+        if single and whole_try:  # the same program, start and cap: tried already
+            x_stage, stats, capped = whole_try.pop()
+            tried = "the whole program's first try, "
+        else:
+            x_stage, stats = exact(x, STAGE_MAX_ITER, lbx=np.where(free, lbx, x),
+                                   ubx=np.where(free, ubx, x),
+                                   lbg=np.where(active, lbg, -np.inf),
+                                   ubg=np.where(active, ubg, np.inf))
+            capped, tried = program.cap.stopped(), ""
         if stats.get("success", False):
             x = np.clip(x_stage, lbx, ubx)
-            stats_log.append(f"warm start keyframe {k}: {stats.get('iter_count')} iterations")
+            stats_log.append(f"warm start keyframe {k}: {tried}"
+                             f"{stats.get('iter_count')} iterations")
             continue
         # a stage stopped at the cap has come nearer than where it began: repair from there
-        capped = program.cap.stopped()
         if capped and np.all(np.isfinite(x_stage)):
             x = np.clip(x_stage, lbx, ubx)
-        failed = (f"warm start keyframe {k}: exact failed ({stats.get('iter_count')} "
-                  f"iterations, {stats.get('return_status')})")
+        failed = (f"warm start keyframe {k}: {tried}exact failed "
+                  f"({stats.get('iter_count')} iterations, {stats.get('return_status')})")
         # keyframes 1..k (the robust margin, keyframe 0, stays held as in every stage)
         upto = (block_k >= 1) & (block_k <= k)
         if RESTAGE_PREFIX and (upto & ~free).any():
@@ -2062,8 +2061,10 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
                 stats_log.append(f"{failed}, {joint}")
                 continue
             failed += f", {joint}, {stats.get('return_status')}"
-        x, _slack = lazy.get().solve(x, keyframe=k)
+        x, slack = lazy.get().solve(x, keyframe=k)
         elastic_used = True
+        if single and lazy.get().succeeded:
+            repaired = (x, slack)
         stats_log.append(f"{failed}, elastic {lazy.get().last}")
     rng = np.random.default_rng(options.seed)
     attempts, best = (1, (settled, 0.0)) if settled is not None else (0, None)
@@ -2071,14 +2072,14 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         attempts += 1
         # (whether an earlier solve of this program built the elastic twin does not matter)
         elastic = lazy.get() if elastic_used or attempt > 0 else None
-        if attempt == 0:
+        if attempt == 0 and repaired is not None:
+            # the whole elastic program's optimum from this start already: a second solve
+            # from it would only re-converge
+            x0, total = repaired
+            stats_log.append(f"elastic attempt 0: the warm start's, slack {total:.3g}")
+        elif attempt == 0:
             x0 = x
             total = elastic.total_slack(x) if elastic else lazy.exact_slack(x, report)
-            if repaired is not None:
-                # already the whole elastic program's optimum (from this start): a second
-                # solve from it would only re-converge
-                x0, total = repaired
-                stats_log.append(f"elastic attempt 0: the warm start's, slack {total:.3g}")
         else:
             span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
             x0 = np.clip(x + rng.normal(0.0, 0.15, x.shape) * np.minimum(span, 2.0), lbx, ubx)
@@ -2280,10 +2281,11 @@ RESTAGE_PREFIX = True
 #: (docs/benchmarks.md: 40 before, the 13 searches 14.4 -> 13.6 s, every verdict the same).
 STAGE_MAX_ITER = 30
 #: A warm start whose one stage is the whole program (every variable and row in the one
-#: keyframe) skips that stage's exact try, which would repeat the whole program's first try
-#: from the same start, and its elastic repair is attempt 0's (step 4 of
-#: :func:`solve_compiled`): the palm push-twist search's fingertip candidate, the one such
-#: solve in the 13 searches, 174 -> 147 Ipopt iterations to the same verdict.
+#: keyframe, from the start step 1 tried): step 1 runs to STAGE_MAX_ITER and is that stage's
+#: exact try (the same program, start and cap), and the stage's elastic repair, converged,
+#: is attempt 0's (step 4 of :func:`solve_compiled`): the palm push-twist search's fingertip
+#: candidate, the one such solve in the 13 searches, 174 -> 130 Ipopt iterations, every
+#: other one the same.
 SINGLE_STAGE_REPAIR = True
 #: Iterations after which the whole program's first try from its start is stopped (step 1 of
 #: :func:`solve_compiled`): in the 13 searches those that converged took 7-22 (the two-arm
@@ -2435,6 +2437,7 @@ class _Elastic:
         self._residual = ca.Function("soft", inputs, [excess if n else ca.SX(0, 1)])
         self.iterations = 0
         self.last = ""
+        self.succeeded = False  # whether the last solve converged
 
     def residual(self, x: np.ndarray) -> Any:
         return _AtLevel(self._residual, self.level)(x)
@@ -2461,6 +2464,7 @@ class _Elastic:
         stats = self.solver.stats()
         self.iterations += int(stats.get("iter_count", 0))
         self.last = f"{stats.get('iter_count')} iterations, {stats.get('return_status')}"
+        self.succeeded = bool(stats.get("success", False))
         x = np.clip(np.array(sol["x"]).reshape(-1)[: len(x0)], self.lbx, self.ubx)
         return x, self.total_slack(x)
 

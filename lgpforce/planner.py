@@ -204,8 +204,9 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
         return ops.operator(problem.domain, name).builder
 
     # lgpforce's own operators only: a stored compile is named by lgpforce's source
-    stored_key = ((key[1], robust, lean)
-                  if compile_cache.own_builders(builder(a.name) for a in sk.actions) else None)
+    builders = [builder(a.name) for a in sk.actions]
+    stored_key = ((key[1], robust, lean, compile_cache.builder_names(builders))
+                  if compile_cache.own_builders(builders) else None)
     with _phase(phases, "compile"):
         stored = None if stored_key is None else compile_cache.take(key[0], stored_key)
         c = stored[0] if stored is not None else _compile(

@@ -36,9 +36,9 @@ def store(tmp_path, monkeypatch):
 
     write = compile_cache._write
 
-    def counted_write(scene, entries):
+    def counted_write(path, scene, entries):
         counts["writes"].append(entries)
-        write(scene, entries)
+        write(path, scene, entries)
 
     monkeypatch.setattr(planner, "_compile", counted_compile)
     monkeypatch.setattr(compile_cache, "_write", counted_write)
@@ -72,7 +72,7 @@ def test_stored_compiles_read_back_as_the_same_programs(store) -> None:
     written = counts["writes"][0]
     assert len(written.compilers) >= 2 and len(written.prefixes) >= 2
     scene = planner.scene_of(problem)
-    read = compile_cache._read(scene)
+    read = compile_cache._read(compile_cache._path(scene), scene)
     assert read is not None and set(read.compilers) == set(written.compilers)
     for key, (c, x0) in written.compilers.items():
         c2, x02 = read.compilers[key]
@@ -95,7 +95,6 @@ def test_stored_compiles_read_back_as_the_same_programs(store) -> None:
                if len(state.skeleton) < len(whole.skeleton))
     bench._cold()
     session = compile_cache._Session(planner.scene_of(problem), planner._PREFIXES)
-    session.stored()
     kin = scene.robots["left"].kin
     assert any(q is kin._chains[id(q)][0] for _key, (c2, _x0) in session.read.compilers.items()
                for q in c2._x if id(q) in kin._chains)
@@ -133,14 +132,15 @@ def test_a_damaged_entry_is_a_miss_and_is_written_again(store) -> None:
     first = search(problem, 7)
     (entry,) = directory.glob("compiled-*.bin")
     entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])
-    assert compile_cache._read(planner.scene_of(problem)) is None
+    scene = planner.scene_of(problem)
+    assert compile_cache._read(compile_cache._path(scene), scene) is None
     compiled = counts["compiles"]
     bench._cold()
     second = search(problem, 7)
     assert counts["compiles"] > compiled and len(counts["writes"]) == 2
     assert _attempts(second) == _attempts(first)
     assert second.plan["keyframes"] == first.plan["keyframes"]
-    assert compile_cache._read(planner.scene_of(problem)) is not None
+    assert compile_cache._read(compile_cache._path(scene), scene) is not None
 
 
 def test_the_entry_is_named_by_what_a_compile_reads(store, monkeypatch) -> None:
@@ -172,6 +172,17 @@ def test_the_entry_is_named_by_what_a_compile_reads(store, monkeypatch) -> None:
     assert counts["writes"] == []
 
 
+def test_a_failing_write_does_not_fail_the_search(store, monkeypatch) -> None:
+    """The cache serves the search: an error while storing its compiles is dropped (the next
+    search compiles again), and the search's result is whole."""
+    def broken(*_args):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(compile_cache, "_write", broken)
+    result = search(load_problem(ROOT / "problems" / "nut_fingers.yaml"), 7)
+    assert result.solved and result.plan["skeleton_text"] == "hand_twist left nut bolt top"
+
+
 def test_compiles_with_an_operator_from_elsewhere_and_warm_processes_are_not_stored(
         store) -> None:
     """A builder from outside lgpforce (whose code the source digest does not cover) is not
@@ -179,8 +190,17 @@ def test_compiles_with_an_operator_from_elsewhere_and_warm_processes_are_not_sto
     reads nor records."""
     from lgpforce import operators
 
+    import functools
+
     assert compile_cache.own_builders([operators.pick, operators.place])
     assert not compile_cache.own_builders([operators.pick, lambda c, a: None])
+
+    @functools.wraps(operators.pick)
+    def wrapped(c, a):  # lgpforce's module and name, but not lgpforce's function
+        return operators.pick(c, a)
+
+    assert not compile_cache.own_builders([wrapped])
+    assert compile_cache.builder_names([operators.pick]) == ("lgpforce.operators.pick",)
     _dir, counts = store
     problem = load_problem(ROOT / "problems" / "nut_fingers.yaml")
     search(problem, 7)

@@ -641,10 +641,14 @@ def test_after_an_elastic_stage_the_later_stages_go_straight_to_it(monkeypatch,
 def test_a_single_stage_that_is_the_whole_program_is_not_tried_exact_twice(monkeypatch,
                                                                           capsys) -> None:
     """The palm push-twist problem's fingertip twist: one keyframe, every variable and row in
-    it, so its only warm-start stage is the whole program. Tried exact again from the start
-    whole program's first try came from, it stops at the stage cap, and attempt 0 then solves
-    the same elastic program again from the stage's elastic optimum. Without both, the verdict
-    is the same (the same groups give, the same slack) in fewer Ipopt iterations."""
+    it, so its only warm-start stage is the whole program from the start step 1 tried.
+    Without the rule it is tried exact twice from that start (step 1 stopped at 25
+    iterations, the stage at 30) and attempt 0 solves the stage's elastic program again from
+    its own optimum. With it, step 1 runs to the stage's cap and is the stage's exact try, and
+    the stage's repair is attempt 0's: the same iterates after that (the same elastic repair,
+    the same restart), the same verdict, 44 Ipopt iterations fewer."""
+    import re
+
     from lgpforce import bench, nlp, planner
 
     problem = load_problem(ROOT / "problems" / "bottle_pushtwist_mat.yaml")
@@ -659,17 +663,22 @@ def test_a_single_stage_that_is_the_whole_program_is_not_tried_exact_twice(monke
         c = result.solve.compiler
         assert c.k == 1 and (c.variable_keyframes() == 1).all()
         assert (c.row_keyframes() == 1).all()
-        stage = next(line for line in log if line.startswith("warm start keyframe 1:"))
-        attempt0 = next(line for line in log if line.startswith("elastic attempt 0:"))
         assert not result.solved
-        runs[single] = (result.solve, stage, attempt0)
-    off, on = runs[False], runs[True]
-    assert "exact failed" in off[1] and "User_Requested_Stop" in off[1]
-    assert "exact failed" not in on[1] and "the whole program, elastic" in on[1]
-    assert "iterations" in off[2] and on[2].startswith("elastic attempt 0: the warm start's")
-    assert sorted(v.label for v in on[0].violations) == sorted(v.label for v in off[0].violations)
-    assert any("joint torques" in v.label for v in on[0].violations)
-    slack = [float(r[2].rsplit("slack ", 1)[1]) for r in (off, on)]
-    assert slack[1] == pytest.approx(slack[0], rel=1e-3)
-    assert on[0].iterations < off[0].iterations
+        runs[single] = (result.solve, {line.split(":")[0]: line for line in log})
+    (off, off_log), (on, on_log) = runs[False], runs[True]
+
+    def iterations(text: str) -> list[int]:
+        return [int(n) for n in re.findall(r"(\d+) iterations", text)]
+
+    whole_off, whole_on = (iterations(lg["whole program first"])[0] for lg in (off_log, on_log))
+    stage_off, stage_on = (iterations(lg["warm start keyframe 1"]) for lg in (off_log, on_log))
+    assert whole_off < whole_on == stage_off[0]  # the stage's cap, and its very iterates
+    assert "the whole program's first try, exact failed" in on_log["warm start keyframe 1"]
+    assert stage_on == stage_off  # the same exact try, the same elastic repair after it
+    assert on_log["elastic attempt 0"].startswith("elastic attempt 0: the warm start's")
+    assert "iterations" in off_log["elastic attempt 0"]
+    assert iterations(on_log["elastic attempt 1"]) == iterations(off_log["elastic attempt 1"])
+    assert sorted(v.label for v in on.violations) == sorted(v.label for v in off.violations)
+    assert any("joint torques" in v.label for v in on.violations)
+    assert on.iterations == off.iterations - whole_off - iterations(off_log["elastic attempt 0"])[0]
     bench._cold()
