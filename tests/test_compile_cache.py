@@ -188,9 +188,9 @@ def test_compiles_with_an_operator_from_elsewhere_and_warm_processes_are_not_sto
     """A builder from outside lgpforce (whose code the source digest does not cover) is not
     lgpforce's own, and a search of a problem this process has compiled already neither
     reads nor records."""
-    from lgpforce import operators
-
     import functools
+
+    from lgpforce import operators
 
     assert compile_cache.own_builders([operators.pick, operators.place])
     assert not compile_cache.own_builders([operators.pick, lambda c, a: None])
