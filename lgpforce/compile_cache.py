@@ -46,6 +46,7 @@ import io
 import os
 import pickle
 import sys
+import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -105,19 +106,34 @@ class _Session:
                 kin._chains.setdefault(id(q), (q, chain))
 
     def write(self) -> None:
-        """Store the entry with this session's compiles, if it did not hold them all (and
-        nothing if that fails: they are compiled again next time)."""
-        read = self.read.compilers
-        if self.path is None or all(k in read for k in self.compiled):
+        """Store the entry as this session used it: its compiles (read or made here), the
+        prefix states they extend and their configurations' joint chains, unless the entry
+        held exactly those compiles already (nothing if it fails: they are compiled again
+        next time). A search stores what it needed, so an entry does not grow with every
+        other search of the problem, whose next run reads what it needs again."""
+        if self.path is None or set(self.read.compilers) == set(self.compiled):
             return
-        chains = {name: list(info.kin._chains.values())
-                  for name, info in self.scene.robots.items()}
-        prefixes = [(mode, keys, c) for mode, keys, c in self.prefixes.of(self.scene)
-                    if own_builders(b for _a, b in keys)]
         try:
-            _write(self.path, self.scene, Stored(read | self.compiled, prefixes, chains))
+            _write(self.path, self.scene, self._used())
         except Exception:  # noqa: BLE001 - a cache must not fail the search it served
             return
+
+    def _used(self) -> Stored:
+        from lgpforce import operators
+
+        wanted: set[tuple[tuple, tuple]] = set()  # (mode, keys) of the compiles and prefixes
+        for c, _x0 in self.compiled.values():
+            keys = tuple((str(a), operators.operator(c.problem.domain, a.name).builder)
+                         for a in c.skeleton.actions)
+            wanted.update(((c.robust, c.lean), keys[:n]) for n in range(1, len(keys) + 1))
+        prefixes = [(mode, keys, c) for mode, keys, c in self.prefixes.of(self.scene)
+                    if (mode, keys) in wanted]
+        blocks = {id(b) for c in [*(c for c, _ in self.compiled.values()),
+                                  *(c for _m, _k, c in prefixes)] for b in c._x}
+        chains = {name: [(q, chain) for q, chain in info.kin._chains.values()
+                         if id(q) in blocks]
+                  for name, info in self.scene.robots.items()}
+        return Stored(dict(self.compiled), prefixes, chains)
 
 
 _SESSIONS: dict[str, _Session] = {}
@@ -129,20 +145,26 @@ def enabled() -> bool:
 
 
 @contextmanager
-def session(problem_key: str, scene: Scene, prefixes: Prefixes) -> Iterator[None]:
+def session(problem_key: str, scene: Scene, prefixes: Prefixes,
+            phases: dict[str, float] | None = None) -> Iterator[None]:
     """Read and store ``scene``'s compiles while the block runs (``problem_key``: the
     problem's JSON, as :func:`lgpforce.planner._compiled` keys it; ``prefixes``: where the
-    planner keeps its prefix states); on leaving, the entry is written if anything was
-    compiled that it did not hold."""
+    planner keeps its prefix states); on leaving, the entry is written if the compiles used
+    were not those it held. Reading and writing count as ``phases["compile"]``."""
     if not enabled() or problem_key in _SESSIONS:
         yield
         return
+    phases = {} if phases is None else phases
+    start = time.perf_counter()
     state = _SESSIONS[problem_key] = _Session(scene, prefixes)
+    phases["compile"] = phases.get("compile", 0.0) + time.perf_counter() - start
     try:
         yield
     finally:
         del _SESSIONS[problem_key]
+    start = time.perf_counter()
     state.write()  # (a search that raised stores nothing)
+    phases["compile"] = phases.get("compile", 0.0) + time.perf_counter() - start
 
 
 def take(problem_key: str, key: Key) -> tuple[Compiler, np.ndarray] | None:

@@ -259,3 +259,28 @@ def test_a_problem_keeps_its_most_recent_entries_only(store, monkeypatch) -> Non
     family = paths[0].name.rsplit("-", 1)[0]
     assert sorted(directory.glob(f"{family}-*.bin")) == sorted(paths[1:])
     assert kept_other.exists()
+
+
+def test_an_entry_holds_what_its_last_search_used(store) -> None:
+    """A search with a cost threshold also compiles robust programs; a search without one
+    reads the entry, uses only the nominal compiles and stores just those (with their prefix
+    states), so that the next such search reads no more than it needs and compiles
+    nothing."""
+    _dir, counts = store
+    problem = load_problem(ROOT / "problems" / "bottle_robust_surfaces.yaml")
+    search(problem, 5, cost_threshold=0.3)
+    robust = counts["writes"][-1]
+    assert any(key[1] for key in robust.compilers)  # robust programs among them
+    bench._cold()
+    compiled = counts["compiles"]
+    search(problem, 5)
+    lean = counts["writes"][-1]
+    assert lean is not robust and not any(key[1] for key in lean.compilers)
+    # what it read of the entry, and what it compiled beyond it
+    assert len(set(lean.compilers) & set(robust.compilers)) > 0
+    assert len(set(lean.compilers) - set(robust.compilers)) == counts["compiles"] - compiled
+    assert all(not mode[0] for mode, _keys, _c in lean.prefixes)
+    compiled, writes = counts["compiles"], len(counts["writes"])
+    bench._cold()
+    search(problem, 5)
+    assert counts["compiles"] == compiled and len(counts["writes"]) == writes
