@@ -46,7 +46,6 @@ import io
 import os
 import pickle
 import sys
-import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -145,26 +144,21 @@ def enabled() -> bool:
 
 
 @contextmanager
-def session(problem_key: str, scene: Scene, prefixes: Prefixes,
-            phases: dict[str, float] | None = None) -> Iterator[None]:
+def session(problem_key: str, scene: Scene, prefixes: Prefixes) -> Iterator[None]:
     """Read and store ``scene``'s compiles while the block runs (``problem_key``: the
     problem's JSON, as :func:`lgpforce.planner._compiled` keys it; ``prefixes``: where the
     planner keeps its prefix states); on leaving, the entry is written if the compiles used
-    were not those it held. Reading and writing count as ``phases["compile"]``."""
+    were not those it held. (A search's profile counts reading and writing in its *search*
+    phase: the caches.)"""
     if not enabled() or problem_key in _SESSIONS:
         yield
         return
-    phases = {} if phases is None else phases
-    start = time.perf_counter()
     state = _SESSIONS[problem_key] = _Session(scene, prefixes)
-    phases["compile"] = phases.get("compile", 0.0) + time.perf_counter() - start
     try:
         yield
     finally:
         del _SESSIONS[problem_key]
-    start = time.perf_counter()
     state.write()  # (a search that raised stores nothing)
-    phases["compile"] = phases.get("compile", 0.0) + time.perf_counter() - start
 
 
 def take(problem_key: str, key: Key) -> tuple[Compiler, np.ndarray] | None:

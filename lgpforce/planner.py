@@ -222,16 +222,15 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
     return entry
 
 
-def compile_session(problem: Problem, phases: dict[str, float] | None = None) -> Any:
+def compile_session(problem: Problem) -> Any:
     """A context in which this problem's compiles are read from, and stored to, the on-disk
-    cache (:mod:`lgpforce.compile_cache`; a search runs in one; reading and writing count
-    in ``phases["compile"]``). Only where this process has compiled nothing of the problem
-    yet: stored compiles then take the place of the whole compiled state, never of a part
-    of it."""
+    cache (:mod:`lgpforce.compile_cache`; a search runs in one). Only where this process
+    has compiled nothing of the problem yet: stored compiles then take the place of the
+    whole compiled state, never of a part of it."""
     key, scene = problem.model_dump_json(), scene_of(problem)
     fresh = not (_PREFIXES.of(scene) or any(k[0] == key for cache in (_PROGRAMS, _LEAN_PROGRAMS)
                                             for k in cache))
-    return compile_cache.session(key, scene, _PREFIXES, phases) if fresh else nullcontext()
+    return compile_cache.session(key, scene, _PREFIXES) if fresh else nullcontext()
 
 
 def _built_prefix(c: Compiler, key: tuple) -> tuple[Compiler, Program] | None:

@@ -240,7 +240,7 @@ def search(problem: Problem, max_length: int = 8, time_limit: float = 300.0, see
         path_worker.prepare(problem)  # (docs/path.md)
         evaluate = _Evaluator(problem, SolveOptions(seed=seed), cost_threshold)
         # the compiles a search of this problem made before are read, not made again
-        with compile_session(problem, evaluate.phases):
+        with compile_session(problem):
             _serial(evaluate, deepening_skeletons(task, shortest, max_length), result,
                     start, time_limit, cost_threshold, max_length, say)
         result.phases = evaluate.phases
