@@ -12,7 +12,8 @@ another entry, compiled afresh; a skeleton with an operator registered from outs
 (whose code the source digest does not cover) is never stored. Stored with the compilers are
 the prefix states they were compiled from (:class:`lgpforce.nlp.Prefixes`) and the arms'
 joint chains per configuration, so that a skeleton the entry does not hold is compiled from
-them as it would have been from this process's own.
+them as it would have been from this process's own. An entry holds what its last search used
+(read or compiled), so it does not grow with every search of the problem.
 
 How they are stored: every SX expression reachable from the compilers (variable blocks,
 constraint rows, poses, costs; shared between skeletons as their compiles shared them)

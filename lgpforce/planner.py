@@ -200,6 +200,7 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
         cache.move_to_end(key)
         return cache[key]
     phases = {} if phases is None else phases
+
     def builder(name: str) -> Any:
         return ops.operator(problem.domain, name).builder
 
