@@ -430,21 +430,20 @@ class _Evaluator:
 
     def _note_proofs(self, sk: Skeleton, result: PlanResult, margin: float) -> None:
         """Keep the leading actions of ``sk`` that ``result``'s bounds proved infeasible on
-        their own (``SolveResult.infeasible_prefix``), and the support situation they proved
-        infeasible by itself (``SolveResult.infeasible_support``), with its reason."""
+        their own (``SolveResult.infeasible_prefix``), and the support situation and the
+        action's own conditions they proved infeasible by themselves
+        (``SolveResult.infeasible_support``, ``infeasible_action``), with its reason."""
         if result.solved or not result.reasons:
             return
         n = getattr(result.solve, "infeasible_prefix", None)
         if n is not None:
             self.infeasible_prefixes[(str(Skeleton(sk.actions[:n])), margin)] = result.reasons[0]
-        k = getattr(result.solve, "infeasible_support", None)
-        if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
-            self.infeasible_keys[(margin, support_key(self.problem, sk, k - 1))] = \
-                result.reasons[0]
-        k = getattr(result.solve, "infeasible_action", None)
-        if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
-            self.infeasible_keys[(margin, actor_key(self.problem, sk, k - 1))] = \
-                result.reasons[0]
+        for proof, key_of in (("infeasible_support", support_key),
+                              ("infeasible_action", actor_key)):
+            k = getattr(result.solve, proof, None)
+            if k is not None and 1 <= k <= len(sk) and sk.actions[k - 1].name in FORCEFUL:
+                self.infeasible_keys[(margin, key_of(self.problem, sk, k - 1))] = \
+                    result.reasons[0]
 
     def _timed(self, sk: Skeleton, require_goal: bool, margin: float) -> PlanResult:
         """:meth:`_solve`, its phases added to :attr:`phases`."""
