@@ -384,11 +384,11 @@ def _infeasible_action(c: Compiler, program: Program, cl: Closure, values: np.nd
     if not own:
         return None
     k = c.groups[own[0]].keyframe
+    if not 1 <= k <= c.k:
+        return None
     groups = [gi for gi in own if c.groups[gi].keyframe == k]
     group_rows = c.group_rows()
     rows = np.concatenate([np.array(group_rows[gi]) for gi in groups])
-    if not 1 <= k <= c.k:
-        return None
     nlp = program.nlp
     _rowptr, cols = ca.jacobian_sparsity(nlp["g"][rows.tolist()], nlp["x"]).get_crs()
     if not cols:  # constant rows (the task torque against the wrist's limit), violated
