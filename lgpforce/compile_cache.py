@@ -57,7 +57,7 @@ import casadi as ca
 import numpy as np
 
 from lgpforce.cache import cache_file, source_unchanged, write_atomically
-from lgpforce.nlp import Compiler, Prefixes
+from lgpforce.nlp import Compiler, Prefixes, prefix_keys
 from lgpforce.scene import Scene
 
 #: Environment variable that switches the stored compiles off (``0``).
@@ -91,6 +91,8 @@ class _Session:
     def __init__(self, scene: Scene, prefixes: Prefixes):
         self.scene, self.prefixes = scene, prefixes
         self.compiled: dict[Key, tuple[Compiler, np.ndarray]] = {}
+        #: each compile's prefix-state keys (:func:`lgpforce.nlp.prefix_keys`)
+        self.keys: dict[Key, list[tuple]] = {}
         try:
             self.path = _path(scene)
         except Exception:  # noqa: BLE001 - e.g. a model file gone: nothing stored or read
@@ -119,12 +121,9 @@ class _Session:
             return
 
     def _used(self) -> Stored:
-        from lgpforce import operators
-
         wanted: set[tuple[tuple, tuple]] = set()  # (mode, keys) of the compiles and prefixes
-        for c, _x0 in self.compiled.values():
-            keys = tuple((str(a), operators.operator(c.problem.domain, a.name).builder)
-                         for a in c.skeleton.actions)
+        for key, (c, _x0) in self.compiled.items():
+            keys = tuple(self.keys[key])
             wanted.update(((c.robust, c.lean), keys[:n]) for n in range(1, len(keys) + 1))
         prefixes = [(mode, keys, c) for mode, keys, c in self.prefixes.of(self.scene)
                     if (mode, keys) in wanted]
@@ -169,12 +168,14 @@ def take(problem_key: str, key: Key) -> tuple[Compiler, np.ndarray] | None:
     return None if state is None else state.read.compilers.get(key)
 
 
-def record(problem_key: str, key: Key, c: Compiler, x0: np.ndarray) -> None:
-    """Keep a compile of this problem's session (with its program's initial guess) for the
-    entry written when the session ends."""
+def record(problem_key: str, key: Key, c: Compiler, x0: np.ndarray, builders: list[Any]
+           ) -> None:
+    """Keep a compile of this problem's session (with its program's initial guess and the
+    builders of its actions) for the entry written when the session ends."""
     state = _SESSIONS.get(problem_key)
     if state is not None and key not in state.compiled:
         state.compiled[key] = (c, np.array(x0, float))
+        state.keys[key] = prefix_keys(c.skeleton, builders)
 
 
 def own_builders(builders: Iterable[Any]) -> bool:

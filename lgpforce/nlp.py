@@ -1579,6 +1579,11 @@ class Prefixes:
         self._states.clear()
 
 
+def prefix_keys(skeleton: Skeleton, builders: list[Builder]) -> list[tuple[str, Builder]]:
+    """What names the state after each action in :class:`Prefixes`: (action, builder)."""
+    return [(str(a), b) for a, b in zip(skeleton.actions, builders, strict=True)]
+
+
 def compile_skeleton(scene: Scene, skeleton: Skeleton,
                      builder_of: Callable[[str], Builder], robust: bool = False,
                      prefixes: Prefixes | None = None, lean: bool = False) -> Compiler:
@@ -1588,7 +1593,7 @@ def compile_skeleton(scene: Scene, skeleton: Skeleton,
     before, and keep the state after each action built here. ``lean``: only what the
     bounds read (:attr:`Compiler.lean`)."""
     builders = [builder_of(a.name) for a in skeleton.actions]
-    keys = [(str(a), b) for a, b in zip(skeleton.actions, builders, strict=True)]
+    keys = prefix_keys(skeleton, builders)
     mode = (robust, lean)
     done, kept = prefixes.longest(scene, mode, keys) if prefixes else (0, None)
     c = Compiler(scene, skeleton, robust, lean) if kept is None else kept.fork(skeleton)
@@ -2072,7 +2077,8 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
         attempts += 1
         # (whether an earlier solve of this program built the elastic twin does not matter)
         elastic = lazy.get() if elastic_used or attempt > 0 else None
-        if attempt == 0 and repaired is not None:
+        reused = attempt == 0 and repaired is not None
+        if reused:
             # the whole elastic program's optimum from this start already: a second solve
             # from it would only re-converge
             x0, total = repaired
@@ -2084,7 +2090,7 @@ def solve_compiled(c: Compiler, options: SolveOptions | None = None,
             span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 2.0)
             x0 = np.clip(x + rng.normal(0.0, 0.15, x.shape) * np.minimum(span, 2.0), lbx, ubx)
             total = np.inf
-        if total > SLACK_TOL and not (attempt == 0 and repaired is not None):
+        if total > SLACK_TOL and not reused:
             elastic = lazy.get()
             x0, total = elastic.solve(x0)
             stats_log.append(f"elastic attempt {attempt}: {elastic.last}, slack {total:.3g}")

@@ -216,7 +216,7 @@ def _compiled(problem: Problem, sk: Skeleton, margin: float, options: SolveOptio
         entry = (c, build_program(c, options, None if lean else _built_prefix(c, key),
                                   x0=None if stored is None else stored[1]))
     if stored_key is not None:
-        compile_cache.record(key[0], stored_key, c, entry[1].bounds["x0"])
+        compile_cache.record(key[0], stored_key, c, entry[1].bounds["x0"], builders)
     cache[key] = entry
     while len(cache) > PROGRAM_CACHE:
         cache.popitem(last=False)
